@@ -1,0 +1,1 @@
+"""Command-line entry points: ``openh-kin``, ``openh-sync``, ``openh-split``."""
