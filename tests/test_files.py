@@ -1,0 +1,90 @@
+"""Atomic writes, --force semantics and provenance headers."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from openh_kin import __version__
+from openh_kin.errors import DatasetNotFoundError, FormatError, OutputExistsError
+from openh_kin.files import (
+    atomic_path,
+    atomic_write_text,
+    hash_bytes,
+    hash_file,
+    hash_files,
+    read_json,
+    write_json,
+)
+
+
+def test_write_json_header_is_deterministic(tmp_path: Path) -> None:
+    p = tmp_path / "out.json"
+    write_json(p, {"x": [1, 2]}, schema="openh-kin/test", schema_version=1, parameters={"seed": 0})
+    first = p.read_bytes()
+    obj = json.loads(first)
+    assert obj["schema"] == "openh-kin/test"
+    assert obj["schema_version"] == 1
+    assert obj["openh_kin_version"] == __version__
+    assert obj["parameters"] == {"seed": 0}
+    write_json(
+        p,
+        {"x": [1, 2]},
+        schema="openh-kin/test",
+        schema_version=1,
+        parameters={"seed": 0},
+        force=True,
+    )
+    assert p.read_bytes() == first
+
+
+def test_never_overwrite_without_force(tmp_path: Path) -> None:
+    p = tmp_path / "a.txt"
+    atomic_write_text(p, "one")
+    with pytest.raises(OutputExistsError, match="--force"):
+        atomic_write_text(p, "two")
+    assert p.read_text() == "one"
+    atomic_write_text(p, "two", force=True)
+    assert p.read_text() == "two"
+
+
+def test_atomic_path_leaves_nothing_on_failure(tmp_path: Path) -> None:
+    p = tmp_path / "sub" / "b.bin"
+    with pytest.raises(RuntimeError), atomic_path(p) as tmp:
+        tmp.write_bytes(b"partial")
+        raise RuntimeError("boom")
+    assert not p.exists()
+    assert list((tmp_path / "sub").iterdir()) == []
+
+
+def test_reserved_keys_rejected(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="reserved"):
+        write_json(tmp_path / "c.json", {"schema": 1}, schema="s", schema_version=1)
+
+
+def test_read_json_checks_schema_and_version(tmp_path: Path) -> None:
+    p = tmp_path / "d.json"
+    write_json(p, {}, schema="openh-kin/x", schema_version=3)
+    assert read_json(p, schema="openh-kin/x", max_version=3)["schema_version"] == 3
+    with pytest.raises(FormatError, match="schema_version 3 is not supported"):
+        read_json(p, schema="openh-kin/x", max_version=2)
+    with pytest.raises(FormatError, match="expected 'openh-kin/y'"):
+        read_json(p, schema="openh-kin/y")
+    with pytest.raises(DatasetNotFoundError):
+        read_json(tmp_path / "missing.json")
+    (tmp_path / "bad.json").write_text("{")
+    with pytest.raises(FormatError, match="not valid JSON"):
+        read_json(tmp_path / "bad.json")
+
+
+def test_hashes(tmp_path: Path) -> None:
+    (tmp_path / "a").write_bytes(b"x")
+    (tmp_path / "b").write_bytes(b"y")
+    assert hash_file(tmp_path / "a") == hash_bytes(b"x")
+    h1 = hash_files([tmp_path / "b", tmp_path / "a"], root=tmp_path)
+    h2 = hash_files([tmp_path / "a", tmp_path / "b"], root=tmp_path)
+    assert h1 == h2 and h1.startswith("sha256:")
+    (tmp_path / "b").write_bytes(b"z")
+    assert hash_files([tmp_path / "a", tmp_path / "b"], root=tmp_path) != h1
