@@ -1,0 +1,814 @@
+"""Differentiable weighted least-squares (WLS) trajectory reconstruction (paper, Sec. Method).
+
+Position and jaw trajectories minimise ``eq:euclidean``; their normal equations ``eq:normal``,
+``(W + BᵀVB) U* = W o + BᵀV d``, are one symmetric positive definite (SPD) tridiagonal system
+per coordinate. Orientation uses the change of variables of ``eq:quaternion`` (cumulative
+rotations ``C``, sign alignment ``ε``) and four tridiagonal systems that share one matrix.
+Everything is differentiable: :func:`solve_tridiagonal` is a ``torch.autograd.Function`` whose
+backward is one adjoint solve with the forward factorisation.
+
+Conventions:
+
+* Time is the second-to-last axis of states, ``(..., T, K)``; per-frame weights are
+  ``(..., T)`` and per-pair quantities ``(..., T-1)`` / ``(..., T-1, K)``. ``...`` is any batch
+  shape, e.g. ``(B, A)`` for episodes and arms.
+* ``pair_mask`` ``(..., T-1)`` bool is true where frames ``t`` and ``t + 1`` are a motion pair
+  (the set ``A`` of the paper, :attr:`openh_kin.episode.Intervals.pair_mask`); a false pair
+  drops its motion term, so the system decouples there and nothing crosses a recording gap.
+* ``frame_mask`` ``(..., T)`` bool is true for real frames and false for padding added to batch
+  episodes of unequal length. Padded frames get a unit diagonal, zero right-hand side and no
+  motion terms, so they never influence real frames; their outputs are exactly zero.
+* Quaternions are scalar-last ``xyzw`` (:mod:`openh_kin.quaternion`), ``⊗`` the Hamilton
+  product.
+* Computation happens in the input dtype (float32 or float64) on the input device.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+import torch
+
+from openh_kin import quaternion as quat
+from openh_kin.errors import SolverError
+
+__all__ = [
+    "KERNELS",
+    "Kernel",
+    "WeightBounds",
+    "cumulative_rotations",
+    "euclidean_wls",
+    "normalize_weights",
+    "quaternion_wls",
+    "select_kernel",
+    "solve_tridiagonal",
+    "transform_observations",
+    "tridiagonal_system",
+]
+
+Kernel = Literal["auto", "lapack", "ldl", "pcr"]
+"""Solver kernel names; ``"auto"`` picks one from the device (see :func:`select_kernel`)."""
+
+KERNELS: tuple[str, ...] = ("lapack", "ldl", "pcr")
+"""Concrete kernels: joined LAPACK ``?pttrf/?pttrs`` (CPU), torch LDLᵀ recursion, torch PCR."""
+
+_DTYPES = (torch.float32, torch.float64)
+
+
+# ----------------------------------------------------------------------------------------------
+# Kernels. Each works on a flat batch: diag (N, T), off (N, T-1), rhs (N, T, K), all contiguous,
+# one dtype and device. ``factor`` returns an opaque factorisation (or raises SolverError with
+# the index of the first failing system); ``solve`` applies it to a right-hand side.
+# ----------------------------------------------------------------------------------------------
+
+
+def _pivot_error(kernel: str, flat_index: int, batch_shape: tuple[int, ...], detail: str) -> str:
+    where = np.unravel_index(flat_index, batch_shape) if batch_shape else ()
+    idx = tuple(int(i) for i in where)
+    return (
+        f"tridiagonal system at batch index {idx} is not positive definite ({kernel} kernel: "
+        f"{detail}); check that observation weights are > 0, motion weights are >= 0 and "
+        "finite, and that padded frames are masked"
+    )
+
+
+def _lapack_funcs(dtype: torch.dtype) -> tuple[Callable[..., Any], Callable[..., Any]]:
+    from scipy.linalg import lapack
+
+    if dtype == torch.float64:
+        return lapack.dpttrf, lapack.dpttrs
+    return lapack.spttrf, lapack.spttrs
+
+
+@dataclass
+class _LapackFactors:
+    d: np.ndarray[Any, Any]
+    e: np.ndarray[Any, Any]
+    shape: tuple[int, int]
+    dtype: torch.dtype
+
+
+def _lapack_factor(
+    diag: torch.Tensor, off: torch.Tensor, batch_shape: tuple[int, ...]
+) -> _LapackFactors:
+    """Factor all N systems as one block-diagonal system of size N*T (zero coupling between)."""
+    n, t = diag.shape
+    pttrf, _ = _lapack_funcs(diag.dtype)
+    d = diag.detach().cpu().numpy().reshape(-1)
+    e_full = np.empty((n, t), dtype=d.dtype)
+    e_full[:, : t - 1] = off.detach().cpu().numpy()
+    e_full[:, t - 1] = 0.0  # no coupling between consecutive systems of the joined system
+    e = e_full.reshape(-1)[:-1]
+    if n * t == 1:  # scipy's f2py wrappers reject n = 1 (empty e); add a decoupled unit row
+        d = np.concatenate([d, np.ones(1, dtype=d.dtype)])
+        e = np.zeros(1, dtype=d.dtype)
+    df, ef, info = pttrf(d, e, overwrite_d=0, overwrite_e=1)
+    if info > 0:
+        k = info - 1
+        raise SolverError(
+            _pivot_error(
+                "lapack", k // t, batch_shape, f"pttrf pivot {df[k]:.6g} <= 0 at frame {k % t}"
+            )
+        )
+    if info < 0:  # pragma: no cover - argument error inside LAPACK would be our bug
+        raise SolverError(f"LAPACK pttrf rejected argument {-info}")
+    # All pivots are > 0 here, so their sum is finite unless one is inf or NaN (NaN passes
+    # LAPACK's `d <= 0` test); the sum is a cheap reduction, the search runs only on failure.
+    if not np.isfinite(df.sum()):
+        k = int(np.argmin(np.isfinite(df)))
+        raise SolverError(
+            _pivot_error("lapack", k // t, batch_shape, f"non-finite pivot at frame {k % t}")
+        )
+    return _LapackFactors(df, ef, (n, t), diag.dtype)
+
+
+def _lapack_solve(f: _LapackFactors, rhs: torch.Tensor) -> torch.Tensor:
+    n, t = f.shape
+    k = rhs.shape[-1]
+    _, pttrs = _lapack_funcs(f.dtype)
+    b = rhs.detach().cpu().numpy().reshape(n * t, k)
+    if f.d.shape[0] != n * t:  # the padded n = 1 case of _lapack_factor
+        b = np.concatenate([b, np.zeros((1, k), dtype=b.dtype)])
+    x, info = pttrs(f.d, f.e, b, overwrite_b=0)
+    x = x[: n * t]
+    if info != 0:  # pragma: no cover - only argument errors are possible here
+        raise SolverError(f"LAPACK pttrs failed with info={info}")
+    out = torch.from_numpy(np.ascontiguousarray(x).reshape(n, t, k))
+    return out.to(device=rhs.device, dtype=rhs.dtype)
+
+
+@dataclass
+class _LDLFactors:
+    d: list[torch.Tensor]  # T pivots, each (N,)
+    mult: list[torch.Tensor]  # T-1 multipliers L_i, each (N,)
+
+
+def _check_pivots(bad: torch.Tensor, kernel: str, batch_shape: tuple[int, ...], what: str) -> None:
+    """``bad`` (N,) bool: raise for the first true entry (one host synchronisation)."""
+    if bool(bad.any()):
+        k = int(torch.nonzero(bad)[0, 0])
+        raise SolverError(_pivot_error(kernel, k, batch_shape, what))
+
+
+def _ldl_factor(diag: torch.Tensor, off: torch.Tensor, batch_shape: tuple[int, ...]) -> _LDLFactors:
+    """LDLᵀ: ``D_0 = d_0; L_i = e_i / D_i; D_{i+1} = d_{i+1} - L_i e_i`` (LAPACK pttrf)."""
+    d = list(diag.unbind(-1))
+    e = list(off.unbind(-1))
+    piv = [d[0]]
+    mult: list[torch.Tensor] = []
+    for i in range(len(e)):
+        li = e[i] / piv[i]
+        mult.append(li)
+        piv.append(d[i + 1] - li * e[i])
+    pv = torch.stack(piv, dim=-1)
+    _check_pivots(
+        ~(pv > 0).all(dim=-1) | ~torch.isfinite(pv).all(dim=-1),
+        "ldl",
+        batch_shape,
+        "a pivot D_i is <= 0 or not finite",
+    )
+    return _LDLFactors(piv, mult)
+
+
+def _ldl_solve(f: _LDLFactors, rhs: torch.Tensor) -> torch.Tensor:
+    """Forward ``y_{i+1} = b_{i+1} - L_i y_i``; ``z = y / D``; back ``x_i = z_i - L_i x_{i+1}``."""
+    b = rhs.unbind(-2)  # T tensors (N, K)
+    t = len(b)
+    y = [b[0]]
+    for i in range(t - 1):
+        y.append(b[i + 1] - f.mult[i][:, None] * y[i])
+    x: list[torch.Tensor] = [y[t - 1] / f.d[t - 1][:, None]]
+    for i in range(t - 2, -1, -1):
+        x.append(y[i] / f.d[i][:, None] - f.mult[i][:, None] * x[-1])
+    x.reverse()
+    return torch.stack(x, dim=-2)
+
+
+@dataclass
+class _PCRFactors:
+    levels: list[tuple[int, torch.Tensor, torch.Tensor]]  # (stride, k1 (N,T), k2 (N,T))
+    b: torch.Tensor  # (N, T) final diagonal
+
+
+def _shift_from_before(x: torch.Tensor, s: int, fill: float) -> torch.Tensor:
+    """``y_i = x_{i-s}`` along dim 1 (``fill`` where ``i < s``)."""
+    pad = torch.full_like(x[:, :s], fill)
+    return torch.cat([pad, x[:, :-s]], dim=1)
+
+
+def _shift_from_after(x: torch.Tensor, s: int, fill: float) -> torch.Tensor:
+    """``y_i = x_{i+s}`` along dim 1 (``fill`` where ``i + s >= T``)."""
+    pad = torch.full_like(x[:, :s], fill)
+    return torch.cat([x[:, s:], pad], dim=1)
+
+
+def _pcr_factor(diag: torch.Tensor, off: torch.Tensor, batch_shape: tuple[int, ...]) -> _PCRFactors:
+    """Parallel cyclic reduction (Zhang, Cohen and Owens 2010), ``ceil(log2 T)`` steps.
+
+    Row ``i`` of ``a_i x_{i-s} + b_i x_i + c_i x_{i+s} = r_i`` eliminates ``x_{i-s}`` and
+    ``x_{i+s}`` with rows ``i - s`` and ``i + s`` (multipliers ``k1 = a_i / b_{i-s}``,
+    ``k2 = c_i / b_{i+s}``), doubling ``s``. Every reduced diagonal is the diagonal of a Schur
+    complement; because rows of one parity class are uncoupled, all of them are > 0 if and only
+    if the matrix is positive definite, which is the pivot check used here.
+    """
+    t = diag.shape[1]
+    zero = torch.zeros_like(diag[:, :1])
+    a = torch.cat([zero, off], dim=1)
+    c = torch.cat([off, zero], dim=1)
+    b = diag
+    bad = ~(b > 0).all(dim=1)
+    levels: list[tuple[int, torch.Tensor, torch.Tensor]] = []
+    s = 1
+    while s < t:
+        k1 = a / _shift_from_before(b, s, 1.0)
+        k2 = c / _shift_from_after(b, s, 1.0)
+        b = b - _shift_from_before(c, s, 0.0) * k1 - _shift_from_after(a, s, 0.0) * k2
+        a = -_shift_from_before(a, s, 0.0) * k1
+        c = -_shift_from_after(c, s, 0.0) * k2
+        bad = bad | ~(b > 0).all(dim=1)
+        levels.append((s, k1, k2))
+        s *= 2
+    bad = bad | ~torch.isfinite(b).all(dim=1)
+    _check_pivots(bad, "pcr", batch_shape, "a reduced diagonal is <= 0 or not finite")
+    return _PCRFactors(levels, b)
+
+
+def _pcr_solve(f: _PCRFactors, rhs: torch.Tensor) -> torch.Tensor:
+    r = rhs
+    for s, k1, k2 in f.levels:
+        r = (
+            r
+            - _shift_from_before(r, s, 0.0) * k1[:, :, None]
+            - _shift_from_after(r, s, 0.0) * k2[:, :, None]
+        )
+    return r / f.b[:, :, None]
+
+
+_FACTOR: dict[str, Callable[[torch.Tensor, torch.Tensor, tuple[int, ...]], Any]] = {
+    "lapack": _lapack_factor,
+    "ldl": _ldl_factor,
+    "pcr": _pcr_factor,
+}
+_SOLVE: dict[str, Callable[[Any, torch.Tensor], torch.Tensor]] = {
+    "lapack": _lapack_solve,
+    "ldl": _ldl_solve,
+    "pcr": _pcr_solve,
+}
+
+
+@functools.lru_cache(maxsize=1)
+def _lapack_available() -> bool:
+    try:
+        from scipy.linalg import lapack
+    except ImportError:  # pragma: no cover - scipy is a dependency
+        return False
+    return hasattr(lapack, "dpttrf") and hasattr(lapack, "spttrs")
+
+
+def select_kernel(device: torch.device | str, kernel: Kernel = "auto") -> str:
+    """Resolve ``kernel`` for tensors on ``device``.
+
+    ``"auto"`` gives ``"lapack"`` on CPU (one joined ``?pttrf/?pttrs`` call for the whole batch;
+    ``"ldl"`` if scipy's LAPACK wrappers cannot be loaded) and ``"pcr"`` on any other device
+    (CUDA: ``ceil(log2 T)`` fully vectorised steps instead of ``T`` sequential ones).
+    ``"lapack"`` with non-CPU tensors copies to the host and back.
+
+    Raises:
+        ValueError: Unknown kernel name.
+    """
+    if kernel == "auto":
+        if torch.device(device).type == "cpu":
+            return "lapack" if _lapack_available() else "ldl"
+        return "pcr"
+    if kernel not in KERNELS:
+        raise ValueError(f"kernel={kernel!r} is not one of 'auto', {', '.join(map(repr, KERNELS))}")
+    return kernel
+
+
+class _TridiagonalSolve(torch.autograd.Function):
+    """``x = A⁻¹ r`` for SPD tridiagonal ``A`` on flat inputs (N, T), (N, T-1), (N, T, K)."""
+
+    @staticmethod
+    def forward(
+        ctx: Any,
+        diag: torch.Tensor,
+        off: torch.Tensor,
+        rhs: torch.Tensor,
+        kernel: str,
+        batch_shape: tuple[int, ...],
+    ) -> torch.Tensor:
+        factors = _FACTOR[kernel](diag, off, batch_shape)
+        x = _SOLVE[kernel](factors, rhs)
+        ctx.factors = factors
+        ctx.kernel = kernel
+        ctx.batch_shape = batch_shape
+        ctx.save_for_backward(diag, off, x)
+        return x
+
+    @staticmethod
+    def backward(
+        ctx: Any, grad_x: torch.Tensor
+    ) -> tuple[torch.Tensor | None, torch.Tensor | None, torch.Tensor | None, None, None]:
+        # Adjoint (ALGORITHMS.md): λ = A⁻¹ g (A symmetric); dL/dr = λ; dL/dd_i = -λ_i·x_i;
+        # dL/de_i = -(λ_i·x_{i+1} + λ_{i+1}·x_i), summed over the K right-hand sides.
+        diag, off, x = ctx.saved_tensors
+        need_d, need_e, need_r = ctx.needs_input_grad[:3]
+        g_diag: torch.Tensor | None = None
+        g_off: torch.Tensor | None = None
+        if torch.is_grad_enabled():
+            # create_graph=True: go through the Function again so that λ is differentiable,
+            # and use out-of-place operations only.
+            lam = _apply_solve(diag, off, grad_x, ctx.kernel, ctx.batch_shape)
+            if need_d:
+                g_diag = -(lam * x).sum(-1)
+            if need_e:
+                g_off = -(lam[:, :-1] * x[:, 1:] + lam[:, 1:] * x[:, :-1]).sum(-1)
+            return g_diag, g_off, (lam if need_r else None), None, None
+        lam = _SOLVE[ctx.kernel](ctx.factors, grad_x.contiguous())
+        # First-order backward: fused, in place on fresh buffers (memory-bound at large N*T).
+        lk, xk = (lam[..., 0], x[..., 0]) if lam.shape[-1] == 1 else (lam, x)
+        if need_d:
+            g_diag = lk * xk
+            if lam.shape[-1] != 1:
+                g_diag = g_diag.sum(-1)
+            g_diag.neg_()
+        if need_e:
+            g_off = lk[:, :-1] * xk[:, 1:]
+            g_off.addcmul_(lk[:, 1:], xk[:, :-1])
+            if lam.shape[-1] != 1:
+                g_off = g_off.sum(-1)
+            g_off.neg_()
+        return g_diag, g_off, (lam if need_r else None), None, None
+
+
+def _apply_solve(
+    diag: torch.Tensor, off: torch.Tensor, rhs: torch.Tensor, kernel: str, batch: tuple[int, ...]
+) -> torch.Tensor:
+    out: torch.Tensor = _TridiagonalSolve.apply(  # type: ignore[no-untyped-call]
+        diag, off, rhs, kernel, batch
+    )
+    return out
+
+
+def solve_tridiagonal(
+    diag: torch.Tensor,
+    off: torch.Tensor,
+    rhs: torch.Tensor,
+    *,
+    kernel: Kernel = "auto",
+) -> torch.Tensor:
+    """Solve batched symmetric positive definite tridiagonal systems ``A x = rhs``.
+
+    ``A`` has diagonal ``diag`` and sub/super-diagonal ``off`` (``A[i, i+1] = A[i+1, i] =
+    off[i]``). A zero ``off[i]`` splits a system into independent parts (recording gaps).
+    Differentiable in all three inputs; the backward pass is one solve with the forward
+    factorisation (gradients in ``docs/reconstruction.md``), and double backward works.
+
+    Args:
+        diag: ``(..., T)`` diagonal, float32 or float64.
+        off: ``(..., T-1)`` off-diagonal.
+        rhs: ``(..., T)`` one right-hand side per system, or ``(..., T, K)``: ``K`` right-hand
+            sides sharing one factorisation. ``rhs.ndim`` must be ``diag.ndim`` or
+            ``diag.ndim + 1``; the batch shapes ``...`` of the three inputs broadcast.
+        kernel: ``"auto"`` (default; by device, :func:`select_kernel`), ``"lapack"``, ``"ldl"``
+            or ``"pcr"``.
+
+    Returns:
+        ``x`` with the broadcast batch shape and ``rhs``'s trailing shape, in the common dtype.
+
+    Raises:
+        SolverError: A system is not positive definite (non-positive or non-finite pivot); the
+            message gives its batch index.
+        ValueError: Shapes do not fit, or a dtype other than float32/float64.
+    """
+    if diag.ndim < 1:
+        raise ValueError("diag must have at least one dimension (..., T)")
+    t = diag.shape[-1]
+    matrix_rhs = rhs.ndim == diag.ndim + 1
+    if not matrix_rhs and rhs.ndim != diag.ndim:
+        raise ValueError(
+            f"rhs must have shape (..., T) or (..., T, K) with diag (..., T): got rhs "
+            f"{tuple(rhs.shape)}, diag {tuple(diag.shape)}"
+        )
+    t_rhs = rhs.shape[-2] if matrix_rhs else rhs.shape[-1]
+    if off.ndim < 1 or off.shape[-1] != max(t - 1, 0) or t_rhs != t:
+        raise ValueError(
+            f"shapes do not fit: diag {tuple(diag.shape)} (T={t}), off {tuple(off.shape)} "
+            f"(needs T-1={max(t - 1, 0)}), rhs {tuple(rhs.shape)} (needs T={t})"
+        )
+    dtype = torch.promote_types(torch.promote_types(diag.dtype, off.dtype), rhs.dtype)
+    if dtype not in _DTYPES:
+        raise ValueError(f"dtype {dtype} is not supported; use float32 or float64")
+    rhs_m = rhs if matrix_rhs else rhs.unsqueeze(-1)
+    k = rhs_m.shape[-1]
+    try:
+        batch = np.broadcast_shapes(diag.shape[:-1], off.shape[:-1], rhs_m.shape[:-2])
+    except ValueError as exc:
+        raise ValueError(
+            f"batch shapes do not broadcast: diag {tuple(diag.shape)}, off {tuple(off.shape)}, "
+            f"rhs {tuple(rhs.shape)}"
+        ) from exc
+    n = math.prod(batch)
+    out_shape = (*batch, t, k) if matrix_rhs else (*batch, t)
+    name = select_kernel(diag.device, kernel)
+    if n == 0 or t == 0 or k == 0:
+        return torch.zeros(out_shape, dtype=dtype, device=diag.device)
+    d = diag.to(dtype).broadcast_to((*batch, t)).reshape(n, t).contiguous()
+    e = off.to(dtype).broadcast_to((*batch, t - 1)).reshape(n, t - 1).contiguous()
+    r = rhs_m.to(dtype).broadcast_to((*batch, t, k)).reshape(n, t, k).contiguous()
+    x = _apply_solve(d, e, r, name, tuple(batch))
+    return x.reshape(out_shape)
+
+
+# ----------------------------------------------------------------------------------------------
+# Weights and systems
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class WeightBounds:
+    """Bounds applied to predicted coefficients before normalisation (paper: "We bound them").
+
+    Attributes:
+        w_min: Lower bound of observation coefficients ``w_t``; must be > 0 so that every
+            system is positive definite (Proposition 1). Default ``1e-3``.
+        w_max: Upper bound of ``w_t``. Default ``1e3``; the ratio ``w_max / w_min`` bounds how
+            unevenly frames are trusted and so the conditioning of the system.
+        v_min: Lower bound of motion coefficients ``v_i`` (>= 0). Default ``0``.
+        v_max: Upper bound of ``v_i``. Default ``1e3``.
+    """
+
+    w_min: float = 1e-3
+    w_max: float = 1e3
+    v_min: float = 0.0
+    v_max: float = 1e3
+
+    def __post_init__(self) -> None:
+        if not (0.0 < self.w_min <= self.w_max) or not (0.0 <= self.v_min <= self.v_max):
+            raise ValueError(
+                f"WeightBounds needs 0 < w_min <= w_max and 0 <= v_min <= v_max, got {self}"
+            )
+
+
+def _masks(
+    batch_t: tuple[int, ...],
+    device: torch.device,
+    pair_mask: torch.Tensor | None,
+    frame_mask: torch.Tensor | None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Broadcast masks to ``(..., T)`` / ``(..., T-1)``; pairs touching padding are dropped."""
+    t = batch_t[-1]
+    fm = (
+        torch.ones(batch_t, dtype=torch.bool, device=device)
+        if frame_mask is None
+        else torch.as_tensor(frame_mask, device=device).to(torch.bool).broadcast_to(batch_t)
+    )
+    pshape = (*batch_t[:-1], max(t - 1, 0))
+    pm = (
+        torch.ones(pshape, dtype=torch.bool, device=device)
+        if pair_mask is None
+        else torch.as_tensor(pair_mask, device=device).to(torch.bool).broadcast_to(pshape)
+    )
+    pm = pm & fm[..., :-1] & fm[..., 1:]
+    return pm, fm
+
+
+def normalize_weights(
+    w: torch.Tensor,
+    v: torch.Tensor,
+    *,
+    frame_mask: torch.Tensor | None = None,
+    bounds: WeightBounds = WeightBounds(),
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Bound coefficients, then divide both by the episode mean observation coefficient.
+
+    Paper (WLS paragraph): "We bound them and divide both by the episode mean observation
+    coefficient for each group g". Call once per group ``g`` (position, orientation, jaw). The
+    mean is taken over the real frames of each sequence (the ``T`` axis, per batch entry, e.g.
+    per episode and arm). Dividing ``w`` and ``v`` by one positive number leaves the minimiser
+    of ``eq:euclidean`` / ``eq:quaternion`` unchanged; it fixes the scale of the system.
+    Bounding is ``torch.clamp`` (zero gradient outside the bounds).
+
+    Args:
+        w: ``(..., T)`` observation coefficients (> 0).
+        v: ``(..., T-1)`` motion coefficients (>= 0).
+        frame_mask: Optional ``(..., T)`` bool, true for real frames.
+        bounds: Clamp bounds (:class:`WeightBounds`).
+
+    Returns:
+        ``(w_n, v_n)``, same shapes, differentiable. Padded frames get ``w_n = 1``.
+    """
+    wb = w.clamp(bounds.w_min, bounds.w_max)
+    vb = v.clamp(bounds.v_min, bounds.v_max)
+    if frame_mask is None:
+        mean = wb.mean(dim=-1, keepdim=True)
+        return wb / mean, vb / mean
+    fm = torch.as_tensor(frame_mask, device=w.device).to(torch.bool).broadcast_to(wb.shape)
+    count = fm.sum(dim=-1, keepdim=True)
+    total = torch.where(fm, wb, torch.zeros_like(wb)).sum(dim=-1, keepdim=True)
+    mean = torch.where(count > 0, total / count.clamp_min(1), torch.ones_like(total))
+    w_n = torch.where(fm, wb / mean, torch.ones_like(wb))
+    return w_n, vb / mean
+
+
+def tridiagonal_system(
+    w: torch.Tensor,
+    vk: torch.Tensor,
+    obs: torch.Tensor,
+    incr: torch.Tensor | None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Assemble ``eq:normal``: ``(W + BᵀVB) U = W o + BᵀV d`` for one coordinate per row.
+
+    ``(BU)_i = U_{i+1} - U_i`` over pairs; a pair with ``V_ii = 0`` has no motion term. The
+    matrix has diagonal ``w_t + V_{t-1} + V_t`` (missing terms at the ends) and off-diagonal
+    ``-V_t``; ``(BᵀV d)_t = V_{t-1} d_{t-1} - V_t d_t``.
+
+    Args:
+        w: ``(..., T)`` diagonal of ``W``.
+        vk: ``(..., T-1)`` diagonal of ``V`` (already masked at gaps).
+        obs: ``(..., T)`` or ``(..., T, K)`` observations ``o``.
+        incr: ``(..., T-1)`` / ``(..., T-1, K)`` increments ``d``, or ``None`` for ``d = 0``.
+
+    Returns:
+        ``(diag, off, rhs)`` with shapes ``(..., T)``, ``(..., T-1)`` and ``obs``'s shape.
+    """
+    z = vk.new_zeros((*vk.shape[:-1], 1))
+    v_prev = torch.cat([z, vk], dim=-1)
+    v_next = torch.cat([vk, z], dim=-1)
+    diag = w + v_prev + v_next
+    matrix = obs.ndim == w.ndim + 1
+    wo = w[..., None] * obs if matrix else w * obs
+    if incr is None:
+        return diag, -vk, wo
+    vd = vk[..., None] * incr if matrix else vk * incr
+    zd = vd.new_zeros((*vd.shape[:-2], 1, vd.shape[-1]) if matrix else (*vd.shape[:-1], 1))
+    axis = -2 if matrix else -1
+    rhs = wo + torch.cat([zd, vd], dim=axis) - torch.cat([vd, zd], dim=axis)
+    return diag, -vk, rhs
+
+
+def _check_shapes(
+    name: str, obs: torch.Tensor, incr: torch.Tensor, w: torch.Tensor, v: torch.Tensor, k: int
+) -> None:
+    if obs.ndim < 2 or (obs.shape[-1] != k and k > 0):
+        raise ValueError(f"{name}: obs must be (..., T, {k or 'K'}), got {tuple(obs.shape)}")
+    t, kk = obs.shape[-2], obs.shape[-1]
+    batch = obs.shape[:-2]
+    want = {
+        "incr": ((*batch, max(t - 1, 0), kk), incr.shape),
+        "w": ((*batch, t), w.shape),
+        "v": ((*batch, max(t - 1, 0)), v.shape),
+    }
+    for arg, (expected, got) in want.items():
+        try:
+            ok = np.broadcast_shapes(tuple(got), expected) == expected
+        except ValueError:
+            ok = False
+        if not ok:
+            raise ValueError(
+                f"{name}: {arg} must broadcast to {expected} for obs {tuple(obs.shape)}, "
+                f"got {tuple(got)}"
+            )
+
+
+def _fill(x: torch.Tensor, keep: torch.Tensor, value: float) -> torch.Tensor:
+    """``x`` where ``keep``, else ``value`` (a replacement: NaN outside ``keep`` is harmless)."""
+    return torch.where(keep, x, torch.full_like(x, value))
+
+
+def _as_tensor(x: float | torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    if torch.is_tensor(x):
+        return x.to(dtype=like.dtype, device=like.device)
+    return torch.tensor(float(x), dtype=like.dtype, device=like.device)
+
+
+def _as_batch_scalar(x: float | torch.Tensor, like: torch.Tensor, name: str) -> torch.Tensor:
+    """A positive scalar or a tensor broadcastable to the batch shape, as ``(..., 1)``."""
+    if not torch.is_tensor(x) and not float(x) > 0:  # plain numbers: validate eagerly
+        raise ValueError(f"{name}={x} must be > 0")
+    return _as_tensor(x, like)[..., None]
+
+
+def euclidean_wls(
+    obs: torch.Tensor,
+    incr: torch.Tensor,
+    w: torch.Tensor,
+    v: torch.Tensor,
+    *,
+    lam: float | torch.Tensor,
+    incr_scale: float | torch.Tensor,
+    pair_mask: torch.Tensor | None = None,
+    frame_mask: torch.Tensor | None = None,
+    normalize: bool = True,
+    bounds: WeightBounds = WeightBounds(),
+    kernel: Kernel = "auto",
+) -> torch.Tensor:
+    """Position / jaw trajectories minimising ``eq:euclidean`` (solved through ``eq:normal``).
+
+    ``E(U) = Σ_t w_t ||U_t - o_t||² + λ Σ_{(i,j)∈A} Σ_k v_i / s_k² (U_{j,k} - U_{i,k} -
+    d_{i,k})²``: per coordinate ``k``, ``W_tt = w_t`` and ``V_ii = λ v_i / s_k²`` give one SPD
+    tridiagonal system (Proposition 1), all solved in one batched call.
+
+    Args:
+        obs: ``(..., T, K)`` observations ``o_t`` (standardised units, e.g. K=3 for position,
+            K=1 for jaw).
+        incr: ``(..., T-1, K)`` predicted increments ``d_i`` for pairs ``(i, i+1)``, same units.
+        w: ``(..., T)`` observation coefficients (> 0).
+        v: ``(..., T-1)`` motion coefficients (>= 0).
+        lam: ``λ_g`` > 0: a number or a tensor broadcastable to the batch shape ``...``
+            (learnable; gradients flow to it).
+        incr_scale: ``s_Δg``: a number or ``(K,)`` tensor of positive increment scales.
+        pair_mask: ``(..., T-1)`` bool, true for motion pairs (default: all pairs).
+        frame_mask: ``(..., T)`` bool, true for real frames (default: all real).
+        normalize: Apply :func:`normalize_weights` (bound, then divide by the mean ``w``).
+        bounds: Bounds for ``normalize``.
+        kernel: Solver kernel (:func:`solve_tridiagonal`).
+
+    Returns:
+        ``(..., T, K)`` reconstructed ``U*``; zeros at padded frames.
+
+    Raises:
+        SolverError: A system is not positive definite (e.g. ``w <= 0`` with
+            ``normalize=False``).
+        ValueError: Shapes do not fit.
+    """
+    _check_shapes("euclidean_wls", obs, incr, w, v, 0)
+    t, k = obs.shape[-2], obs.shape[-1]
+    batch_t = (*obs.shape[:-2], t)
+    pm, fm = _masks(batch_t, obs.device, pair_mask, frame_mask)
+    # Padding and gap pairs are replaced (not multiplied) first, so that any value there, even
+    # NaN, reaches neither the solution nor the gradients.
+    w = _fill(w.to(obs.dtype).broadcast_to(batch_t), fm, 1.0)
+    v = _fill(v.to(obs.dtype).broadcast_to((*batch_t[:-1], max(t - 1, 0))), pm, 0.0)
+    obs = _fill(obs, fm[..., None], 0.0)
+    incr = _fill(incr.to(obs.dtype).broadcast_to((*pm.shape, k)), pm[..., None], 0.0)
+    if normalize:
+        w, v = normalize_weights(w, v, frame_mask=fm, bounds=bounds)
+    lam_t = _as_batch_scalar(lam, obs, "lam")  # (..., 1)
+    if not torch.is_tensor(incr_scale) and not float(incr_scale) > 0:
+        raise ValueError(f"incr_scale={incr_scale} must be > 0")
+    s = _as_tensor(incr_scale, obs).broadcast_to((k,))
+    zero_v = torch.zeros_like(v)
+    v_eff = torch.where(pm, lam_t * v, zero_v)  # (..., T-1)
+    vk = v_eff[..., None, :] / (s * s)[:, None]  # (..., K, T-1): V_ii = λ v_i / s_k²
+    o = obs.movedim(-1, -2)  # (..., K, T)
+    d = incr.movedim(-1, -2)
+    wk = w[..., None, :].expand((*vk.shape[:-1], t))
+    diag, off, rhs = tridiagonal_system(wk, vk, o, d)
+    u = solve_tridiagonal(diag, off, rhs, kernel=kernel)  # (..., K, T)
+    return u.movedim(-2, -1)
+
+
+# ----------------------------------------------------------------------------------------------
+# Orientation (eq:quaternion, Fig. fig:constraints (c))
+# ----------------------------------------------------------------------------------------------
+
+
+def _interval_starts(pm: torch.Tensor) -> torch.Tensor:
+    """``(..., T)`` bool: frame starts an interval (frame 0, or the pair before it is broken)."""
+    first = pm.new_ones((*pm.shape[:-1], 1))
+    return torch.cat([first, ~pm], dim=-1)
+
+
+def cumulative_rotations(incr_q_xyzw: torch.Tensor, pair_mask: torch.Tensor) -> torch.Tensor:
+    """Cumulative rotations ``C_j = C_i ⊗ d_i`` from ``C = 1`` at each interval start.
+
+    Computed as a segmented inclusive prefix product (Hillis-Steele, ``ceil(log2 T)``
+    vectorised steps, reset at every false pair), differentiable. Increments are normalised
+    first.
+
+    Args:
+        incr_q_xyzw: ``(..., T-1, 4)`` unit-quaternion increments ``d_i`` (xyzw).
+        pair_mask: ``(..., T-1)`` bool, true where frames ``i, i+1`` are joined.
+
+    Returns:
+        ``(..., T, 4)`` cumulative rotations ``C_t`` (identity at each interval start).
+    """
+    pm = pair_mask.to(torch.bool)
+    d = quat.normalize(incr_q_xyzw)
+    ident = d.new_zeros((*d.shape[:-2], 1, 4))
+    ident[..., 3] = 1.0
+    x = torch.cat([ident, torch.where(pm[..., None], d, ident)], dim=-2)
+    f = _interval_starts(pm)
+    t = x.shape[-2]
+    s = 1
+    while s < t:
+        prev, cur = x[..., :-s, :], x[..., s:, :]
+        f_cur = f[..., s:]
+        new = torch.where(f_cur[..., None], cur, quat.multiply(prev, cur))
+        x = torch.cat([x[..., :s, :], new], dim=-2)
+        f = torch.cat([f[..., :s], f_cur | f[..., :-s]], dim=-1)
+        s *= 2
+    return x
+
+
+def transform_observations(
+    obs_q_xyzw: torch.Tensor, c_xyzw: torch.Tensor, pair_mask: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Change of variables ``õ_t = ε_t (o_t ⊗ C_t⁻¹)`` of ``eq:quaternion``.
+
+    ``ε_t ∈ {-1, 1}`` makes ``<õ_t, õ_{t0}> >= 0`` with ``t0`` the first frame of ``t``'s
+    interval (the paper's alignment to the first transformed observation; a zero inner product
+    keeps ``+1``). ``ε`` is piecewise constant and carries no gradient.
+
+    Args:
+        obs_q_xyzw: ``(..., T, 4)`` observed quaternions ``o_t``.
+        c_xyzw: ``(..., T, 4)`` cumulative rotations (:func:`cumulative_rotations`).
+        pair_mask: ``(..., T-1)`` bool motion pairs.
+
+    Returns:
+        ``(obs_tilde (..., T, 4), eps (..., T))``.
+    """
+    raw = quat.multiply(obs_q_xyzw, quat.conjugate(c_xyzw))
+    starts = _interval_starts(pair_mask.to(torch.bool))
+    t = starts.shape[-1]
+    idx = torch.arange(t, device=starts.device).broadcast_to(starts.shape)
+    first = torch.cummax(torch.where(starts, idx, torch.zeros_like(idx)), dim=-1).values
+    ref = torch.gather(raw, -2, first[..., None].expand(raw.shape))
+    dot = (raw * ref).sum(-1).detach()
+    eps = torch.where(dot < 0, -torch.ones_like(dot), torch.ones_like(dot))
+    return raw * eps[..., None], eps
+
+
+def quaternion_wls(
+    obs_q_xyzw: torch.Tensor,
+    incr_q_xyzw: torch.Tensor,
+    w: torch.Tensor,
+    v: torch.Tensor,
+    *,
+    lam: float | torch.Tensor,
+    s_q: float | torch.Tensor,
+    s_dq: float | torch.Tensor,
+    pair_mask: torch.Tensor | None = None,
+    frame_mask: torch.Tensor | None = None,
+    normalize: bool = True,
+    bounds: WeightBounds = WeightBounds(),
+    kernel: Kernel = "auto",
+) -> torch.Tensor:
+    """Orientation trajectories from ``eq:quaternion`` (Fig. ``fig:constraints`` (c)).
+
+    Steps, exactly as in the paper: cumulative rotations ``C_j = C_i ⊗ d_i`` from the identity
+    in each interval (:func:`cumulative_rotations`); ``õ_t = ε_t (o_t ⊗ C_t⁻¹)`` with signs
+    aligned to the first transformed observation of the interval
+    (:func:`transform_observations`); ``Z*`` minimises ``Σ_t 4 w_t / s_q² ||Z_t - õ_t||² +
+    λ Σ_A 4 v_i / s_Δq² ||Z_j - Z_i||²``: four tridiagonal systems with one shared matrix
+    (``W_tt = 4 w_t / s_q²``, ``V_ii = 4 λ v_i / s_Δq²``); finally ``q̂_t = N(Z*_t ⊗ C_t)``.
+    Equivalently ``Q_t = Z_t ⊗ C_t`` minimises ``Σ W_tt ||Q_t - ε_t o_t||² + Σ V_ii ||Q_j -
+    Q_i ⊗ d_i||²`` (proof of Proposition 1). Differentiable end to end.
+
+    Args:
+        obs_q_xyzw: ``(..., T, 4)`` observed unit quaternions ``o_t`` (xyzw, any sign).
+        incr_q_xyzw: ``(..., T-1, 4)`` predicted increments ``d_i`` (target ``q_i⁻¹ ⊗ q_j``;
+            normalised before use).
+        w: ``(..., T)`` observation coefficients (> 0).
+        v: ``(..., T-1)`` motion coefficients (>= 0).
+        lam: ``λ_q`` > 0, number or tensor broadcastable to the batch shape.
+        s_q: Observation scale ``s_q`` (> 0; ``s_q²`` is the training mean of
+            ``ℓ_q(q_t, q_anchor)``).
+        s_dq: Increment scale ``s_Δq`` (> 0; ``s_Δq²`` the training mean of ``ℓ_q(q_i, q_j)``).
+        pair_mask: ``(..., T-1)`` bool motion pairs (default: all).
+        frame_mask: ``(..., T)`` bool real frames (default: all).
+        normalize: Apply :func:`normalize_weights` to ``w, v`` first.
+        bounds: Bounds for ``normalize``.
+        kernel: Solver kernel (:func:`solve_tridiagonal`).
+
+    Returns:
+        ``(..., T, 4)`` unit quaternions ``q̂_t`` (xyzw); zeros at padded frames.
+
+    Raises:
+        SolverError: A system is not positive definite.
+        ValueError: Shapes do not fit or a scale is not positive.
+    """
+    _check_shapes("quaternion_wls", obs_q_xyzw, incr_q_xyzw, w, v, 4)
+    for name, val in (("s_q", s_q), ("s_dq", s_dq)):
+        if not torch.is_tensor(val) and not float(val) > 0:
+            raise ValueError(f"{name}={val} must be > 0")
+    t = obs_q_xyzw.shape[-2]
+    dtype, device = obs_q_xyzw.dtype, obs_q_xyzw.device
+    batch_t = (*obs_q_xyzw.shape[:-2], t)
+    pm, fm = _masks(batch_t, device, pair_mask, frame_mask)
+    w = _fill(w.to(dtype).broadcast_to(batch_t), fm, 1.0)
+    v = _fill(v.to(dtype).broadcast_to((*batch_t[:-1], max(t - 1, 0))), pm, 0.0)
+    incr = incr_q_xyzw.to(dtype).broadcast_to((*batch_t[:-1], max(t - 1, 0), 4))
+    ident = torch.zeros_like(incr)
+    ident[..., 3] = 1.0
+    incr = torch.where(pm[..., None], incr, ident)  # padded / gap increments are never used
+    obs = _fill(obs_q_xyzw, fm[..., None], 0.0)
+    if normalize:
+        w, v = normalize_weights(w, v, frame_mask=fm, bounds=bounds)
+    lam_t = _as_batch_scalar(lam, obs_q_xyzw, "lam")
+    sq = _as_tensor(s_q, obs)
+    sdq = _as_tensor(s_dq, obs)
+    c = cumulative_rotations(incr, pm)
+    o_tilde, _ = transform_observations(obs, c, pm)
+    w_q = torch.where(fm, 4.0 * w / (sq * sq), torch.ones_like(w))  # W_tt = 4 w_t / s_q²
+    v_q = torch.where(pm, 4.0 * lam_t * v / (sdq * sdq), torch.zeros_like(v))  # V_ii
+    diag, off, rhs = tridiagonal_system(w_q, v_q, o_tilde, None)
+    z = solve_tridiagonal(diag, off, rhs, kernel=kernel)  # (..., T, 4), four rhs
+    q_hat = quat.normalize(quat.multiply(z, c))
+    return torch.where(fm[..., None], q_hat, torch.zeros_like(q_hat))

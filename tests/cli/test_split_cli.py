@@ -1,0 +1,246 @@
+"""End-to-end tests of ``openh-split`` (make, show, check, cohorts) on real leaves on disk."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from openh_kin.cli.split import main
+from openh_kin.episode import ArmStates, Episode, Intervals
+
+CAM = "observation.images.endoscope.left"
+MAIN_LEAVES = (
+    "Surgical/jhu/lcsr/arcade/cholecystectomy",
+    "Surgical/jhu/imerse/srth_porcine_chole",
+    "Surgical/jhu/lcsr/arcade/cautery",
+)
+
+
+def write_leaf(root: Path, rel: str, lengths: list[int], *, force: bool = False) -> Path:
+    """A real v2.1 leaf written by LeafWriter: tiny H.264 videos, zero states."""
+    from openh_kin.io.lerobot import LeafWriter
+
+    def episode(t: int) -> Episode:
+        arm = ArmStates(np.zeros((t, 3)), np.tile([0, 0, 0, 1.0], (t, 1)), np.zeros(t), np.ones(t))
+        return Episode(
+            key="k",
+            leaf="l",
+            episode_index=0,
+            fps=30.0,
+            timestamp_s=np.arange(t) / 30.0,
+            frame_index=np.arange(t),
+            arms={"psm1": arm, "psm2": arm},
+            intervals=Intervals.single(t),
+        )
+
+    with LeafWriter(root / rel, cameras={CAM: (16, 16)}, codec="libx264", force=force) as w:
+        for t in lengths:
+            w.add_episode(episode(t), frames={CAM: [np.zeros((16, 16, 3), np.uint8)] * t})
+    return root / rel
+
+
+@pytest.fixture(scope="module")
+def synth_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("openh")
+    rng = np.random.default_rng(0)
+    for rel, n in zip(MAIN_LEAVES, (9, 6, 3), strict=True):
+        write_leaf(root, rel, rng.integers(3, 9, n).tolist())
+    return root
+
+
+def run(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
+    rc = main(argv)
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def test_help_of_every_subcommand(capsys):
+    for sub in ([], ["make"], ["show"], ["check"], ["cohorts"]):
+        with pytest.raises(SystemExit) as exc:
+            main([*sub, "--help"])
+        assert exc.value.code == 0
+        out = capsys.readouterr().out
+        assert "usage: openh-split" in out
+    assert main([]) == 2
+
+
+def test_make_show_check_round_trip(synth_root: Path, tmp_path: Path, capsys):
+    out_file = tmp_path / "splits" / "main.json"
+    argv = ["make", "--root", str(synth_root), "--cohort", "main", "--folds", "3", "--seed", "0"]
+    rc, out, err = run([*argv, "--out", str(out_file)], capsys)
+    assert rc == 0, err
+    assert "wrote" in out and "18 episodes" in out
+    first = out_file.read_bytes()
+    # an existing output needs --force, and regeneration is byte-identical
+    rc, _, err = run([*argv, "--out", str(out_file)], capsys)
+    assert rc == 1 and "already exists; pass --force" in err
+    rc, _, _ = run([*argv, "--out", str(out_file), "--force"], capsys)
+    assert rc == 0 and out_file.read_bytes() == first
+    assert not list(out_file.parent.glob(".*.tmp"))
+
+    rc, out, _ = run(["show", str(out_file)], capsys)
+    assert rc == 0
+    lines = out.splitlines()
+    header = next(ln for ln in lines if ln.startswith("fold"))
+    assert header.split() == [
+        "fold",
+        "split",
+        "episodes",
+        "groups",
+        "frames",
+        "cautery",
+        "cholecystectomy_training",
+        "porcine_cholecystectomy",
+    ]
+    tv = next(ln for ln in lines if ln.split()[:2] == ["1", "trainval"]).split()
+    test = next(ln for ln in lines if ln.split()[:2] == ["1", "test"]).split()
+    assert int(tv[2]) == 12 and int(test[2]) == 6
+    assert [int(x) for x in test[5:]] == [1, 3, 2]
+
+    rc, out, _ = run(["show", str(out_file), "--json"], capsys)
+    obj = json.loads(out)
+    assert obj["episodes"] == 18 and obj["policy"] == "kfold" and len(obj["rows"]) == 12
+
+    rc, out, err = run(["check", str(out_file), "--root", str(synth_root)], capsys)
+    assert rc == 0, err
+    assert "checksum ok" in out and "leaves ok" in out and "regenerates identically" in out
+
+
+def test_check_detects_tampering(synth_root: Path, tmp_path: Path, capsys):
+    f = tmp_path / "s.json"
+    assert main(["make", "--root", str(synth_root), "--cohort", "main", "--out", str(f)]) == 0
+    obj = json.loads(f.read_text())
+    key = sorted(obj["episodes"])[0]
+    obj["episodes"][key]["n_frames"] += 1
+    f.write_text(json.dumps(obj))
+    capsys.readouterr()
+    rc, _, err = run(["check", str(f), "--root", str(synth_root)], capsys)
+    assert rc == 1
+    assert err.count("\n") == 1 and "fails its checksum" in err
+    rc, _, err = run(["show", str(f)], capsys)
+    assert rc == 1 and "fails its checksum" in err
+
+
+def test_check_detects_changed_leaves(tmp_path: Path, capsys):
+    root = tmp_path / "root"
+    for rel, lengths in zip(MAIN_LEAVES, ([4, 5, 6, 7], [3, 4, 5], [5, 6, 7]), strict=True):
+        write_leaf(root, rel, lengths)
+    f = tmp_path / "s.json"
+    assert main(["make", "--root", str(root), "--cohort", "main", "--out", str(f)]) == 0
+    capsys.readouterr()
+    # a new episode on disk that the splits do not hold
+    write_leaf(root, MAIN_LEAVES[1], [3, 4, 5, 6], force=True)
+    rc, _, err = run(["check", str(f), "--root", str(root)], capsys)
+    assert rc == 1
+    assert "srth_porcine_chole changed since the splits were made" in err
+    assert "3 usable episodes then, 4 now; new on disk: [3]" in err
+    # an episode of the splits gone from disk
+    write_leaf(root, MAIN_LEAVES[1], [3, 4, 5], force=True)
+    data = next((root / MAIN_LEAVES[2]).rglob("episode_000002.parquet"))
+    data.unlink()
+    rc, _, err = run(["check", str(f), "--root", str(root)], capsys)
+    assert rc == 1 and "cautery changed" in err and "gone from disk: [2]" in err
+    (tmp_path / "empty").mkdir()
+    rc, _, err = run(["check", str(f), "--root", str(tmp_path / "empty")], capsys)
+    assert rc == 1 and "leaf Surgical/jhu/" in err and "is missing under" in err
+
+
+def test_make_with_manifest_and_missing_episodes(synth_root: Path, tmp_path: Path, capsys):
+    keys = [f"{MAIN_LEAVES[0]}/episode_{i:06d}" for i in range(6)]
+    keys += [f"{MAIN_LEAVES[1]}/episode_000000", f"{MAIN_LEAVES[2]}/episode_000001"]
+    man = tmp_path / "keep.json"
+    man.write_text(json.dumps({"episodes": keys}))
+    f = tmp_path / "s.json"
+    argv = ["make", "--root", str(synth_root), "--cohort", "main", "--manifest", str(man)]
+    rc, out, err = run([*argv, "--out", str(f)], capsys)
+    assert rc == 0, err
+    obj = json.loads(f.read_text())
+    assert sorted(obj["episodes"]) == sorted(keys)
+    assert obj["inputs"]["manifest"]["kind"] == "keys"
+    assert obj["inputs"]["excluded"] == {"not_in_manifest": 18 - 8}
+    rc, out, err = run(["check", str(f), "--root", str(synth_root)], capsys)
+    assert rc == 0 and "narrowed by manifest" in out
+    man.write_text(json.dumps({"episodes": [*keys, f"{MAIN_LEAVES[2]}/episode_000042"]}))
+    rc, _, err = run([*argv, "--out", str(tmp_path / "t.json")], capsys)
+    assert rc == 1 and "cautery/episode_000042 (no such episode on disk)" in err
+    assert not (tmp_path / "t.json").exists()
+
+
+def test_errors_are_one_line(synth_root: Path, tmp_path: Path, capsys):
+    out = str(tmp_path / "x.json")
+    rc, _, err = run(["make", "--root", str(synth_root), "--cohort", "nope", "--out", out], capsys)
+    assert rc == 1 and "unknown cohort 'nope'; known cohorts: main" in err
+    rc, _, err = run(["make", "--root", str(synth_root), "--cohort", "cao", "--out", out], capsys)
+    assert rc == 1 and "leaf Surgical/jhu/imerse/cao_cautery_combined not found" in err
+    argv = ["make", "--root", str(synth_root), "--cohort", "main", "--folds", "40", "--out", out]
+    rc, _, err = run(argv, capsys)
+    assert rc == 1 and "n_splits=40 is greater than the number of groups: 18" in err
+    rc, _, err = run(
+        ["make", "--root", str(synth_root), "--cohort", "jhu_extra", "--out", out], capsys
+    )
+    assert rc == 1 and "pass an episode manifest" in err
+    rc, _, err = run(["show", str(tmp_path / "none.json")], capsys)
+    assert rc == 1 and "does not exist" in err
+    assert err.count("\n") == 1 and err.startswith("openh-split: error: ")
+
+
+def test_user_cohort_file_and_cohorts_listing(synth_root: Path, tmp_path: Path, capsys):
+    c = tmp_path / "two.json"
+    c.write_text(
+        json.dumps(
+            {
+                "name": "two_settings",
+                "grouping": "block:2",
+                "balance": "setting",
+                "camera_key": CAM,
+                "leaves": [
+                    {"path": MAIN_LEAVES[0], "stratum": "chole"},
+                    {"path": MAIN_LEAVES[1], "stratum": "porcine"},
+                ],
+            }
+        )
+    )
+    f = tmp_path / "s.json"
+    rc, _, err = run(
+        ["make", "--root", str(synth_root), "--cohort", str(c), "--out", str(f)], capsys
+    )
+    assert rc == 0, err
+    obj = json.loads(f.read_text())
+    assert obj["cohort"] == "two_settings"
+    groups = {e["group"] for e in obj["episodes"].values()}
+    assert groups == {f"{MAIN_LEAVES[0]}/block_{b:05d}" for b in range(5)} | {
+        f"{MAIN_LEAVES[1]}/block_{b:05d}" for b in range(3)
+    }
+    rc, out, _ = run(["check", str(f), "--root", str(synth_root)], capsys)
+    assert rc == 0 and "leaves ok: 2 leaves" in out
+    rc, out, _ = run(["cohorts"], capsys)
+    assert "main: kfold, grouping episode, balance setting, paper: 930 episodes" in out
+    assert "Surgical/hamlyn/peg_transfer  [peg_transfer]" in out
+    rc, out, _ = run(["cohorts", "--json"], capsys)
+    assert [c["name"] for c in json.loads(out)][:5] == [
+        "main",
+        "cao",
+        "hamlyn",
+        "jhu_extra",
+        "sanoscience",
+    ]
+
+
+def test_evaluate_only_cohort_from_manifest(synth_root: Path, tmp_path: Path, capsys):
+    keys = [f"{MAIN_LEAVES[2]}/episode_{i:06d}" for i in range(3)]
+    man = tmp_path / "extra.txt"
+    man.write_text("\n".join(keys) + "\n")
+    f = tmp_path / "extra.json"
+    argv = ["make", "--root", str(synth_root), "--cohort", "jhu_extra", "--manifest", str(man)]
+    rc, _, err = run([*argv, "--out", str(f)], capsys)
+    assert rc == 0, err
+    rc, out, _ = run(["show", str(f)], capsys)
+    assert "cohort jhu_extra (evaluate_only)" in out
+    assert "fitted on cohort main, fold 1, trainval" in out
+    rc, out, err = run(["check", str(f), "--root", str(synth_root)], capsys)
+    assert rc == 0, err
+    rc, _, err = run([*argv, "--folds", "3", "--out", str(tmp_path / "x.json")], capsys)
+    assert rc == 1 and "does not apply" in err

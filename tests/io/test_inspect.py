@@ -1,0 +1,125 @@
+"""``openh-kin inspect``: text, --json, --check-videos, --strict and the no-leaf exit status."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+from conftest import edit_json
+
+from openh_kin.cli.main import main
+
+
+def run(capsys, *argv):
+    rc = main(["inspect", *map(str, argv)])
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def test_text_output(make_leaf, capsys):
+    built = make_leaf(n_episodes=4, gaps={1: (10,), 2: (3, 20)}, name="cholecystectomy")
+    (built.path / "data/chunk-000/episode_000003.parquet").unlink()
+    rc, out, err = run(capsys, built.path)
+    assert rc == 0, err
+    lines = out.splitlines()
+    assert lines[0].startswith("cholecystectomy  [LeRobot v2.1, robot dvrk]")
+    assert "episodes  4 (declared 4; table meta/episodes.jsonl), 90 frames, 30 fps, 0m03s" in out
+    assert "cameras   none" in out
+    assert "psm1: position observation.state[0:3], quaternion observation.state[3:7] (xyzw)" in out
+    assert "gaps      3 gaps in 2 episodes" in out
+    assert "repairs   none" in out
+    assert "rejected  1:" in out
+    assert "episode 3: data file missing" in out
+
+
+def test_json_output_and_repairs(make_leaf, capsys):
+    built = make_leaf(n_episodes=2, with_video=True)
+    (built.path / f"videos/chunk-000/{built.camera}/episode_000001.mp4").unlink()
+    edit_json(built.path / "meta/info.json", lambda i: i.update(fps=30.3785))
+    rc, out, _ = run(capsys, built.path.parent, "--json")
+    assert rc == 0
+    doc = json.loads(out)
+    (leaf,) = doc["leaves"]
+    assert leaf["leaf"] == "leaf"
+    assert leaf["format_version"] == "v2.1"
+    assert leaf["episodes"] == 2 and leaf["frames"] == 54
+    assert leaf["cameras"][built.camera]["codec"] == "mpeg4"
+    assert leaf["arms"]["quat_order"] == {"psm1": "xyzw", "psm2": "xyzw"}
+    assert leaf["repairs"] == {"fps_non_integer": 1}
+    assert leaf["flagged"] == {"1": [f"missing_video:{built.camera}"]}
+    assert leaf["rejected"] == {}
+    rc, out, _ = run(capsys, built.path)
+    assert "fps_non_integer: 1 values (leaf)" in out
+    assert f"missing_video:{built.camera}: 1 episodes (1)" in out
+
+
+def test_check_videos_and_many_leaves(make_leaf, capsys):
+    from openh_kin.io.video import encode_video
+
+    a = make_leaf(n_episodes=2, with_video=True, name="a")
+    b = make_leaf(n_episodes=1, version="v3.0", name="b")
+    shutil.move(b.path, a.path.parent / "b")
+    cam = a.camera
+    encode_video(
+        a.path / f"videos/chunk-000/{cam}/episode_000001.mp4",
+        a.frames[1][:-1],
+        fps=30,
+        codec="mpeg4",
+        force=True,
+    )
+    rc, out, _ = run(capsys, a.path.parent, "--check-videos")
+    assert rc == 0
+    assert "videos    1 frame-count mismatches in 1 episodes:" in out
+    assert f"episode 1 {cam}: 29 frames, 30 rows" in out
+    assert "videos    no camera to check" in out  # leaf b
+    assert out.rstrip().endswith("2 leaves, 3 episodes, 78 frames, 0 rejected")
+
+
+def test_strict_exits_1_with_the_repair(make_leaf, capsys):
+    built = make_leaf(n_episodes=1)
+    edit_json(built.path / "meta/info.json", lambda i: i.update(splits={"train": "0:9"}))
+    rc, _, _ = run(capsys, built.path)
+    assert rc == 0
+    rc, out, err = run(capsys, built.path, "--strict")
+    assert rc == 1 and out == ""
+    assert err.count("\n") == 1
+    assert "splits_out_of_range" in err and "0:9" in err
+
+
+def test_no_leaf_exits_1(tmp_path, capsys):
+    rc, out, err = run(capsys, tmp_path)
+    assert rc == 1 and out == ""
+    assert err == (
+        f"openh-kin: error: {tmp_path} holds no LeRobot leaf: a leaf is a folder with "
+        "meta/info.json (for Open-H, e.g. Surgical/jhu/lcsr/arcade/cholecystectomy); check the "
+        "path\n"
+    )
+    rc, _, err = run(capsys, tmp_path / "absent")
+    assert rc == 1 and "does not exist" in err
+
+
+def test_quat_order_option_and_arm_error(make_leaf, capsys):
+    built = make_leaf(n_episodes=1, layout="hamlyn", with_modality=False)
+
+    def drop(info):
+        for k in ("observation.state.left_arm_cartesian", "observation.state.right_arm_cartesian"):
+            info["features"][k]["names"] = None
+
+    edit_json(built.path / "meta/info.json", drop)
+    rc, out, _ = run(capsys, built.path)
+    assert rc == 0
+    assert "arms      NOT FOUND:" in out and "refusing to guess" in out
+    assert "gaps      0 gaps in 0 episodes" in out  # the clock is still read
+    rc, out, _ = run(capsys, built.path, "--quat-order", "wxyz")
+    assert "(layout) psm1: position observation.state.right_arm_cartesian[0:3]" in out
+    assert "(wxyz)" in out
+
+
+def test_help_has_examples(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["inspect", "--help"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    assert "examples:" in out and "openh-kin inspect ~/data/open-h" in out
+    assert "--check-videos" in out and "--json" in out

@@ -1,0 +1,539 @@
+"""Tests of openh_kin.metrics against independent oracles (scipy, brute force, closed forms)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.integrate import quad
+from scipy.spatial.transform import Rotation
+
+from openh_kin import metrics as M
+from openh_kin.episode import Intervals
+from openh_kin.errors import FormatError
+
+
+def rng(seed: int = 0) -> np.random.Generator:
+    return np.random.default_rng(seed)
+
+
+def random_rigid(g: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    return Rotation.random(random_state=int(g.integers(1 << 30))).as_matrix(), g.normal(size=3)
+
+
+# ------------------------------------------------------------------------------ Kabsch
+def test_kabsch_matches_scipy_align_vectors_on_centred_points() -> None:
+    g = rng(1)
+    for _ in range(20):
+        x = g.normal(size=(30, 3))
+        r_true, t_true = random_rigid(g)
+        y = x @ r_true.T + t_true + 0.05 * g.normal(size=(30, 3))
+        r, t = M.kabsch(x, y)
+        xc, yc = x - x.mean(0), y - y.mean(0)
+        # scipy's align_vectors(a, b) finds the rotation mapping b onto a, without centring
+        rs, _ = Rotation.align_vectors(yc, xc)
+        np.testing.assert_allclose(r, rs.as_matrix(), atol=1e-9)
+        np.testing.assert_allclose(t, y.mean(0) - r @ x.mean(0), atol=1e-12)
+        assert np.linalg.det(r) == pytest.approx(1.0)
+
+
+def test_kabsch_recovers_exact_rigid_motion() -> None:
+    g = rng(2)
+    x = g.normal(size=(10, 3))
+    r_true, t_true = random_rigid(g)
+    r, t = M.kabsch(x, x @ r_true.T + t_true)
+    np.testing.assert_allclose(r, r_true, atol=1e-10)
+    np.testing.assert_allclose(t, t_true, atol=1e-10)
+
+
+def _ssd(x: np.ndarray, y: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Sum of squared distances after rotation r (..., 3, 3) and the optimal translation."""
+    xc, yc = x - x.mean(0), y - y.mean(0)
+    moved = np.einsum("kij,nj->kni", r, xc)
+    return np.asarray(((moved - yc) ** 2).sum(axis=(1, 2)))
+
+
+def test_kabsch_is_the_minimum_of_a_brute_force_rotation_search() -> None:
+    g = rng(3)
+    x = g.normal(size=(12, 3))
+    r_true, t_true = random_rigid(g)
+    y = x @ r_true.T + t_true + 0.3 * g.normal(size=(12, 3))
+    r, _ = M.kabsch(x, y)
+    samples = Rotation.random(40000, random_state=7).as_matrix()
+    ssd = _ssd(x, y, samples)
+    best = samples[int(np.argmin(ssd))]
+    kab = _ssd(x, y, r[None])[0]
+    assert kab <= ssd.min() + 1e-12
+    # refine the best sample by a local random search: it must approach Kabsch, not beat it
+    cur, cur_ssd = best, ssd.min()
+    for scale in (0.05, 0.02, 0.005, 0.001):
+        pert = Rotation.from_rotvec(scale * g.normal(size=(4000, 3))).as_matrix() @ cur
+        s = _ssd(x, y, pert)
+        if s.min() < cur_ssd:
+            cur, cur_ssd = pert[int(np.argmin(s))], s.min()
+    assert kab <= cur_ssd + 1e-12
+    angle = Rotation.from_matrix(cur @ r.T).magnitude()
+    assert angle < math.radians(0.5)
+
+
+def test_kabsch_never_returns_a_reflection() -> None:
+    g = rng(4)
+    x = g.normal(size=(20, 3))
+    y = x * np.array([1.0, 1.0, -1.0])  # mirror image: best orthogonal map is a reflection
+    r, _ = M.kabsch(x, y)
+    assert np.linalg.det(r) == pytest.approx(1.0)
+    np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
+    samples = Rotation.random(20000, random_state=1).as_matrix()
+    assert _ssd(x, y, r[None])[0] <= _ssd(x, y, samples).min() + 1e-12
+
+
+def test_kabsch_rejects_bad_input() -> None:
+    with pytest.raises(FormatError, match="same shape"):
+        M.kabsch(np.zeros((3, 3)), np.zeros((4, 3)))
+    with pytest.raises(FormatError, match="at least one"):
+        M.kabsch(np.zeros((0, 3)), np.zeros((0, 3)))
+    with pytest.raises(FormatError, match="shape"):
+        M.kabsch(np.zeros((3, 2)), np.zeros((3, 2)))
+    with pytest.raises(FormatError, match="non-finite"):
+        M.kabsch(np.full((3, 3), np.nan), np.zeros((3, 3)))
+
+
+# ------------------------------------------------------------------------------ state metrics
+def _noisy_pair(g: np.random.Generator, n: int = 90) -> tuple[np.ndarray, np.ndarray]:
+    ref = np.cumsum(0.002 * g.normal(size=(n, 3)), axis=0) + np.array([0.05, -0.02, 0.1])
+    pred = ref + 0.001 * g.normal(size=(n, 3)) + np.array([0.003, 0.0, -0.002])
+    return pred, ref
+
+
+def test_rigid_mae_matches_an_independent_scipy_computation() -> None:
+    g = rng(5)
+    pred, ref = _noisy_pair(g)
+    s = np.arange(90) >= 30
+    rs, _ = Rotation.align_vectors(ref[s] - ref[s].mean(0), pred[s] - pred[s].mean(0))
+    moved = rs.apply(pred[s] - pred[s].mean(0)) + ref[s].mean(0)
+    expected = 100.0 * np.abs(moved - ref[s]).mean()
+    assert M.rigid_mae_cm(pred, ref, s) == pytest.approx(expected, rel=1e-10)
+
+
+def test_rigid_mae_invariant_to_rigid_motion_of_prediction() -> None:
+    g = rng(6)
+    pred, ref = _noisy_pair(g)
+    s = np.arange(90) >= 30
+    base = M.rigid_mae_cm(pred, ref, s)
+    assert base > 0.01
+    for _ in range(10):
+        r, t = random_rigid(g)
+        assert M.rigid_mae_cm(pred @ r.T + t, ref, s) == pytest.approx(base, rel=1e-9)
+
+
+def test_rigid_mae_zero_for_rigidly_moved_reference() -> None:
+    g = rng(7)
+    _, ref = _noisy_pair(g)
+    r, t = random_rigid(g)
+    s = np.ones(90, dtype=bool)
+    assert M.rigid_mae_cm(ref @ r.T + t, ref, s) == pytest.approx(0.0, abs=1e-10)
+
+
+def test_rigid_mae_fits_on_scoring_frames_only() -> None:
+    g = rng(8)
+    pred, ref = _noisy_pair(g)
+    s = np.arange(90) >= 30
+    wild = pred.copy()
+    wild[:30] += 10.0  # calibration frames do not enter the rigid fit
+    assert M.rigid_mae_cm(wild, ref, s) == pytest.approx(M.rigid_mae_cm(pred, ref, s))
+
+
+def test_calibrated_mae_zero_for_constant_offset_and_hand_value() -> None:
+    g = rng(9)
+    _, ref = _noisy_pair(g)
+    c = np.arange(90) < 30
+    assert M.calibrated_mae_cm(ref + np.array([0.1, -0.2, 0.05]), ref, c, ~c) == pytest.approx(
+        0.0, abs=1e-12
+    )
+    # hand example: residual +1 cm on C in x, +3 cm on S in x -> after calibration 2 cm in x
+    pred = ref.copy()
+    pred[c, 0] += 0.01
+    pred[~c, 0] += 0.03
+    assert M.calibrated_mae_cm(pred, ref, c, ~c) == pytest.approx(2.0 / 3.0)
+
+
+def test_state_metrics_undefined_on_empty_intervals() -> None:
+    pred, ref = _noisy_pair(rng(10), 5)
+    none = np.zeros(5, dtype=bool)
+    assert math.isnan(M.rigid_mae_cm(pred, ref, none))
+    assert math.isnan(M.calibrated_mae_cm(pred, ref, none, ~none))
+    assert math.isnan(M.calibrated_mae_cm(pred, ref, ~none, none))
+    assert math.isnan(M.jaw_mae_deg(pred[:, 0], ref[:, 0], none))
+
+
+def test_orientation_error_is_exactly_90_degrees_for_a_quarter_turn() -> None:
+    q_ref = np.tile([0.0, 0.0, 0.0, 1.0], (4, 1))
+    s = math.sqrt(0.5)
+    q_pred = np.array([[0, 0, s, s], [s, 0, 0, s], [0, -s, 0, -s], [0, 0, 2 * s, 2 * s]])
+    np.testing.assert_allclose(M.orientation_error_deg(q_pred, q_ref), 90.0, atol=1e-12)
+
+
+def test_orientation_error_matches_the_papers_arccos_form_and_ignores_sign() -> None:
+    g = rng(11)
+    a = Rotation.random(500, random_state=1).as_quat()
+    b = Rotation.random(500, random_state=2).as_quat()
+    paper = (360.0 / math.pi) * np.arccos(np.clip(np.abs(np.sum(a * b, axis=1)), 0, 1))
+    got = M.orientation_error_deg(3.0 * a, -b)
+    np.testing.assert_allclose(got, paper, atol=1e-6)
+    ang = Rotation.from_quat(a).inv() * Rotation.from_quat(b)
+    np.testing.assert_allclose(got, np.degrees(ang.magnitude()), atol=1e-9)
+    assert M.orientation_error_deg(a[:1], a[:1])[0] == pytest.approx(0.0, abs=1e-12)
+    bad = a[:3].copy()
+    bad[0] = 0.0
+    bad[1, 2] = np.nan
+    e = M.orientation_error_deg(bad, b[:3])
+    assert np.isnan(e[:2]).all() and np.isfinite(e[2])
+    del g
+
+
+def test_jaw_mae_in_degrees() -> None:
+    ref = np.linspace(0, 1, 10)
+    pred = ref + np.where(np.arange(10) % 2 == 0, 0.01, -0.03)
+    s = np.arange(10) >= 2
+    assert M.jaw_mae_deg(pred, ref, s) == pytest.approx(math.degrees(0.02))
+
+
+def test_calibration_masks_first_second() -> None:
+    t = np.arange(0, 2, 1 / 30) + 5.0
+    c, s = M.calibration_masks(t)
+    assert c.sum() == 30 and s.sum() == 30 and not (c & s).any()
+
+
+# ------------------------------------------------------------------------------ path and speed
+def test_path_length_hand_example_and_gap() -> None:
+    p = np.array([[0, 0, 0], [3, 4, 0], [3, 4, 12], [100, 100, 100], [100, 100, 101.0]])
+    pm = np.array([True, True, False, True])
+    assert M.path_length_m(p, pm) == pytest.approx(5 + 12 + 1)
+    assert M.path_length_m(p[:1], np.zeros(0, dtype=bool)) == 0.0
+
+
+def test_path_length_invariant_to_rigid_motion() -> None:
+    g = rng(12)
+    p = np.cumsum(g.normal(size=(100, 3)), axis=0)
+    pm = Intervals.from_runs([(0, 40), (40, 100)], 100).pair_mask
+    base = M.path_length_m(p, pm)
+    for _ in range(5):
+        r, t = random_rigid(g)
+        assert M.path_length_m(p @ r.T + t, pm) == pytest.approx(base, rel=1e-12)
+
+
+def test_mean_speed_constant_velocity_and_gaps() -> None:
+    t = np.concatenate([np.arange(30) / 30, 5 + np.arange(30) / 30])
+    v = np.array([0.01, 0.02, -0.02])
+    p = t[:, None] * v + np.where(t[:, None] > 2, 1.0, 0.0)  # a jump across the gap
+    pm = Intervals.from_timestamps(t, 30.0).pair_mask
+    assert M.mean_speed_m_s(p, t, pm) == pytest.approx(float(np.linalg.norm(v)), rel=1e-12)
+    assert math.isnan(M.mean_speed_m_s(p[:1], t[:1], np.zeros(0, dtype=bool)))
+
+
+# ------------------------------------------------------------------------------ LDJ
+def minimum_jerk(t: np.ndarray, d: float, length: float, direction: np.ndarray) -> np.ndarray:
+    s = t / d
+    x = length * (10 * s**3 - 15 * s**4 + 6 * s**5)
+    return x[:, None] * direction[None, :] / np.linalg.norm(direction)
+
+
+def ldj_closed_form_minimum_jerk(d: float, length: float) -> float:
+    # jerk = L/D^3 (60 - 360 s + 360 s^2); J = L^2/D^5 * int_0^1 (60 - 360 s + 360 s^2)^2 ds
+    integral, _ = quad(lambda s: (60 - 360 * s + 360 * s * s) ** 2, 0.0, 1.0)
+    assert integral == pytest.approx(720.0)
+    j = length**2 / d**5 * integral
+    return -math.log(d**5 * j / length**2)
+
+
+def ldj_closed_form_sinusoid(amplitude: float, periods: int, d: float) -> float:
+    # x = A sin(w t) over `periods` full periods: J = A^2 w^6 D/2, L = 4 A periods
+    w = 2 * math.pi * periods / d
+    j = amplitude**2 * w**6 * d / 2
+    length = 4 * amplitude * periods
+    return -math.log(d**5 * j / length**2)
+
+
+@pytest.mark.parametrize(("d", "length"), [(1.0, 0.05), (2.5, 0.01), (4.0, 0.2)])
+def test_ldj_minimum_jerk_matches_closed_form(d: float, length: float) -> None:
+    t = np.linspace(0, d, round(30 * d) + 1)
+    p = minimum_jerk(t, d, length, np.array([1.0, -2.0, 0.5])) + 0.1
+    got = M.log_dimensionless_jerk(p, t, np.zeros(t.size, np.int64))
+    expected = ldj_closed_form_minimum_jerk(d, length)
+    assert expected == pytest.approx(-math.log(720.0))
+    assert abs(got - expected) <= 0.01 * abs(expected)
+
+
+@pytest.mark.parametrize(("periods", "d"), [(1, 1.0), (2, 3.0), (3, 6.0)])
+def test_ldj_sinusoid_matches_closed_form(periods: int, d: float) -> None:
+    t = np.linspace(0, d, round(30 * d) + 1)
+    a = 0.02
+    w = 2 * math.pi * periods / d
+    p = np.stack([a * np.sin(w * t), np.zeros_like(t), np.full_like(t, 0.3)], axis=1)
+    got = M.log_dimensionless_jerk(p, t, np.zeros(t.size, np.int64))
+    expected = ldj_closed_form_sinusoid(a, periods, d)
+    assert abs(got - expected) <= 0.01 * abs(expected)
+
+
+def test_ldj_nonuniform_timestamps_and_rigid_invariance() -> None:
+    g = rng(13)
+    d = 2.0
+    t = np.linspace(0, d, 61)
+    t[1:-1] += g.uniform(-0.3, 0.3, 59) / 30  # jittered clock, still increasing
+    p = minimum_jerk(t, d, 0.08, np.array([0.0, 1.0, 1.0]))
+    got = M.log_dimensionless_jerk(p, t, np.zeros(61, np.int64))
+    expected = ldj_closed_form_minimum_jerk(d, 0.08)
+    assert abs(got - expected) <= 0.01 * abs(expected)
+    r, tr = random_rigid(g)
+    moved = M.log_dimensionless_jerk(p @ r.T + tr, t, np.zeros(61, np.int64))
+    assert moved == pytest.approx(got, rel=1e-9)
+
+
+def test_ldj_intervals_combine_by_duration_and_skip_short_ones() -> None:
+    t1 = np.linspace(0, 1.0, 31)
+    t2 = 3.0 + np.linspace(0, 2.0, 61)
+    t3 = 6.0 + np.arange(7) / 30  # 7 frames: skipped
+    p1 = minimum_jerk(t1, 1.0, 0.05, np.array([1.0, 0, 0]))
+    p2 = np.stack([0.02 * np.sin(2 * math.pi * (t2 - 3.0) / 2.0), 0 * t2, 0 * t2], 1)
+    p3 = np.random.default_rng(0).normal(size=(7, 3))
+    t = np.concatenate([t1, t2, t3])
+    p = np.concatenate([p1, p2, p3])
+    ids = np.repeat([0, 1, 2], [31, 61, 7])
+    l1 = M.log_dimensionless_jerk(p1, t1, np.zeros(31, np.int64))
+    l2 = M.log_dimensionless_jerk(p2, t2, np.zeros(61, np.int64))
+    got = M.log_dimensionless_jerk(p, t, ids)
+    assert got == pytest.approx((1.0 * l1 + 2.0 * l2) / 3.0, rel=1e-12)
+    pooled = M.log_dimensionless_jerk(p, t, ids, combine="pooled")
+    assert np.isfinite(pooled) and pooled != pytest.approx(got)
+    # the same episode with a NaN frame instead of each interval boundary
+    pn = np.concatenate([p1, [[np.nan] * 3], p2, [[np.nan] * 3], p3])
+    tn = np.concatenate([t1, [2.0], t2, [5.5], t3])
+    assert M.log_dimensionless_jerk(pn, tn, np.zeros(tn.size, np.int64)) == pytest.approx(got)
+    assert math.isnan(M.log_dimensionless_jerk(p3, t3, np.zeros(7, np.int64)))
+    assert np.isfinite(M.log_dimensionless_jerk(p3, t3, np.zeros(7, np.int64), min_frames=7))
+
+
+def test_ldj_undefined_without_motion_or_jerk() -> None:
+    t = np.arange(40) / 30
+    still = np.zeros((40, 3))
+    line = t[:, None] * np.array([0.01, 0.0, 0.0]) + 0.123
+    assert math.isnan(M.log_dimensionless_jerk(still, t, np.zeros(40, np.int64)))
+    assert math.isnan(M.log_dimensionless_jerk(line, t, np.zeros(40, np.int64)))
+    with pytest.raises(ValueError, match="min_frames"):
+        M.log_dimensionless_jerk(line, t, np.zeros(40, np.int64), min_frames=4)
+    with pytest.raises(FormatError, match="increase"):
+        M.log_dimensionless_jerk(line, np.zeros(40), np.zeros(40, np.int64))
+
+
+# ------------------------------------------------------------------------------ closures
+def test_jaw_closures_hand_examples() -> None:
+    thr = 0.5
+    x = np.array([1.0, 0.9, 0.2, 0.1, 0.8, 0.9, 0.3, 0.2])
+    assert M.jaw_closures(x, thr, 0.0) == 2
+    assert M.jaw_closures(x[2:], thr, 0.0) == 1  # starts closed: first closure at index 6
+    chatter = np.array([1.0, 0.49, 0.51, 0.49, 0.51, 0.49, 0.1, 0.9, 0.1])
+    assert M.jaw_closures(chatter, thr, 0.0) == 4
+    assert M.jaw_closures(chatter, thr, 0.05) == 2
+    # never counted across a gap; NaN frames act as gaps
+    g = np.array([1.0, 1.0, 0.0, 0.0])
+    assert M.jaw_closures(g, thr, 0.0, interval_id=np.array([0, 0, 1, 1])) == 0
+    assert M.jaw_closures(np.array([1.0, np.nan, 0.0]), thr, 0.0) == 0
+    assert M.jaw_closures(np.array([1.0, 0.6, 0.4, 0.0]), thr, 0.2) == 1
+    with pytest.raises(ValueError, match="hysteresis"):
+        M.jaw_closures(g, thr, -1.0)
+
+
+def test_jaw_threshold_from_training() -> None:
+    a = np.concatenate([np.zeros(50), np.ones(50)])
+    assert M.jaw_threshold_from_training([a, a[::-1]]) == pytest.approx(0.5)
+    assert M.jaw_threshold_from_training(np.linspace(0, 1, 101), low_quantile=0.0) == (
+        pytest.approx(0.475)
+    )
+    with pytest.raises(FormatError):
+        M.jaw_threshold_from_training([np.array([np.nan])])
+
+
+# ------------------------------------------------------------------------------ batched layer
+def make_trajectory(
+    g: np.random.Generator, key: str, n: int, gaps: tuple[int, ...] = (), fps: float = 30.0
+) -> M.Trajectory:
+    t = np.arange(n) / fps
+    for gap in gaps:
+        t[gap:] += 0.5
+    ids = Intervals.from_timestamps(t, fps).interval_id
+    pos = np.cumsum(0.002 * g.normal(size=(2, n, 3)), axis=1) + np.array([0.0, 0.0, 0.1])
+    q = Rotation.from_rotvec(np.cumsum(0.02 * g.normal(size=(2 * n, 3)), axis=0)).as_quat()
+    jaw = 0.6 + 0.5 * np.sin(np.arange(n) / 7.0 + g.uniform(0, 6, size=(2, 1)))
+    return M.Trajectory(key, t, pos, q.reshape(2, n, 4), jaw, ids)
+
+
+def perturb(g: np.random.Generator, tr: M.Trajectory) -> M.Trajectory:
+    n = tr.n_frames
+    q = Rotation.from_quat(tr.quat_xyzw.reshape(-1, 4)) * Rotation.from_rotvec(
+        0.05 * g.normal(size=(2 * n, 3))
+    )
+    return M.Trajectory(
+        tr.key,
+        tr.timestamp_s,
+        tr.position_m + 0.001 * g.normal(size=tr.position_m.shape) + 0.002,
+        q.as_quat().reshape(2, n, 4),
+        tr.jaw_rad + 0.05 * g.normal(size=tr.jaw_rad.shape),
+        tr.interval_id,
+    )
+
+
+def test_batched_state_errors_equal_per_arm_functions() -> None:
+    g = rng(20)
+    refs = [
+        make_trajectory(g, f"e{i}", n, gaps)
+        for i, (n, gaps) in enumerate([(90, ()), (150, (40,)), (45, (10, 20)), (20, ())])
+    ]
+    preds = [perturb(g, r) for r in refs]
+    res = M.state_errors(preds, refs)
+    assert res.included.tolist() == [True, True, True, False]  # 20 frames: no scoring interval
+    assert res.n_excluded == 1
+    for i, (p, r) in enumerate(zip(preds, refs, strict=True)):
+        c, s = M.calibration_masks(r.timestamp_s)
+        for a in range(2):
+            if not res.included[i]:
+                assert math.isnan(res.rigid_cm[i, a])
+                continue
+            assert res.rigid_cm[i, a] == pytest.approx(
+                M.rigid_mae_cm(p.position_m[a], r.position_m[a], s), rel=1e-9
+            )
+            assert res.calibrated_cm[i, a] == pytest.approx(
+                M.calibrated_mae_cm(p.position_m[a], r.position_m[a], c, s), rel=1e-9
+            )
+            assert res.orientation_deg[i, a] == pytest.approx(
+                M.orientation_mae_deg(p.quat_xyzw[a], r.quat_xyzw[a], s), rel=1e-9
+            )
+            assert res.jaw_deg[i, a] == pytest.approx(
+                M.jaw_mae_deg(p.jaw_rad[a], r.jaw_rad[a], s), rel=1e-9
+            )
+    ep = res.episode("rigid_cm")
+    assert ep[0] == pytest.approx(res.rigid_cm[0].mean())
+    assert res.mean("rigid_cm") == pytest.approx(np.mean(ep[:3]))
+
+
+def test_batched_motion_indicators_equal_per_arm_functions() -> None:
+    g = rng(21)
+    refs = [
+        make_trajectory(g, f"e{i}", n, gaps)
+        for i, (n, gaps) in enumerate([(90, ()), (150, (40, 44)), (30, (3, 10)), (1, ())])
+    ]
+    thr = 0.6
+    res = M.motion_indicators(refs, thr)
+    for i, r in enumerate(refs):
+        pm = Intervals(r.interval_id).pair_mask
+        for a in range(2):
+            assert res.path_m[i, a] == pytest.approx(M.path_length_m(r.position_m[a], pm))
+            sp = M.mean_speed_m_s(r.position_m[a], r.timestamp_s, pm)
+            assert res.speed_m_s[i, a] == pytest.approx(sp, nan_ok=True)
+            ldj = M.log_dimensionless_jerk(r.position_m[a], r.timestamp_s, r.interval_id)
+            assert res.ldj[i, a] == pytest.approx(ldj, nan_ok=True)
+            assert res.closures[i, a] == M.jaw_closures(
+                r.jaw_rad[a], thr, interval_id=r.interval_id
+            )
+    assert math.isnan(res.ldj[3, 0]) and math.isnan(res.speed_m_s[3, 0])
+
+
+def with_nan_gap_frames(tr: M.Trajectory, fill: dict[int, int]) -> M.Trajectory:
+    """Insert `fill[k]` NaN frames before frame k (a gap boundary), one interval overall."""
+    idx: list[int] = []
+    for k in range(tr.n_frames):
+        idx.extend([-1] * fill.get(k, 0))
+        idx.append(k)
+    sel = np.array(idx)
+    real = sel >= 0
+    t = np.empty(sel.size)
+    t[real] = tr.timestamp_s[sel[real]]
+    for j in np.flatnonzero(~real):  # timestamps of the missing frames: linear fill
+        t[j] = np.nan
+    good = np.flatnonzero(real)
+    t[~real] = np.interp(np.flatnonzero(~real), good, t[real])
+
+    def take(a: np.ndarray) -> np.ndarray:
+        out = np.full((a.shape[0], sel.size, *a.shape[2:]), np.nan)
+        out[:, real] = a[:, sel[real]]
+        return out
+
+    return M.Trajectory(
+        tr.key,
+        t,
+        take(tr.position_m),
+        take(tr.quat_xyzw),
+        take(tr.jaw_rad),
+        np.zeros(sel.size, np.int64),
+    )
+
+
+def test_gaps_as_nan_frames_or_interval_boundaries_give_identical_metrics() -> None:
+    g = rng(22)
+    ref = make_trajectory(g, "e", 120, gaps=(50, 80))
+    pred = perturb(g, ref)
+    fill = {50: 15, 80: 15}
+    ref_n, pred_n = with_nan_gap_frames(ref, fill), with_nan_gap_frames(pred, fill)
+    assert ref_n.n_frames == 150 and Intervals(ref_n.interval_id).n_intervals == 1
+    s1 = M.state_errors([pred], [ref])
+    s2 = M.state_errors([pred_n], [ref_n])
+    for m in M.StateErrors.METRICS:
+        np.testing.assert_allclose(getattr(s1, m), getattr(s2, m), rtol=1e-10)
+    m1 = M.motion_errors([pred], [ref], 0.6)
+    m2 = M.motion_errors([pred_n], [ref_n], 0.6)
+    for m in M.MotionErrors.METRICS:
+        np.testing.assert_allclose(getattr(m1, m), getattr(m2, m), rtol=1e-10)
+    for attr in ("path_m", "speed_m_s", "ldj", "closures"):
+        np.testing.assert_allclose(
+            getattr(m1.reference, attr), getattr(m2.reference, attr), rtol=1e-10
+        )
+    assert np.all(np.isfinite(m1.ldj))
+
+
+def test_motion_errors_average_arms_before_the_absolute_error() -> None:
+    g = rng(23)
+    ref = make_trajectory(g, "e", 90)
+    pred_pos = ref.position_m.copy()
+    # arm 0 travels 2x as far, arm 1 half as far (about its start): errors partly cancel
+    pred_pos[0] = ref.position_m[0, :1] + 2.0 * (ref.position_m[0] - ref.position_m[0, :1])
+    pred_pos[1] = ref.position_m[1, :1] + 0.5 * (ref.position_m[1] - ref.position_m[1, :1])
+    pred = M.Trajectory("e", ref.timestamp_s, pred_pos, ref.quat_xyzw, ref.jaw_rad, ref.interval_id)
+    res = M.motion_errors([pred], [ref], 0.6)
+    lr = res.reference.path_m[0]
+    expected = 100.0 * abs((2.0 * lr[0] + 0.5 * lr[1]) / 2.0 - lr.mean())
+    assert res.path_cm[0] == pytest.approx(expected)
+    assert res.closures[0] == 0.0
+    assert res.ldj[0] == pytest.approx(0.0, abs=1e-9)  # LDJ is amplitude-invariant
+
+
+def test_ldj_errors_use_reference_defined_episodes() -> None:
+    g = rng(24)
+    defined = make_trajectory(g, "a", 60)
+    short = make_trajectory(g, "b", 60, gaps=tuple(range(6, 60, 6)))  # intervals of 6 frames
+    still = M.Trajectory(
+        "a",
+        defined.timestamp_s,
+        np.zeros((2, 60, 3)),
+        defined.quat_xyzw,
+        defined.jaw_rad,
+        defined.interval_id,
+    )
+    res = M.motion_errors([still, perturb(g, short)], [defined, short], 0.6)
+    assert res.reference_defined["ldj"].tolist() == [True, False]
+    assert res.prediction_undefined["ldj"].tolist() == [True, False]
+    assert np.isnan(res.ldj).all() and math.isnan(res.mean("ldj"))
+    assert np.isfinite(res.path_cm).all()
+
+
+def test_trajectory_checks_shapes_and_pairs() -> None:
+    g = rng(25)
+    tr = make_trajectory(g, "e", 10)
+    with pytest.raises(FormatError, match="expected position"):
+        M.Trajectory(
+            "x", tr.timestamp_s, tr.position_m[:, :5], tr.quat_xyzw, tr.jaw_rad, tr.interval_id
+        )
+    other = make_trajectory(g, "e", 11)
+    with pytest.raises(FormatError, match="frames"):
+        M.state_errors([other], [tr])
+    with pytest.raises(FormatError, match="predictions"):
+        M.motion_errors([], [tr], 0.5)

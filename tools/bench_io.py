@@ -1,0 +1,263 @@
+"""Benchmark LeafReader against bare pyarrow (and lerobot when importable); check memory is flat.
+
+Writes synthetic state-only leaves with LeafWriter into a temporary folder:
+
+* a leaf of ``--episodes`` (default 200) episodes of ``--frames`` (default 300) frames, in v2.1
+  and v3.0, and times whole-episode state reads: ``LeafReader.read_columns`` and
+  ``LeafReader.read_episode`` against a bare ``pyarrow.parquet.read_table`` of the same columns
+  converted to numpy (v3.0: ``read_table(..., filters=[("episode_index", "==", i)])``), best of
+  ``--repeat`` passes, all in one run, with the ratio (target: LeafReader >= 0.5x bare);
+* when ``import lerobot`` works: the same frames through ``LeRobotDataset[i]`` (target: 20x);
+* a 1,000-episode leaf (``--memory-episodes``), iterated with ``for ep in LeafReader(...)``
+  while tracemalloc, pyarrow's memory pool and RSS are sampled every 100 episodes.
+
+Run: ``python tools/bench_io.py`` (``--quick`` for a smaller smoke run).
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import resource
+import sys
+import tempfile
+import time
+import tracemalloc
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from openh_kin.episode import ARMS, ArmStates, Episode, Intervals
+from openh_kin.io.lerobot import LeafReader, LeafWriter
+from openh_kin.quaternion import from_rotvec
+
+STATE = "observation.state"
+EPISODE_COLUMNS = [STATE, "timestamp", "frame_index", "episode_index", "task_index"]
+EPISODE_COLUMNS += ["observation.meta.tool.psm1", "observation.meta.tool.psm2"]
+"""What ``read_episode`` reads from a JHU leaf whose episode table gives the tasks."""
+
+
+def synthetic_episode(n: int, seed: int, fps: float = 30.0) -> Episode:
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) / fps
+    arms = {}
+    for a in ARMS:
+        pos = 0.05 * np.sin(t[:, None] * rng.uniform(0.5, 2.0, 3) + rng.uniform(0, 6, 3))
+        quat = from_rotvec(rng.normal(size=3) + 0.2 * np.sin(t[:, None] + rng.uniform(0, 6, 3)))
+        jaw = 0.5 + 0.5 * np.sin(t * rng.uniform(0.5, 2))
+        arms[a] = ArmStates(pos, quat, jaw, np.ones(n, bool))
+    fi = np.arange(n, dtype=np.int64)
+    return Episode(
+        key=f"bench/episode_{seed:06d}",
+        leaf="bench",
+        episode_index=seed,
+        fps=fps,
+        timestamp_s=t,
+        frame_index=fi,
+        arms=arms,
+        intervals=Intervals.single(n),
+        task="cholecystectomy",
+        tools={"psm1": "Large Needle Driver", "psm2": "Debakey Forceps"},
+    )
+
+
+def write_leaf(path: Path, n_episodes: int, n_frames: int, version: str) -> float:
+    t0 = time.perf_counter()
+    with LeafWriter(path, version=version) as w:
+        for i in range(n_episodes):
+            w.add_episode(synthetic_episode(n_frames, i))
+    return time.perf_counter() - t0
+
+
+def to_numpy(table: pa.Table) -> dict[str, np.ndarray]:
+    out = {}
+    for name in table.column_names:
+        col = table.column(name).combine_chunks()
+        if pa.types.is_fixed_size_list(col.type):
+            out[name] = col.flatten().to_numpy().reshape(len(col), col.type.list_size)
+        else:
+            out[name] = col.to_numpy(zero_copy_only=False)
+    return out
+
+
+def best_rate(fn: Callable[[int], Any], n: int, repeat: int) -> float:
+    """Episodes per second of ``fn(i)`` for i in range(n), best of ``repeat`` passes."""
+    return best_rates([fn], n, repeat)[0]
+
+
+def best_rates(fns: list[Callable[[int], Any]], n: int, repeat: int) -> list[float]:
+    """Like :func:`best_rate` for several functions, passes interleaved (same machine load)."""
+    best = [float("inf")] * len(fns)
+    for _ in range(repeat):
+        for k, fn in enumerate(fns):
+            t0 = time.perf_counter()
+            for i in range(n):
+                fn(i)
+            best[k] = min(best[k], time.perf_counter() - t0)
+    return [n / b for b in best]
+
+
+def bare_reader(leaf: Path, version: str, columns: list[str]) -> Callable[[int], Any]:
+    if version == "v2.1":
+
+        def read(i: int) -> Any:
+            p = leaf / f"data/chunk-000/episode_{i:06d}.parquet"
+            return to_numpy(pq.read_table(p, columns=columns))
+
+        return read
+    data = leaf / "data/chunk-000/file-000.parquet"
+
+    def read_v3(i: int) -> Any:
+        return to_numpy(pq.read_table(data, columns=columns, filters=[("episode_index", "==", i)]))
+
+    return read_v3
+
+
+def bench_versions(tmp: Path, n_eps: int, n_frames: int, repeat: int) -> dict[str, Path]:
+    leaves = {}
+    print(
+        f"\n== whole-episode state reads: {n_eps} episodes x {n_frames} frames, states only, "
+        f"best of {repeat} =="
+    )
+    header = (
+        f"{'version':8}{'access':34}{'LeafReader ep/s':>16}{'bare pyarrow ep/s':>19}"
+        f"{'ratio':>8}  target"
+    )
+    print(header)
+    for version in ("v2.1", "v3.0"):
+        leaf = tmp / f"bench_{version}"
+        dt = write_leaf(leaf, n_eps, n_frames, version)
+        leaves[version] = leaf
+        r = LeafReader(leaf)
+        # sanity: both paths give the same numbers
+        ours = r.read_columns(3, [STATE])[STATE]
+        theirs = bare_reader(leaf, version, [STATE])(3)[STATE]
+        if not np.array_equal(ours, theirs):
+            raise SystemExit(f"{version}: LeafReader and pyarrow disagree on episode 3")
+        rows = [
+            (
+                "read_columns([observation.state])",
+                lambda i, r=r: r.read_columns(i, [STATE]),
+                bare_reader(leaf, version, [STATE]),
+            ),
+            (
+                "read_episode (-> Episode)",
+                lambda i, r=r: r.read_episode(i),
+                bare_reader(leaf, version, EPISODE_COLUMNS),
+            ),
+        ]
+        for name, ours_fn, bare_fn in rows:
+            a, b = best_rates([ours_fn, bare_fn], n_eps, repeat)
+            print(f"{version:8}{name:34}{a:16.0f}{b:19.0f}{a / b:8.2f}  >= 0.5")
+        print(f"{'':8}(leaf written by LeafWriter in {dt:.2f} s, {n_eps / dt:.0f} episodes/s)")
+    return leaves
+
+
+def bench_lerobot(leaves: dict[str, Path], n_eps: int, repeat: int) -> None:
+    print("\n== LeafReader vs lerobot LeRobotDataset (same frames) ==")
+    try:
+        import lerobot
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    except Exception as exc:  # lerobot absent or broken in this environment
+        print(f"lerobot not importable here ({type(exc).__name__}: {exc}); skipped")
+        return
+    version = getattr(lerobot, "__version__", "?")
+    fmt = "v2.1" if version.startswith("0.3") else "v3.0"
+    leaf = leaves[fmt]
+    ds = LeRobotDataset(repo_id=f"bench/{fmt}", root=leaf)
+    r = LeafReader(leaf)
+    n = min(n_eps, 20)
+    bounds = [(m.row_range, m.length) for m in r.episodes]
+    starts = np.cumsum([0] + [b[1] for b in bounds])
+
+    def via_lerobot(i: int) -> np.ndarray:
+        return np.stack([ds[int(k)][STATE].numpy() for k in range(starts[i], starts[i + 1])])
+
+    ours = r.read_columns(1, [STATE])[STATE]
+    if not np.array_equal(via_lerobot(1), ours):
+        raise SystemExit("lerobot and LeafReader disagree on episode 1")
+    a = best_rate(lambda i: r.read_columns(i, [STATE]), n, repeat)
+    b = best_rate(via_lerobot, n, 1)
+    print(f"lerobot {version} reading {fmt}: {n} episodes")
+    print(f"{'access':44}{'episodes/s':>12}")
+    print(f"{'LeafReader.read_columns([observation.state])':44}{a:12.1f}")
+    print(f"{'LeRobotDataset[i] for every frame':44}{b:12.1f}")
+    print(f"ratio LeafReader / lerobot: {a / b:.1f}x  (target >= 20x)")
+
+
+def rss_mib() -> tuple[float, float, float]:
+    """``(VmRSS, RssAnon, RssFile)`` in MiB: RssFile holds the memory-mapped parquet pages."""
+    vals = {}
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            key = line.split(":", 1)[0]
+            if key in ("VmRSS", "RssAnon", "RssFile"):
+                vals[key] = int(line.split()[1]) / 1024
+    return vals.get("VmRSS", np.nan), vals.get("RssAnon", np.nan), vals.get("RssFile", np.nan)
+
+
+def bench_memory(tmp: Path, n_eps: int, n_frames: int) -> None:
+    print(f"\n== memory while iterating {n_eps} episodes x {n_frames} frames (for ep in reader) ==")
+    for version in ("v2.1", "v3.0"):
+        leaf = tmp / f"mem_{version}"
+        write_leaf(leaf, n_eps, n_frames, version)
+        gc.collect()
+        reader = LeafReader(leaf)
+        tracemalloc.start()
+        tracemalloc.reset_peak()
+        print(
+            f"{version}: {'episodes':>9}{'tracemalloc MiB':>17}{'tm peak MiB':>13}"
+            f"{'arrow pool MiB':>16}{'RSS MiB':>9}{'anon MiB':>10}{'file MiB':>10}"
+        )
+        samples = []
+        t0 = time.perf_counter()
+        for k, _ep in enumerate(reader, 1):
+            if k % 100 == 0:
+                cur, peak = tracemalloc.get_traced_memory()
+                rss, anon, filed = rss_mib()
+                row = (k, cur / 2**20, peak / 2**20, pa.total_allocated_bytes() / 2**20, rss, anon)
+                samples.append(row)
+                print(
+                    f"{'':6}{k:9d}{row[1]:17.2f}{row[2]:13.2f}{row[3]:16.2f}{rss:9.1f}"
+                    f"{anon:10.1f}{filed:10.1f}"
+                )
+                tracemalloc.reset_peak()
+        dt = time.perf_counter() - t0
+        tracemalloc.stop()
+        cur = [s[1] for s in samples]
+        anon_mib = [s[5] for s in samples]
+        print(
+            f"{'':6}growth from episode 100 to {samples[-1][0]}: tracemalloc "
+            f"{cur[-1] - cur[0]:+.2f} MiB, anonymous RSS {anon_mib[-1] - anon_mib[0]:+.1f} MiB; "
+            f"{n_eps / dt:.0f} episodes/s under tracemalloc"
+        )
+    maxrss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"process peak RSS (ru_maxrss): {maxrss:.1f} MiB")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--episodes", type=int, default=200)
+    p.add_argument("--frames", type=int, default=300)
+    p.add_argument("--memory-episodes", type=int, default=1000)
+    p.add_argument("--memory-frames", type=int, default=240)
+    p.add_argument("--repeat", type=int, default=5)
+    p.add_argument("--quick", action="store_true", help="40 episodes, 200 for memory")
+    args = p.parse_args(argv)
+    if args.quick:
+        args.episodes, args.memory_episodes, args.repeat = 40, 200, 1
+    print(f"python {sys.version.split()[0]}, pyarrow {pa.__version__}, numpy {np.__version__}")
+    with tempfile.TemporaryDirectory(prefix="bench_io_") as d:
+        tmp = Path(d)
+        leaves = bench_versions(tmp, args.episodes, args.frames, args.repeat)
+        bench_lerobot(leaves, args.episodes, args.repeat)
+        bench_memory(tmp, args.memory_episodes, args.memory_frames)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,183 @@
+"""Benchmark the batched SPD tridiagonal solver behind the WLS reconstruction.
+
+Systems are those of ``eq:normal`` for B episodes x 2 arms x 4 coordinates (position and jaw),
+with a few recording gaps. Side by side in one run, for each T:
+
+* ``scipy loop``: ``scipy.linalg.solveh_banded`` called once per system (the baseline; banded
+  storage prebuilt outside the timer);
+* ``ours fwd`` / ``ours fwd+bwd``: :func:`openh_kin.reconstruct.solve_tridiagonal` with the
+  device's default kernel (CPU: one joined LAPACK ``?pttrf/?pttrs`` call), and forward plus
+  backward to ``diag``, ``off`` and ``rhs``;
+* the other kernels (``ldl``, ``pcr``) on the same device, forward only;
+* ``euclidean_wls fwd+bwd``: the whole position+jaw reconstruction from predictions;
+* ``dense``: ``torch.linalg.solve`` on the dense matrices (for large T measured on a subset of
+  systems and scaled linearly to the full batch, marked ``*``).
+
+With ``--device cuda`` (default when CUDA is available) the kernels run on the GPU and the
+table adds the CPU path's time for comparison. Times are best-of-N wall clock in milliseconds,
+with all methods of one T timed round-robin so that changing machine load affects them alike.
+
+Usage: ``python tools/bench_reconstruct.py [--device cpu|cuda] [--dtype float64|float32]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import time
+from collections.abc import Callable
+
+import numpy as np
+import scipy.linalg as sla
+import torch
+
+from openh_kin.reconstruct import Kernel, euclidean_wls, solve_tridiagonal
+
+ARMS, COORDS = 2, 4
+
+
+def run_once(fn: Callable[[], object], sync: bool) -> float:
+    t0 = time.perf_counter()
+    fn()
+    if sync:
+        torch.cuda.synchronize()
+    return time.perf_counter() - t0
+
+
+def timeit_interleaved(
+    methods: list[tuple[str, Callable[[], object]]], repeats: int, sync: bool
+) -> list[tuple[str, float]]:
+    """Best-of-``repeats`` milliseconds per method.
+
+    The methods are timed round-robin (one call each per round), so that a change in machine
+    load affects them alike.
+    """
+    for _, fn in methods:
+        run_once(fn, sync)  # warm-up
+    best = [float("inf")] * len(methods)
+    for _ in range(repeats):
+        for i, (_, fn) in enumerate(methods):
+            best[i] = min(best[i], run_once(fn, sync))
+    return [(name, 1e3 * b) for (name, _), b in zip(methods, best, strict=True)]
+
+
+def systems(
+    b: int, t: int, dtype: torch.dtype, seed: int = 0
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    gen = torch.Generator().manual_seed(seed)
+    n = b * ARMS * COORDS
+    w = 0.1 + torch.rand(n, t, generator=gen, dtype=dtype)
+    v = torch.rand(n, t - 1, generator=gen, dtype=dtype)
+    v[:, t // 3] = 0.0  # a recording gap
+    z = torch.zeros(n, 1, dtype=dtype)
+    diag = w + torch.cat([z, v], 1) + torch.cat([v, z], 1)
+    off = -v
+    rhs = torch.randn(n, t, generator=gen, dtype=dtype)
+    return diag, off, rhs
+
+
+def wls_inputs(b: int, t: int, dtype: torch.dtype, device: str) -> list[torch.Tensor]:
+    gen = torch.Generator().manual_seed(1)
+    shape = (b, ARMS, t)
+    obs = torch.randn((*shape, COORDS), generator=gen, dtype=dtype)
+    incr = torch.randn((b, ARMS, t - 1, COORDS), generator=gen, dtype=dtype)
+    w = 0.1 + torch.rand(shape, generator=gen, dtype=dtype)
+    v = torch.rand((b, ARMS, t - 1), generator=gen, dtype=dtype)
+    pm = torch.ones((b, ARMS, t - 1), dtype=torch.bool)
+    pm[..., t // 3] = False
+    return [x.to(device) for x in (obs, incr, w, v)] + [pm.to(device)]
+
+
+def bench_size(
+    t: int, b: int, dtype: torch.dtype, dev: str, repeats: int, dense_max: float
+) -> tuple[float, list[tuple[str, float]]]:
+    sync = dev.startswith("cuda")
+    n = b * ARMS * COORDS
+    diag, off, rhs = systems(b, t, dtype)
+    ab = [np.stack([np.r_[0.0, off[i].numpy()], diag[i].numpy()]) for i in range(n)]
+    rn = rhs.numpy()
+    d, e, r = (x.to(dev) for x in (diag, off, rhs))
+    g = torch.randn_like(r)
+    dg, eg, rg = (x.clone().requires_grad_() for x in (d, e, r))
+
+    def scipy_loop() -> None:
+        for i in range(n):
+            sla.solveh_banded(ab[i], rn[i], check_finite=False)
+
+    def fwd_bwd() -> None:  # upstream gradient g given directly: the solver's own cost
+        x = solve_tridiagonal(dg, eg, rg)
+        torch.autograd.grad(x, (dg, eg, rg), grad_outputs=g)
+
+    methods: list[tuple[str, Callable[[], object]]] = [
+        ("scipy loop (baseline)", scipy_loop),
+        ("ours fwd", lambda: solve_tridiagonal(d, e, r)),
+        ("ours fwd+bwd", fwd_bwd),
+    ]
+    kernels: tuple[Kernel, ...] = ("ldl", "pcr") if sync else ("lapack", "ldl", "pcr")
+    for k in kernels:
+        methods.append((f"kernel={k} fwd", functools.partial(solve_tridiagonal, d, e, r, kernel=k)))
+    if sync:
+        dc, ec, rc = (x.clone().requires_grad_() for x in (diag, off, rhs))
+        gc = g.cpu()
+
+        def cpu_fb() -> None:
+            x = solve_tridiagonal(dc, ec, rc)
+            torch.autograd.grad(x, (dc, ec, rc), grad_outputs=gc)
+
+        methods.append(("CPU path fwd", lambda: solve_tridiagonal(diag, off, rhs)))
+        methods.append(("CPU path fwd+bwd", cpu_fb))
+    obs, incr, w, v, pm = wls_inputs(b, t, dtype, dev)
+    leaves = [x.clone().requires_grad_() for x in (obs, incr, w, v)]
+
+    def wls_fb() -> None:
+        u = euclidean_wls(*leaves, lam=1.0, incr_scale=1.0, pair_mask=pm)
+        torch.autograd.grad(u.sum(), leaves)
+
+    methods.append(("euclidean_wls fwd+bwd", wls_fb))
+    rows = timeit_interleaved(methods, repeats, sync)
+    itemsize = torch.finfo(dtype).bits // 8
+    m = int(min(n, max(1, dense_max // (t * t * itemsize))))
+    a = torch.diag_embed(d[:m]) + torch.diag_embed(e[:m], 1) + torch.diag_embed(e[:m], -1)
+    rm = r[:m, :, None]
+    dense_rep = 1 if t >= 1024 else 3
+    dense = timeit_interleaved([("dense", lambda: torch.linalg.solve(a, rm))], dense_rep, sync)
+    rows.append((f"dense torch.linalg.solve{'*' if m < n else ''}", dense[0][1] * n / m))
+    return rows[0][1], rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--dtype", default="float64", choices=["float64", "float32"])
+    ap.add_argument("--episodes", type=int, default=64)
+    ap.add_argument("--sizes", type=int, nargs="+", default=[128, 512, 2048])
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--dense-max-bytes", type=float, default=2e9)
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    args = ap.parse_args()
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
+    dtype = getattr(torch, args.dtype)
+    dev = args.device
+    sync = dev.startswith("cuda")
+    b = args.episodes
+    n = b * ARMS * COORDS
+    print(
+        f"device={dev} dtype={args.dtype} systems={b}x{ARMS}x{COORDS}={n} "
+        f"torch={torch.__version__} threads={torch.get_num_threads()}"
+        + (f" gpu={torch.cuda.get_device_name()}" if sync else "")
+    )
+    header = f"{'T':>5} {'method':<26} {'ms':>10} {'x scipy':>8} {'ns/frame':>9}"
+    print(header)
+    print("-" * len(header))
+    for t in args.sizes:
+        base, rows = bench_size(t, b, dtype, dev, args.repeats, args.dense_max_bytes)
+        for name, ms in rows:
+            print(f"{t:>5} {name:<26} {ms:>10.2f} {ms / base:>8.2f} {ms * 1e6 / (n * t):>9.1f}")
+        print()
+    print("* measured on a subset of systems and scaled linearly to the full batch")
+    print("ns/frame: time per frame of one system (constant across T = linear in T)")
+
+
+if __name__ == "__main__":
+    main()
