@@ -14,8 +14,29 @@ __all__ = ["Formatter", "add_force", "progress", "run_main"]
 T = TypeVar("T")
 
 
-class Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
-    """Keep the examples in ``epilog`` as written and show defaults."""
+class Formatter(argparse.RawDescriptionHelpFormatter):
+    """Keep the examples in ``epilog`` as written; show defaults that say something.
+
+    A default is appended as ``(default: X)`` unless it is ``None``, ``False``, suppressed, or
+    the help text already mentions a default.
+    """
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        default = action.default
+        if (
+            "default" in text
+            or default is None
+            or default is False
+            or default is argparse.SUPPRESS
+            or not action.option_strings
+        ):
+            return text
+        if isinstance(default, (tuple, list)):
+            shown = " ".join(str(x) for x in default) if default else "none"
+        else:
+            shown = str(default)
+        return f"{text} (default: {shown})"
 
 
 def add_force(parser: argparse.ArgumentParser) -> None:

@@ -39,8 +39,8 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         "inspect",
         help="summarise the Open-H leaves under a folder (episodes, arms, gaps, repairs)",
         description=(
-            "Find every LeRobot leaf under PATH and print its format, episodes, frames, fps, "
-            "duration, cameras and codecs, arm fields and quaternion order, recording gaps, "
+            "Find every LeRobot leaf under PATH and print its format, episodes, frames, fps,\n"
+            "duration, cameras and codecs, arm fields and quaternion order, recording gaps,\n"
             "repairs by kind, and rejected and flagged episodes."
         ),
         epilog=EPILOG,

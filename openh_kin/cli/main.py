@@ -15,11 +15,13 @@ from openh_kin.cli._common import Formatter, run_main
 
 __all__ = ["build_parser", "main"]
 
-SUBCOMMANDS: tuple[str, ...] = ("inspect",)
+SUBCOMMANDS: tuple[str, ...] = ("inspect", "synth")
 """Modules ``openh_kin.cli.<name>`` that register a subcommand, in ``--help`` order."""
 
 EPILOG = """\
 examples:
+  openh-kin synth --cohort main --episodes 40 --out synth-data
+  openh-kin inspect synth-data
   openh-kin inspect ~/data/open-h/Surgical/jhu/lcsr/arcade/cholecystectomy
   openh-kin inspect ~/data/open-h --json > leaves.json
 """
