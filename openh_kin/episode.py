@@ -367,7 +367,8 @@ class Episode:
     Attributes:
         key: Unique id ``"<leaf>/episode_<index:06d>"``; stable across runs and used by splits,
             offsets and feature stores.
-        leaf: Leaf path relative to the Open-H root (``jhu/lcsr/arcade/cholecystectomy``), or the
+        leaf: Leaf path relative to the Open-H root
+            (``Surgical/jhu/lcsr/arcade/cholecystectomy``), or the
             leaf folder's name when no root is known.
         episode_index: The leaf's ``episode_index``.
         fps: Nominal frame rate of the leaf.
