@@ -443,7 +443,7 @@ def test_segmenter_learns_the_classes_on_held_out_episodes() -> None:
     train = [phase_trajectory(g, f"t{i}") for i in range(120)]
     test = [phase_trajectory(g, f"v{i}") for i in range(40)]
     th = S.MotionThresholds.from_training(train)
-    seg = S.train_segmenter(train, th, S.MSTCNConfig(epochs=15))
+    seg = S.train_segmenter(train, th, S.MSTCNConfig(epochs=30))
     out = seg.predict(test)
     refs = [S.trajectory_classes(tr, th) for tr in test]
     preds = [out[i][a] for i in range(len(test)) for a in range(2)]

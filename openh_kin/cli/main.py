@@ -15,7 +15,7 @@ from openh_kin.cli._common import Formatter, run_main
 
 __all__ = ["build_parser", "main"]
 
-SUBCOMMANDS: tuple[str, ...] = ("inspect", "synth")
+SUBCOMMANDS: tuple[str, ...] = ("inspect", "synth", "evaluate")
 """Modules ``openh_kin.cli.<name>`` that register a subcommand, in ``--help`` order."""
 
 EPILOG = """\
@@ -24,6 +24,8 @@ examples:
   openh-kin inspect synth-data
   openh-kin inspect ~/data/open-h/Surgical/jhu/lcsr/arcade/cholecystectomy
   openh-kin inspect ~/data/open-h --json > leaves.json
+  openh-kin evaluate --pred ours.h5 --root ~/data/open-h --cohort main \\
+      --splits splits/main.json --fold 1 --out results/main-fold1
 """
 
 

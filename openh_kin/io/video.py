@@ -37,6 +37,7 @@ with the fastest SVT-AV1 preset, because the synthetic generator encodes ~10^5 f
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 from collections.abc import Iterable, Iterator, Mapping, Sequence
@@ -103,6 +104,8 @@ _DEFAULT_PRESET: Mapping[str, int | str] = {
     "libx264": "ultrafast",
     "h264": "ultrafast",
 }
+_FF_QP2LAMBDA = 118
+"""FFmpeg's ``FF_QP2LAMBDA``: ``global_quality`` is the quantiser times this."""
 DEFAULT_GOP = 2
 """Keyframe interval lerobot 0.3.3 uses: random access never decodes more than 2 frames."""
 
@@ -402,9 +405,6 @@ class VideoWriter(AbstractContextManager["VideoWriter"]):
             ctx.time_base = 1 / self.rate
             ctx.framerate = self.rate
             ctx.gop_size = self.gop
-            if self.encoder == "mpeg4" and self.crf is not None:
-                ctx.qscale = True
-                ctx.global_quality = int(self.crf) * 118  # FF_QP2LAMBDA
             if self.encoder == "libopenh264":
                 # ~0.15 bit per pixel: libopenh264 has no CRF mode.
                 ctx.bit_rate = int(0.15 * self.width * self.height * self.fps)
@@ -431,6 +431,12 @@ class VideoWriter(AbstractContextManager["VideoWriter"]):
         elif enc in ("libx264", "h264"):
             opts["preset"] = str(self.preset)
             opts["crf"] = str(self.crf)
+        elif enc == "mpeg4" and self.crf is not None:
+            # Fixed quantiser: FFmpeg's AVOptions behind ``-q:v``. PyAV 18 also exposes
+            # ``ctx.global_quality``, PyAV 15 does not; the options work in both and give the
+            # same bitstream as the attributes.
+            opts["flags"] = "+qscale"
+            opts["global_quality"] = str(int(self.crf) * _FF_QP2LAMBDA)
         return opts
 
     @property
@@ -597,6 +603,23 @@ _SCAN_MARGIN_S = 1.0
 
 _INHERITED: list[Any] = []
 """Containers a forked child inherited from its parent: kept, never used or freed."""
+
+
+@functools.cache
+def _reformat_takes_threads() -> bool:
+    """Whether ``VideoReformatter.reformat`` takes ``threads=`` (PyAV >= 16), checked once.
+
+    PyAV >= 16 converts with ``sws_scale_frame`` and a slice-thread pool unless told
+    ``threads=1``; a forked child inheriting that pool hangs in it. PyAV 15 converts with
+    ``sws_getCachedContext`` + ``sws_scale``, which never starts threads, and has no such
+    argument. Either way the reader's converter is single-threaded.
+    """
+    probe = av.VideoFrame(16, 16, "yuv420p")
+    try:
+        VideoReformatter().reformat(probe, format="rgb24", threads=1)
+    except TypeError:
+        return False
+    return True
 
 
 class VideoReader:
@@ -841,7 +864,10 @@ class VideoReader:
     def _to_rgb(self, frame: av.VideoFrame, index: int) -> np.ndarray:
         if self._rgb is None:  # pragma: no cover - set by _ensure_open before any decode
             self._rgb = VideoReformatter()
-        arr = self._rgb.reformat(frame, format="rgb24", threads=1).to_ndarray()
+        if _reformat_takes_threads():
+            arr = self._rgb.reformat(frame, format="rgb24", threads=1).to_ndarray()
+        else:  # PyAV < 16: sws_scale on a context without slice threads (single-threaded)
+            arr = self._rgb.reformat(frame, format="rgb24").to_ndarray()
         if arr.shape != self.shape:
             raise VideoError(
                 f"{self.path}: episode frame {index} decodes to shape {arr.shape}, but the "
