@@ -22,6 +22,31 @@ from openh_kin.errors import (
     VideoError,
 )
 
+_LAZY = {
+    "LeafReader": "openh_kin.io.lerobot",
+    "LeafWriter": "openh_kin.io.lerobot",
+    "find_leaves": "openh_kin.io.lerobot",
+    "solve_tridiagonal": "openh_kin.reconstruct",
+    "euclidean_wls": "openh_kin.reconstruct",
+    "quaternion_wls": "openh_kin.reconstruct",
+    "cv_rts_smooth": "openh_kin.smoothing",
+    "select_rts_params": "openh_kin.smoothing",
+    "get_cohort": "openh_kin.cohorts",
+    "load_splits": "openh_kin.splits",
+    "make_splits": "openh_kin.splits",
+}
+"""Public names imported on first use, so ``import openh_kin`` stays fast and torch-free."""
+
+
+def __getattr__(name: str) -> object:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'openh_kin' has no attribute {name!r}")
+    import importlib
+
+    return getattr(importlib.import_module(module), name)
+
+
 __all__ = [
     "ARMS",
     "ArmStates",
@@ -38,4 +63,5 @@ __all__ = [
     "SyncError",
     "VideoError",
     "__version__",
+    *_LAZY,
 ]
