@@ -430,6 +430,20 @@ def get_cohort(name: str) -> Cohort:
     )
 
 
+def _read_cohort_file(path: Path) -> Cohort:
+    """Parse a JSON file that defines exactly one cohort (paths relative to the file)."""
+    if not path.is_file():
+        raise DatasetNotFoundError(f"cohort file {path} does not exist")
+    try:
+        obj = json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as exc:
+        raise FormatError(f"cohort file {path} is not valid JSON: {exc}") from exc
+    parsed = _parse_registry(obj, str(path), path.resolve().parent)
+    if len(parsed) != 1:
+        raise FormatError(f"cohort file {path} holds {len(parsed)} cohorts, expected exactly one")
+    return parsed[0]
+
+
 def register_cohort(
     source: str | os.PathLike[str] | Mapping[str, Any] | Cohort, *, replace: bool = False
 ) -> Cohort:
@@ -459,19 +473,7 @@ def register_cohort(
             raise FormatError(f"register_cohort takes one cohort, found {len(parsed)}")
         cohort = parsed[0]
     else:
-        path = Path(source)
-        if not path.is_file():
-            raise DatasetNotFoundError(f"cohort file {path} does not exist")
-        try:
-            obj = json.loads(path.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as exc:
-            raise FormatError(f"cohort file {path} is not valid JSON: {exc}") from exc
-        parsed = _parse_registry(obj, str(path), path.resolve().parent)
-        if len(parsed) != 1:
-            raise FormatError(
-                f"cohort file {path} holds {len(parsed)} cohorts; register_cohort takes one"
-            )
-        cohort = parsed[0]
+        cohort = _read_cohort_file(Path(source))
     taken = cohort.name in _USER or cohort.name in _builtin()
     if taken and not replace:
         raise SplitError(
@@ -497,17 +499,7 @@ def resolve_cohort(cohort: str | os.PathLike[str] | Cohort) -> Cohort:
         return cohort
     text = os.fspath(cohort)
     if text.endswith(".json") or (os.sep in text and Path(text).is_file()):
-        path = Path(text)
-        if not path.is_file():
-            raise DatasetNotFoundError(f"cohort file {path} does not exist")
-        try:
-            obj = json.loads(path.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as exc:
-            raise FormatError(f"cohort file {path} is not valid JSON: {exc}") from exc
-        parsed = _parse_registry(obj, str(path), path.resolve().parent)
-        if len(parsed) != 1:
-            raise FormatError(f"cohort file {path} holds {len(parsed)} cohorts, expected one")
-        return parsed[0]
+        return _read_cohort_file(Path(text))
     return get_cohort(text)
 
 

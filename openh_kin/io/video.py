@@ -40,6 +40,7 @@ from __future__ import annotations
 import functools
 import math
 import os
+import weakref
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from contextlib import AbstractContextManager, ExitStack, suppress
 from dataclasses import dataclass
@@ -478,9 +479,10 @@ class VideoWriter(AbstractContextManager["VideoWriter"]):
                 self._container.mux(packet)
         except av.FFmpegError as exc:
             self._abort_quietly()
+            opts = ", ".join(f"{k}={v}" for k, v in self._options().items()) or "none"
             raise VideoError(
                 f"VideoWriter({self.path}): {self.encoder} failed on frame {self.n_frames} "
-                f"({self.width}x{self.height}, {self.pix_fmt}): {exc}"
+                f"({self.width}x{self.height}, {self.pix_fmt}; options {opts}): {exc}"
             ) from exc
         self.n_frames += 1
 
@@ -602,7 +604,26 @@ _SCAN_MARGIN_S = 1.0
 """Seconds before a window's start from which its packets are scanned (> any B-frame delay)."""
 
 _INHERITED: list[Any] = []
-"""Containers a forked child inherited from its parent: kept, never used or freed."""
+"""Decoder state a forked child inherited from its parent: kept, never used or freed."""
+
+_OPEN_READERS: weakref.WeakSet[VideoReader] = weakref.WeakSet()
+"""Readers holding an open decoder in this process (for the fork hook below)."""
+
+
+def _detach_readers_after_fork() -> None:
+    """In a forked child, park every inherited decoder in :data:`_INHERITED`.
+
+    A decoder's frame threads do not exist in the child, so freeing it there (when a reader the
+    child never uses is garbage-collected) joins threads that are not there and hangs or
+    crashes. Parked decoders are never touched; a reader used in the child reopens its file.
+    """
+    for reader in list(_OPEN_READERS):
+        reader._park_inherited()
+    _OPEN_READERS.clear()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_detach_readers_after_fork)
 
 
 @functools.cache
@@ -714,8 +735,9 @@ class VideoReader:
         if self._container is None or self._stream is None or self._pid != os.getpid():
             if self._container is not None and self._pid != os.getpid():
                 # Forked: the parent's decoder (and its threads) must not be used here, nor
-                # freed, which would join threads that do not exist in this process.
-                _INHERITED.append((self._container, self._rgb))
+                # freed, which would join threads that do not exist in this process. (The
+                # fork hook has normally parked it already.)
+                self._park_inherited()
             self._container = None
             # Our own single-threaded YUV -> RGB converter. PyAV's to_ndarray(format=...)
             # uses one per-thread swscale context with a slice-thread pool; a forked child
@@ -728,6 +750,7 @@ class VideoReader:
             if self.threads is not None:
                 ctx.thread_count = self.threads
             self._container, self._stream, self._pid = container, stream, os.getpid()
+            _OPEN_READERS.add(self)
             self._cursor = None
             self._epoch += 1
         return self._container, self._stream
@@ -1068,13 +1091,25 @@ class VideoReader:
 
     # -- lifecycle --------------------------------------------------------------------------
 
+    def _park_inherited(self) -> None:
+        """Forget a decoder opened by another process without using or freeing it."""
+        if self._container is not None:
+            _INHERITED.append((self._container, self._stream, self._rgb, self._cursor))
+        self._container = None
+        self._stream = None
+        self._rgb = None
+        self._cursor = None
+        self._pid = -1
+
     def close(self) -> None:
         """Release the decoder and file (the reader reopens on next use)."""
+        if self._container is not None and self._pid != os.getpid():
+            self._park_inherited()
+            return
         if self._container is not None:
-            if self._pid == os.getpid():
-                self._container.close()
-            else:
-                _INHERITED.append((self._container, self._rgb))
+            self._cursor = None  # finish the suspended decode before closing its container
+            self._container.close()
+        _OPEN_READERS.discard(self)
         self._container = None
         self._stream = None
         self._rgb = None

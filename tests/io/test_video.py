@@ -309,7 +309,9 @@ def test_iteration_does_not_seek_per_frame(tmp_path: Path, monkeypatch: pytest.M
 def test_v30_window_of_second_episode(tmp_path: Path, codec: str) -> None:
     path = tmp_path / "file-000.mp4"
     fps = 30
-    with VideoWriter(path, fps=fps, width=W, height=H, codec=codec, gop=4) as w:
+    # crf 20: at the default 30 the SVT-AV1 of the PyAV 15 wheels codes one hard-edged block
+    # of frame 110 as white (a coding error that plain PyAV decoding shows too)
+    with VideoWriter(path, fps=fps, width=W, height=H, codec=codec, gop=4, crf=20) as w:
         assert w.next_timestamp_s == 0.0
         for i in range(13):  # episode 0: ids 0..12
             w.write(id_frame(i))
@@ -514,7 +516,10 @@ def test_writer_argument_errors(tmp_path: Path) -> None:
 
 def test_encoder_rejecting_options_is_a_video_error(tmp_path: Path) -> None:
     path = tmp_path / "v.mp4"
-    with pytest.raises(VideoError, match=r"libsvtav1 failed on frame 0 \(64x48, yuv420p\).*crf"):
+    # the message names the options (PyAV 15's FFmpeg error text does not)
+    with pytest.raises(
+        VideoError, match=r"libsvtav1 failed on frame 0 \(64x48, yuv420p; options .*crf=100"
+    ):
         encode_video(path, [id_frame(0)] * 3, fps=30, codec="libsvtav1", crf=100)
     assert list(tmp_path.iterdir()) == []
     info = encode_video(path, [id_frame(i) for i in range(3)], fps=30, codec="libsvtav1", threads=1)
@@ -643,6 +648,44 @@ def test_reader_survives_fork(tmp_path: Path) -> None:
     assert os.waitstatus_to_exitcode(status) == 0
     assert pickle.loads(data) == [9, 1, 0, 1, 2]
     assert [frame_id(f) for f in r.read([6])] == [6]
+
+
+def test_reader_never_used_in_forked_child_is_freed_safely(tmp_path: Path) -> None:
+    # A reader the child never uses (here: one suspended mid-iteration) is garbage-collected
+    # in the child; freeing the parent's decoder there would join frame threads that do not
+    # exist (a hang with PyAV 15). The fork hook parks it instead.
+    import gc
+    import os
+    import signal
+
+    path = tmp_path / "v.mp4"
+    encode_video(path, [id_frame(i) for i in range(20)], fps=30, codec="libsvtav1")
+    idle = VideoReader(path, fps=30)
+    it = iter(idle)
+    assert [frame_id(next(it)), frame_id(next(it))] == [0, 1]
+    used = VideoReader(path, fps=30)
+    used.read([5])
+    holder = [idle, it]
+    rfd, wfd = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # child
+        code = 1
+        signal.alarm(20)
+        try:
+            holder.clear()
+            del idle, it
+            gc.collect()
+            os.write(wfd, pickle.dumps([frame_id(f) for f in used.read([9, 1])]))
+            code = 0
+        finally:
+            os._exit(code)
+    os.close(wfd)
+    with os.fdopen(rfd, "rb") as fh:
+        data = fh.read()
+    _, status = os.waitpid(pid, 0)
+    assert os.waitstatus_to_exitcode(status) == 0
+    assert pickle.loads(data) == [9, 1]
+    assert [frame_id(f) for f in holder[1]][:2] == [2, 3]  # the parent's iteration goes on
 
 
 @pytest.mark.slow
