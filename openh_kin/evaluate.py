@@ -15,7 +15,8 @@ Predictions file (HDF5, schema ``openh_kin.predictions`` version 1), one per met
 * group ``episodes/<i>`` (``i`` = ``000000``, ``000001``, ... in key order) per episode, with
   attribute ``key`` (the episode key) and datasets ``timestamp_s (T,)`` seconds,
   ``position_m (A, T, 3)`` metres, ``quat_xyzw (A, T, 4)`` and ``jaw_rad (A, T)`` radians,
-  arms in ``ARMS`` order. ``NaN`` marks a frame the method did not predict.
+  arms in ``ARMS`` order. ``NaN`` marks a frame the method did not predict; where the
+  reference is usable that is an error unless ``allow_missing`` (see :func:`evaluate`).
 
 Predictions use the reference's frames: the same ``T`` and timestamps (checked, within
 ``time_tol_s``); the reference's intervals apply to both.
@@ -306,6 +307,35 @@ class MethodResult:
         out["map"] = self.segmentation.map if self.segmentation is not None else math.nan
         return out
 
+    def coverage(self, metric: str) -> dict[str, int]:
+        """How ``metric`` was scored, as counts.
+
+        ``n_reference_defined`` (episodes the reference defines), ``n_scored``,
+        ``n_prediction_undefined`` (left out: this method's prediction is undefined there) and
+        ``frames_missing`` (reference frames excluded: prediction missing); the last two are 0
+        for a complete prediction.
+        """
+        src: Any
+        if metric in StateErrors.METRICS:
+            src = self.state
+        elif metric in MotionErrors.METRICS:
+            src = self.motion
+        else:
+            raise KeyError(metric)
+        return {
+            "n_reference_defined": src.n_reference_defined(metric),
+            "n_scored": src.n_scored(metric),
+            "n_prediction_undefined": src.n_prediction_undefined(metric),
+            "frames_missing": src.n_frames_missing(metric),
+        }
+
+    def incomplete(self, metric: str) -> bool:
+        """Whether this method's ``metric`` covers less than the reference defines."""
+        if metric not in (*StateErrors.METRICS, *MotionErrors.METRICS):
+            return False
+        c = self.coverage(metric)
+        return c["n_prediction_undefined"] > 0 or c["frames_missing"] > 0
+
     def episode_values(self, metric: str) -> FloatArray:
         """``(E,)`` per-episode values of ``metric`` (``nan`` where excluded)."""
         if metric in StateErrors.METRICS:
@@ -411,6 +441,9 @@ class EvaluationReport:
                 "n_prediction_undefined": {
                     k: int(v.sum()) for k, v in m.motion.prediction_undefined.items()
                 },
+                "coverage": {
+                    k: m.coverage(k) for k in (*StateErrors.METRICS, *MotionErrors.METRICS)
+                },
                 "segmentation": (
                     _clean(m.segmentation.to_dict()) if m.segmentation is not None else None
                 ),
@@ -472,8 +505,18 @@ def evaluate(
     calibration_s: float = CALIBRATION_S,
     min_frames: int = LDJ_MIN_FRAMES,
     ldj_combine: str = "duration_weighted",
+    allow_missing: bool = False,
+    sources: Mapping[str, str] | None = None,
 ) -> EvaluationReport:
     """Evaluate each method's reconstructions against the references.
+
+    What is scored (reference indicators, reference-defined episodes and arms, segmentation
+    frames) depends on the references only, identically for every method. A prediction with a
+    missing frame (NaN position, quaternion or jaw, or a zero quaternion, where the reference
+    is valid and finite) is an error unless ``allow_missing``; with it, such frames are left
+    out of that method's metrics, counted per method and column (``StateErrors`` /
+    ``MotionErrors`` ``frames_missing``, ``prediction_undefined``) and marked ``†`` (and never
+    bold) in :func:`render_markdown`.
 
     Args:
         references: Recorded test trajectories.
@@ -489,10 +532,24 @@ def evaluate(
         min_frames: LDJ minimum interval length.
         ldj_combine: LDJ interval combination (see
             :func:`~openh_kin.metrics.log_dimensionless_jerk`).
+        allow_missing: Score predictions with missing frames on their predicted frames.
+        sources: Optional ``{method: file}`` named in the missing-frames error.
 
     Returns:
         :class:`EvaluationReport`.
+
+    Raises:
+        FormatError: A method is missing frames and ``allow_missing`` is false (the message
+            names the method and file, the episode, the arm and the frame count).
     """
+    from openh_kin.metrics import check_no_missing_predictions
+
+    if not allow_missing:
+        for name, preds in methods.items():
+            src = (sources or {}).get(name)
+            check_no_missing_predictions(
+                preds, references, method=f"{name} ({src})" if src else name
+            )
     keys = tuple(r.key for r in references)
     grp = tuple(groups) if groups is not None else tuple("all" for _ in keys)
     if len(grp) != len(keys):
@@ -515,7 +572,7 @@ def evaluate(
         ceiling = segmentation_scores(rp, rr, interval_ids=riv)
     results: dict[str, MethodResult] = {}
     for name, preds in methods.items():
-        st = state_errors(preds, references, calibration_s=calibration_s)
+        st = state_errors(preds, references, calibration_s=calibration_s, allow_missing=True)
         mo = motion_errors(
             preds,
             references,
@@ -523,6 +580,7 @@ def evaluate(
             hysteresis_rad=hyst,
             min_frames=min_frames,
             combine=ldj_combine,
+            allow_missing=True,  # checked above, with the method's name
         )
         res = MethodResult(name, st, mo)
         if segmenter is not None and ref_labels is not None:
@@ -566,6 +624,7 @@ def evaluate(
         "calibration_s": calibration_s,
         "ldj_min_frames": min_frames,
         "ldj_combine": ldj_combine,
+        "allow_missing": allow_missing,
         "motion_thresholds": segmenter.thresholds.to_dict() if segmenter is not None else None,
     }
     return EvaluationReport(keys, grp, results, params, ceiling)
@@ -596,9 +655,19 @@ def _table(
     report: EvaluationReport, columns: Sequence[tuple[str, str, str, int]], first: str
 ) -> list[str]:
     vals = {n: m.summary() for n, m in report.methods.items()}
+    # a value that covers less than the reference defines (missing predictions) is marked and
+    # never ranked, so a method cannot win a column by skipping frames
+    partial = {
+        n: {metric for metric, *_ in columns if m.incomplete(metric)}
+        for n, m in report.methods.items()
+    }
     best: dict[str, float] = {}
     for metric, *_ in columns:
-        finite = [v[metric] for v in vals.values() if math.isfinite(v[metric])]
+        finite = [
+            v[metric]
+            for n, v in vals.items()
+            if math.isfinite(v[metric]) and metric not in partial[n]
+        ]
         if finite:
             best[metric] = max(finite) if metric == "map" else min(finite)
     head = [first] + [f"{h} {'↑' if m == 'map' else '↓'}" for m, h, _, _ in columns]
@@ -612,7 +681,9 @@ def _table(
         cells = [name]
         for metric, _, _, dec in columns:
             s = _fmt(v[metric], dec)
-            if (
+            if metric in partial[name]:
+                s += " †"
+            elif (
                 metric in best
                 and math.isfinite(v[metric])
                 and round(v[metric], dec) == round(best[metric], dec)
@@ -645,6 +716,23 @@ def render_markdown(report: EvaluationReport, *, title: str = "") -> str:
                 f"{name}: {m.state.n_excluded} of {n} episodes excluded from the state metrics "
                 "(empty calibration or scoring interval)."
             )
+        rig = m.state.reference_defined["rigid_cm"]
+        short = int((m.state.reference_defined["calibrated_cm"] & ~rig).sum())
+        if short:
+            notes.append(
+                f"{name}: {short} episode arms have fewer than 3 scoring frames and are left out "
+                "of the rigid metric (degenerate Kabsch fit)."
+            )
+        for metric, header, *_ in (*STATE_COLUMNS, *DOWNSTREAM_COLUMNS[:3]):
+            if m.incomplete(metric):
+                c = m.coverage(metric)
+                notes.append(
+                    f"† {name}, {header}: scored on {c['n_scored']} of "
+                    f"{c['n_reference_defined']} reference-defined episodes "
+                    f"({c['n_prediction_undefined']} left out: prediction undefined); "
+                    f"{c['frames_missing']} reference frames excluded (prediction missing, "
+                    "--allow-missing). Not ranked."
+                )
         rd = {k: int(v.sum()) for k, v in m.motion.reference_defined.items()}
         pu = {k: int(v.sum()) for k, v in m.motion.prediction_undefined.items()}
         notes.append(
@@ -730,17 +818,36 @@ def write_tidy_csv(
 def write_summary_csv(
     report: EvaluationReport, path: str | os.PathLike[str], *, force: bool = False
 ) -> Path:
-    """Write one row per method with every table value (atomic)."""
+    """Write one row per method with every table value (atomic).
+
+    After the values: ``n_scored_<metric>`` (episodes scored) and ``frames_missing_<metric>``
+    (reference frames excluded for missing predictions) per error column.
+    """
     from openh_kin.files import atomic_write_text
 
     cols = [c[0] for c in (*STATE_COLUMNS, *DOWNSTREAM_COLUMNS)]
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["method", "n_episodes", *cols])
+    counted = [c for c in cols if c != "map"]
+    w.writerow(
+        [
+            "method",
+            "n_episodes",
+            *cols,
+            *(f"n_scored_{c}" for c in counted),
+            *(f"frames_missing_{c}" for c in counted),
+        ]
+    )
     for name, m in report.methods.items():
         s = m.summary()
         w.writerow(
-            [name, len(report.keys), *("" if not math.isfinite(s[c]) else repr(s[c]) for c in cols)]
+            [
+                name,
+                len(report.keys),
+                *("" if not math.isfinite(s[c]) else repr(s[c]) for c in cols),
+                *(m.coverage(c)["n_scored"] for c in counted),
+                *(m.coverage(c)["frames_missing"] for c in counted),
+            ]
         )
     return atomic_write_text(path, buf.getvalue(), force=force)
 

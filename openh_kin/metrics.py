@@ -39,18 +39,22 @@ __all__ = [
     "CALIBRATION_S",
     "DEFAULT_HYSTERESIS_RAD",
     "LDJ_MIN_FRAMES",
+    "RIGID_MIN_FRAMES",
     "MotionErrors",
     "MotionIndicators",
     "StateErrors",
     "Trajectory",
     "calibrated_mae_cm",
     "calibration_masks",
+    "check_no_missing_predictions",
     "jaw_closures",
     "jaw_mae_deg",
     "jaw_threshold_from_training",
+    "jaw_threshold_from_trajectories",
     "kabsch",
     "log_dimensionless_jerk",
     "mean_speed_m_s",
+    "missing_prediction_frames",
     "motion_errors",
     "motion_indicators",
     "orientation_error_deg",
@@ -69,6 +73,16 @@ CALIBRATION_S = 1.0
 
 LDJ_MIN_FRAMES = 8
 """Continuous intervals shorter than this are skipped by LDJ (paper: "at least eight frames")."""
+
+RIGID_MIN_FRAMES = 3
+"""Fewest scoring frames for the rigid metric.
+
+With one or two point pairs (or collinear ones) the Kabsch fit is degenerate: one frame always
+scores exactly 0 cm and two score only their distance mismatch, so a short scoring interval
+would look perfect. Arms with fewer scoring frames are excluded from the rigid column. With
+three or more collinear frames the rotation about their line is not unique, but the minimum
+error, which is what is reported, is.
+"""
 
 DEFAULT_HYSTERESIS_RAD = math.radians(2.0)
 """Half-width of the jaw-closure hysteresis band (2 degrees); see :func:`jaw_closures`."""
@@ -234,7 +248,10 @@ def rigid_mae_cm(pred_m: ArrayLike, ref_m: ArrayLike, scoring_mask: ArrayLike) -
         scoring_mask: ``(T,)`` bool, the scoring interval ``S``.
 
     Returns:
-        MAE in centimetres; ``nan`` when no scoring frame has finite prediction and reference.
+        MAE in centimetres; ``nan`` when fewer than :data:`RIGID_MIN_FRAMES` (3) scoring frames
+        have finite prediction and reference (with one or two, the fit is degenerate: one frame
+        scores exactly 0). With collinear frames the rotation is not unique; the minimum error
+        returned is.
 
     Raises:
         FormatError: Shapes do not match.
@@ -243,7 +260,7 @@ def rigid_mae_cm(pred_m: ArrayLike, ref_m: ArrayLike, scoring_mask: ArrayLike) -
     r = _as_float(ref_m, (3,), "ref_m")
     _same_length(p.shape[0], ref_m=r)
     s = _as_mask(scoring_mask, p.shape[0], "scoring_mask") & _finite_rows(p) & _finite_rows(r)
-    if not s.any():
+    if int(s.sum()) < RIGID_MIN_FRAMES:
         return math.nan
     rot, t = _kabsch_batch(p[None, s], r[None, s], np.ones((1, int(s.sum()))))
     aligned = p[s] @ rot[0].T + t[0]
@@ -696,6 +713,26 @@ def jaw_threshold_from_training(
     return float(0.5 * (lo + hi))
 
 
+def jaw_threshold_from_trajectories(
+    trajectories: Sequence[Trajectory],
+    *,
+    low_quantile: float = 0.05,
+    high_quantile: float = 0.95,
+) -> float:
+    """:func:`jaw_threshold_from_training` over every valid frame with a finite jaw angle.
+
+    The one definition of the training frames behind the closure threshold: both arms of every
+    trajectory, frames where ``valid`` is true and the jaw angle is finite (position and
+    timestamp do not matter). ``MotionThresholds.from_training`` and ``openh-kin evaluate
+    --no-segmentation`` both use it, so the threshold does not depend on that flag.
+
+    Raises:
+        FormatError: No such frame.
+    """
+    jaws = [np.asarray(tr.jaw_rad[tr.valid], dtype=np.float64) for tr in trajectories]
+    return jaw_threshold_from_training(jaws, low_quantile=low_quantile, high_quantile=high_quantile)
+
+
 # ---------------------------------------------------------------------------------------------
 # batched, both arms: trajectories, state errors, motion indicators and their errors
 # ---------------------------------------------------------------------------------------------
@@ -829,11 +866,27 @@ def _cat(trajs: Sequence[Trajectory], attr: str, tail: tuple[int, ...]) -> Float
 class StateErrors:
     """Per-episode, per-arm state errors; ``nan`` where undefined.
 
+    Which arms and episodes are scored is decided by the reference alone, identically for every
+    method; a prediction can only lose frames or episodes, and every loss is counted here.
+
     Attributes:
         keys: ``(E,)`` episode keys.
-        rigid_cm, calibrated_cm, orientation_deg, jaw_deg: ``(E, A)``.
-        included: ``(E,)`` bool: the episode has non-empty calibration and scoring intervals
-            (paper: "State metrics require nonempty calibration and scoring intervals").
+        rigid_cm, calibrated_cm, orientation_deg, jaw_deg: ``(E, A)``; ``nan`` where the
+            reference does not define the metric or the prediction has no frame to score.
+        included: ``(E,)`` bool: the reference has an arm with non-empty calibration and scoring
+            intervals (paper: "State metrics require nonempty calibration and scoring
+            intervals").
+        reference_defined: ``{metric: (E, A) bool}``: the reference defines the metric on this
+            arm (the arm has reference frames in ``C`` and ``S``; the rigid metric also needs
+            at least :data:`RIGID_MIN_FRAMES` scoring frames).
+        prediction_undefined: ``{metric: (E,) bool}``: a reference-defined episode where the
+            prediction leaves the metric undefined on a reference-defined arm (every frame it
+            needs is missing); such episodes are left out of :meth:`mean` and counted.
+        frames_scored: ``{metric: (E, A) int}``: scoring frames that entered the metric.
+        frames_missing: ``{metric: (E, A) int}``: reference-usable frames of the metric's
+            intervals (``S``; ``C`` and ``S`` for ``calibrated_cm``) on reference-defined arms
+            where the prediction is missing (non-finite, zero quaternion, or invalid). Always
+            0 unless the errors were computed with ``allow_missing=True``.
     """
 
     keys: tuple[str, ...]
@@ -842,24 +895,50 @@ class StateErrors:
     orientation_deg: FloatArray
     jaw_deg: FloatArray
     included: BoolArray
+    reference_defined: dict[str, BoolArray]
+    prediction_undefined: dict[str, BoolArray]
+    frames_scored: dict[str, IntArray]
+    frames_missing: dict[str, IntArray]
 
     METRICS = ("rigid_cm", "calibrated_cm", "orientation_deg", "jaw_deg")
 
     def episode(self, metric: str) -> FloatArray:
-        """``(E,)`` arm mean of ``metric`` (arms where defined); ``nan`` for excluded episodes."""
-        v = getattr(self, metric)
-        return _nanmean_rows(np.where(self.included[:, None], v, np.nan))
+        """``(E,)`` mean of ``metric`` over the reference-defined arms.
+
+        ``nan`` for an episode the reference does not define, or where the prediction leaves a
+        reference-defined arm undefined (:attr:`prediction_undefined`).
+        """
+        v = np.where(self.reference_defined[metric], getattr(self, metric), np.nan)
+        out = _nanmean_rows(v)
+        out[self.prediction_undefined[metric]] = np.nan
+        return out
 
     def mean(self, metric: str) -> float:
-        """Mean over included episodes of the arm-averaged ``metric`` (paper's aggregation)."""
+        """Mean over scored episodes of the arm-averaged ``metric`` (paper's aggregation)."""
         e = self.episode(metric)
         e = e[np.isfinite(e)]
         return float(e.mean()) if e.size else math.nan
 
     @property
     def n_excluded(self) -> int:
-        """Episodes without a non-empty calibration and scoring interval."""
+        """Episodes without a non-empty calibration and scoring interval (reference)."""
         return int((~self.included).sum())
+
+    def n_reference_defined(self, metric: str) -> int:
+        """Episodes where the reference defines ``metric`` on at least one arm."""
+        return int(self.reference_defined[metric].any(axis=1).sum())
+
+    def n_scored(self, metric: str) -> int:
+        """Episodes that enter :meth:`mean`."""
+        return int(np.isfinite(self.episode(metric)).sum())
+
+    def n_prediction_undefined(self, metric: str) -> int:
+        """Reference-defined episodes left out because the prediction is undefined there."""
+        return int(self.prediction_undefined[metric].sum())
+
+    def n_frames_missing(self, metric: str) -> int:
+        """Reference-usable frames excluded because the prediction is missing."""
+        return int(self.frames_missing[metric].sum())
 
 
 def _nanmean_rows(v: FloatArray) -> FloatArray:
@@ -871,33 +950,114 @@ def _nanmean_rows(v: FloatArray) -> FloatArray:
     return out
 
 
+def _prediction_ok(p: Trajectory) -> tuple[BoolArray, BoolArray, BoolArray]:
+    """``(A, T)`` masks of frames where the prediction has a position, orientation and jaw."""
+    nq = np.linalg.norm(p.quat_xyzw, axis=-1)
+    pos = p.valid & np.all(np.isfinite(p.position_m), axis=-1)
+    ori = p.valid & np.isfinite(nq) & (nq > 1e-12)
+    jaw = p.valid & np.isfinite(p.jaw_rad)
+    return pos, ori, jaw
+
+
+def missing_prediction_frames(preds: Sequence[Trajectory], refs: Sequence[Trajectory]) -> IntArray:
+    """``(E, A)`` count of frames the reference can score but the prediction lacks.
+
+    A frame is missing when the reference frame is valid and finite
+    (:meth:`Trajectory.frame_ok`) and the prediction's position, quaternion (non-finite or
+    zero norm) or jaw is unusable there, or the prediction marks it invalid.
+
+    Raises:
+        FormatError: Predictions and references do not pair up.
+    """
+    _check_pairs(preds, refs)
+    out = np.zeros((len(refs), len(ARMS)), dtype=np.int64)
+    for i, (p, r) in enumerate(zip(preds, refs, strict=True)):
+        pos, ori, jaw = _prediction_ok(p)
+        out[i] = (r.frame_ok() & ~(pos & ori & jaw)).sum(axis=1)
+    return out
+
+
+def check_no_missing_predictions(
+    preds: Sequence[Trajectory], refs: Sequence[Trajectory], *, method: str = "prediction"
+) -> None:
+    """Raise unless every frame the reference can score has a prediction.
+
+    Raises:
+        FormatError: Naming the method, the first episode and arm with missing frames, how many
+            frames are missing there and in total, and the ``allow_missing`` opt-in.
+    """
+    miss = missing_prediction_frames(preds, refs)
+    if not miss.any():
+        return
+    i, a = (int(x) for x in np.argwhere(miss > 0)[0])
+    usable = int(refs[i].frame_ok()[a].sum())
+    n_bad = int((miss > 0).sum())
+    raise FormatError(
+        f"{method}: episode {refs[i].key} arm {ARMS[a]}: {int(miss[i, a])} of {usable} "
+        f"reference frames have no prediction (NaN position, quaternion or jaw); "
+        f"{int(miss.sum())} frames over {n_bad} episode arms in all. Predict every frame, or "
+        "pass allow_missing=True (openh-kin evaluate --allow-missing) to score the predicted "
+        "frames only; the exclusions are then counted and shown per method and column"
+    )
+
+
 def state_errors(
     preds: Sequence[Trajectory],
     refs: Sequence[Trajectory],
     *,
     calibration_s: float = CALIBRATION_S,
+    allow_missing: bool = False,
 ) -> StateErrors:
     """Rigid, calibrated, orientation and jaw errors of every episode and arm, vectorised.
 
-    Frames count where the reference is valid and finite and the prediction is finite. An
-    episode is included when its calibration interval ``C`` and scoring interval ``S`` (by
-    timestamp) each hold at least one such frame for some arm; an arm without one is ``nan``.
+    The reference alone decides what is scored: an **arm** is reference-defined when the
+    reference has valid, finite frames in both its calibration interval ``C`` and scoring
+    interval ``S`` (by timestamp); the rigid metric also needs at least
+    :data:`RIGID_MIN_FRAMES` such scoring frames (fewer make the Kabsch fit degenerate). An
+    **episode** is included when at least one arm is reference-defined.
+
+    Missing predictions (a reference-usable frame where the prediction's position, quaternion or
+    jaw is non-finite, the quaternion is zero, or the prediction is invalid) raise unless
+    ``allow_missing``; with it, those frames leave the metric that needs them, are counted in
+    :attr:`StateErrors.frames_missing`, and an arm left with no frame to score makes the episode
+    :attr:`StateErrors.prediction_undefined` for that metric.
 
     Args:
         preds: Reconstructions, one per reference, same frames.
         refs: Recorded trajectories.
         calibration_s: Calibration interval length (paper: 1 s).
+        allow_missing: Score the predicted frames only instead of raising.
 
     Returns:
         :class:`StateErrors` with ``(E, A)`` arrays.
+
+    Raises:
+        FormatError: Pairs do not match, or a prediction is missing frames and
+            ``allow_missing`` is false.
     """
     _check_pairs(preds, refs)
+    if not allow_missing:
+        check_no_missing_predictions(preds, refs)
     a = len(ARMS)
     e = len(refs)
     keys = tuple(r.key for r in refs)
+    metrics = StateErrors.METRICS
     if e == 0:
         z = np.zeros((0, a))
-        return StateErrors(keys, z, z, z, z, np.zeros(0, dtype=bool))
+        zb = np.zeros((0, a), dtype=bool)
+        zi = np.zeros((0, a), dtype=np.int64)
+        return StateErrors(
+            keys,
+            z,
+            z,
+            z,
+            z,
+            np.zeros(0, dtype=bool),
+            {m: zb for m in metrics},
+            {m: np.zeros(0, dtype=bool) for m in metrics},
+            {m: zi for m in metrics},
+            {m: zi for m in metrics},
+        )
     t_max = max(r.n_frames for r in refs)
     b = e * a
     shape = (b, t_max)
@@ -909,6 +1069,9 @@ def state_errors(
     rj = np.zeros(shape)
     ok = np.zeros(shape, dtype=bool)
     cal = np.zeros(shape, dtype=bool)
+    p_pos = np.zeros(shape, dtype=bool)
+    p_ori = np.zeros(shape, dtype=bool)
+    p_jaw = np.zeros(shape, dtype=bool)
     for i, (p, r) in enumerate(zip(preds, refs, strict=True)):
         n = r.n_frames
         sl = slice(i * a, (i + 1) * a)
@@ -919,11 +1082,21 @@ def state_errors(
         pj[sl, :n] = p.jaw_rad
         rj[sl, :n] = r.jaw_rad
         ok[sl, :n] = r.frame_ok()
+        p_pos[sl, :n], p_ori[sl, :n], p_jaw[sl, :n] = _prediction_ok(p)
         if n:
             cal[sl, :n] = (r.timestamp_s < r.timestamp_s[0] + calibration_s)[None, :]
-    # an arm is scored when the reference has frames in both C and S (paper)
+    # --- the reference alone: which arms define which metric (paper: nonempty C and S)
+    rq_n = np.linalg.norm(rq, axis=-1)
+    ref_ori = ok & (rq_n > 1e-12)
     arm_in = (ok & cal).any(axis=1) & (ok & ~cal).any(axis=1)
-    pos_ok = ok & np.all(np.isfinite(pp), axis=-1)
+    ref_def = {
+        "rigid_cm": arm_in & ((ok & ~cal).sum(axis=1) >= RIGID_MIN_FRAMES),
+        "calibrated_cm": arm_in,
+        "orientation_deg": arm_in & (ref_ori & ~cal).any(axis=1),
+        "jaw_deg": arm_in,
+    }
+    # --- the frames each metric scores: reference usable and prediction present
+    pos_ok = ok & p_pos
     pp = np.where(pos_ok[..., None], pp, 0.0)
     rp = np.where(pos_ok[..., None], rp, 0.0)
     c_mask = pos_ok & cal
@@ -935,27 +1108,45 @@ def state_errors(
     aligned = np.einsum("bij,btj->bti", rot, pp) + tr[:, None, :]
     abs_r = np.where(s_mask[..., None], np.abs(aligned - rp), 0.0).sum(axis=(1, 2))
     rigid = np.full(b, np.nan)
-    sel = arm_in & (n_s > 0)
+    sel = ref_def["rigid_cm"] & (n_s >= RIGID_MIN_FRAMES)
     rigid[sel] = 100.0 * abs_r[sel] / (3.0 * n_s[sel])
     # calibrated: subtract the mean prediction residual on C
     off = np.where(c_mask[..., None], pp - rp, 0.0).sum(axis=1) / np.maximum(n_c, 1)[:, None]
     abs_c = np.where(s_mask[..., None], np.abs(pp - off[:, None, :] - rp), 0.0).sum(axis=(1, 2))
     calib = np.full(b, np.nan)
-    sel = arm_in & (n_s > 0) & (n_c > 0)
+    sel = ref_def["calibrated_cm"] & (n_s > 0) & (n_c > 0)
     calib[sel] = 100.0 * abs_c[sel] / (3.0 * n_s[sel])
     # orientation and jaw on S, independent of position alignment
     oe = _orientation_error_deg(pq, rq)
-    o_mask = ok & ~cal & np.isfinite(oe)
+    o_mask = ref_ori & p_ori & ~cal
     n_o = o_mask.sum(axis=1)
     orient = np.full(b, np.nan)
-    sel = arm_in & (n_o > 0)
+    sel = ref_def["orientation_deg"] & (n_o > 0)
     orient[sel] = np.where(o_mask, oe, 0.0).sum(axis=1)[sel] / n_o[sel]
-    j_mask = ok & ~cal & np.isfinite(pj)
+    j_mask = ok & p_jaw & ~cal
     n_j = j_mask.sum(axis=1)
     jaw = np.full(b, np.nan)
     jsum = np.where(j_mask, np.abs(np.where(j_mask, pj - rj, 0.0)), 0.0).sum(axis=1)
-    sel = arm_in & (n_j > 0)
+    sel = ref_def["jaw_deg"] & (n_j > 0)
     jaw[sel] = np.degrees(jsum[sel] / n_j[sel])
+    values = {"rigid_cm": rigid, "calibrated_cm": calib, "orientation_deg": orient, "jaw_deg": jaw}
+    scored = {"rigid_cm": n_s, "calibrated_cm": n_s, "orientation_deg": n_o, "jaw_deg": n_j}
+    missing = {
+        "rigid_cm": ok & ~cal & ~p_pos,
+        "calibrated_cm": ok & ~p_pos,
+        "orientation_deg": ref_ori & ~cal & ~p_ori,
+        "jaw_deg": ok & ~cal & ~p_jaw,
+    }
+    pred_undef: dict[str, BoolArray] = {}
+    n_scored: dict[str, IntArray] = {}
+    n_missing: dict[str, IntArray] = {}
+    for m in metrics:
+        rd = ref_def[m]
+        pred_undef[m] = np.asarray(
+            (rd & ~np.isfinite(values[m])).reshape(e, a).any(axis=1), dtype=bool
+        )
+        n_scored[m] = np.where(rd, scored[m], 0).reshape(e, a).astype(np.int64)
+        n_missing[m] = np.where(rd, missing[m].sum(axis=1), 0).reshape(e, a).astype(np.int64)
     included = np.asarray(arm_in.reshape(e, a).any(axis=1), dtype=bool)
     return StateErrors(
         keys=keys,
@@ -964,6 +1155,10 @@ def state_errors(
         orientation_deg=orient.reshape(e, a),
         jaw_deg=jaw.reshape(e, a),
         included=included,
+        reference_defined={m: v.reshape(e, a) for m, v in ref_def.items()},
+        prediction_undefined=pred_undef,
+        frames_scored=n_scored,
+        frames_missing=n_missing,
     )
 
 
@@ -1004,8 +1199,9 @@ def motion_indicators(
     Args:
         trajs: Trajectories.
         jaw_threshold_rad: Training-derived closure threshold.
-        frame_masks: Optional ``(A, T)`` masks per trajectory of the frames to use (the
-            comparison uses one mask for prediction and reference); default every valid frame.
+        frame_masks: Optional ``(A, T)`` masks per trajectory of the frames to use
+            (:func:`motion_errors` passes the reference's valid, finite frames); default every
+            valid frame.
         hysteresis_rad: Closure hysteresis, see :func:`jaw_closures`.
         min_frames: Shortest LDJ interval, see :func:`log_dimensionless_jerk`.
         combine: LDJ interval combination, see :func:`log_dimensionless_jerk`.
@@ -1074,6 +1270,9 @@ def motion_indicators(
 class MotionErrors:
     """Per-episode absolute errors of the arm-averaged motion indicators.
 
+    The reference indicators and the reference-defined episodes come from the reference alone
+    (every valid, finite reference frame), identically for every method.
+
     Attributes:
         keys: ``(E,)`` episode keys.
         path_cm, speed_cm_s, ldj, closures: ``(E,)`` ``|mean_a x^_a - mean_a x_a|`` over the arms
@@ -1082,6 +1281,10 @@ class MotionErrors:
             those arms.
         reference_defined: ``{indicator: (E,) bool}``.
         prediction_undefined: ``{indicator: (E,) bool}``: reference-defined, prediction not.
+        frames_missing: ``{indicator: (E, A) int}``: valid, finite reference frames where the
+            prediction lacks what the indicator needs (position for path, speed and LDJ; jaw
+            for closures); they are left out of the prediction's indicator only (0 unless
+            computed with ``allow_missing=True``).
         reference, prediction: The indicators themselves.
     """
 
@@ -1092,6 +1295,7 @@ class MotionErrors:
     closures: FloatArray
     reference_defined: dict[str, BoolArray]
     prediction_undefined: dict[str, BoolArray]
+    frames_missing: dict[str, IntArray]
     reference: MotionIndicators
     prediction: MotionIndicators
 
@@ -1103,6 +1307,22 @@ class MotionErrors:
         v = v[np.isfinite(v)]
         return float(v.mean()) if v.size else math.nan
 
+    def n_reference_defined(self, metric: str) -> int:
+        """Episodes where the reference defines ``metric`` (the same for every method)."""
+        return int(self.reference_defined[metric].sum())
+
+    def n_scored(self, metric: str) -> int:
+        """Episodes that enter :meth:`mean`."""
+        return int(np.isfinite(getattr(self, metric)).sum())
+
+    def n_prediction_undefined(self, metric: str) -> int:
+        """Reference-defined episodes left out because the prediction is undefined there."""
+        return int(self.prediction_undefined[metric].sum())
+
+    def n_frames_missing(self, metric: str) -> int:
+        """Reference frames left out of this method's indicator (prediction missing)."""
+        return int(self.frames_missing[metric].sum())
+
 
 def motion_errors(
     preds: Sequence[Trajectory],
@@ -1112,25 +1332,40 @@ def motion_errors(
     hysteresis_rad: float = DEFAULT_HYSTERESIS_RAD,
     min_frames: int = LDJ_MIN_FRAMES,
     combine: str = "duration_weighted",
+    allow_missing: bool = False,
 ) -> MotionErrors:
     """Episode errors of path length (cm), mean speed (cm/s), LDJ and closure count.
 
-    Prediction and reference use one frame set: frames where the reference is valid and finite
-    and the prediction is finite, inside the reference's intervals (paper: "using the same
-    intervals and arm aggregation"). Per episode, each indicator is averaged over the arms
-    where the reference defines it, for prediction and reference alike, and the absolute
-    difference is the episode's error (path length and speed converted to cm).
+    The reference indicators use every frame where the reference is valid and finite, inside
+    its intervals, whatever the prediction (paper: "LDJ errors use the same reference-defined
+    episodes for all methods"). The prediction is evaluated on the same timestamps and
+    intervals, on the same frames (paper: "using the same intervals and arm aggregation").
+    Per episode, each indicator is averaged over the arms where the reference defines it, for
+    prediction and reference alike, and the absolute difference is the episode's error (path
+    length and speed converted to cm).
+
+    Missing predictions (see :func:`missing_prediction_frames`) raise unless
+    ``allow_missing``; with it, a missing frame leaves the prediction's indicator only (it opens
+    a gap there, so the prediction's path, speed, LDJ and closures cover less than the
+    reference's) and is counted in :attr:`MotionErrors.frames_missing`.
+
+    Raises:
+        FormatError: Pairs do not match, timestamps do not increase inside an interval, or a
+            prediction is missing frames and ``allow_missing`` is false.
     """
     _check_pairs(preds, refs)
-    masks = []
-    for p, r in zip(preds, refs, strict=True):
-        pf = (
-            np.all(np.isfinite(p.position_m), axis=-1)
-            & np.all(np.isfinite(p.quat_xyzw), axis=-1)
-            & np.isfinite(p.jaw_rad)
-            & p.valid
-        )
-        masks.append(r.frame_ok() & pf)
+    if not allow_missing:
+        check_no_missing_predictions(preds, refs)
+    ref_masks = [r.frame_ok() for r in refs]
+    pred_masks = []
+    miss_pos = []
+    miss_jaw = []
+    for p, rm in zip(preds, ref_masks, strict=True):
+        pos, _, jaw = _prediction_ok(p)
+        # position and jaw are checked per indicator inside motion_indicators
+        pred_masks.append(rm & p.valid)
+        miss_pos.append((rm & ~pos).sum(axis=1))
+        miss_jaw.append((rm & ~jaw).sum(axis=1))
     # the prediction is evaluated on the reference's timestamps and intervals
     preds_on_ref = [
         Trajectory(
@@ -1145,16 +1380,19 @@ def motion_errors(
         for p, r in zip(preds, refs, strict=True)
     ]
     kw: dict[str, Any] = {
-        "frame_masks": masks,
         "hysteresis_rad": hysteresis_rad,
         "min_frames": min_frames,
         "combine": combine,
     }
-    ri = motion_indicators(refs, jaw_threshold_rad, **kw)
-    pi = motion_indicators(preds_on_ref, jaw_threshold_rad, **kw)
+    ri = motion_indicators(refs, jaw_threshold_rad, frame_masks=ref_masks, **kw)
+    pi = motion_indicators(preds_on_ref, jaw_threshold_rad, frame_masks=pred_masks, **kw)
+    a = len(ARMS)
+    mp = np.asarray(miss_pos, dtype=np.int64).reshape(-1, a)
+    mj = np.asarray(miss_jaw, dtype=np.int64).reshape(-1, a)
     out: dict[str, FloatArray] = {}
     ref_def: dict[str, BoolArray] = {}
     pred_undef: dict[str, BoolArray] = {}
+    missing: dict[str, IntArray] = {}
     for name, attr, scale in (
         ("path_cm", "path_m", 100.0),
         ("speed_cm_s", "speed_m_s", 100.0),
@@ -1166,7 +1404,8 @@ def motion_errors(
         # path length is defined when the arm has a motion pair (then the speed is finite)
         arm_def = np.isfinite(ri.speed_m_s) if name == "path_cm" else np.isfinite(rv)
         rd = np.asarray(arm_def.any(axis=1), dtype=bool)
-        bad = np.asarray((arm_def & ~np.isfinite(pv)).any(axis=1) & rd, dtype=bool)
+        pv_def = np.isfinite(pi.speed_m_s) if name == "path_cm" else np.isfinite(pv)
+        bad = np.asarray((arm_def & ~pv_def).any(axis=1) & rd, dtype=bool)
         n = np.maximum(arm_def.sum(axis=1), 1)
         rmean = np.where(arm_def, rv, 0.0).sum(axis=1) / n
         pmean = np.where(arm_def & np.isfinite(pv), pv, 0.0).sum(axis=1) / n
@@ -1174,6 +1413,8 @@ def motion_errors(
         out[name] = err
         ref_def[name] = rd
         pred_undef[name] = bad
+        m = mj if name == "closures" else mp
+        missing[name] = np.where(arm_def, m, 0).astype(np.int64)
     return MotionErrors(
         keys=ri.keys,
         path_cm=out["path_cm"],
@@ -1182,6 +1423,7 @@ def motion_errors(
         closures=out["closures"],
         reference_defined=ref_def,
         prediction_undefined=pred_undef,
+        frames_missing=missing,
         reference=ri,
         prediction=pi,
     )

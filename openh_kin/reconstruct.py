@@ -33,6 +33,7 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
+from numpy.typing import ArrayLike
 
 from openh_kin import quaternion as quat
 from openh_kin.errors import SolverError
@@ -594,6 +595,23 @@ def _as_batch_scalar(x: float | torch.Tensor, like: torch.Tensor, name: str) -> 
     return _as_tensor(x, like)[..., None]
 
 
+def _incr_scale(x: float | ArrayLike | torch.Tensor, like: torch.Tensor, k: int) -> torch.Tensor:
+    """``s_Δg`` as a ``(K,)`` tensor; numbers and array-likes are validated (> 0) eagerly."""
+    if torch.is_tensor(x):
+        s = x.to(dtype=like.dtype, device=like.device)
+    else:
+        arr = np.asarray(x, dtype=np.float64)
+        if arr.size == 0 or not np.all(arr > 0):
+            raise ValueError(f"incr_scale={x!r} must be > 0 (a number or {k} positive values)")
+        s = torch.as_tensor(arr, dtype=like.dtype, device=like.device)
+    if s.ndim > 1 or s.numel() not in (1, k):
+        raise ValueError(
+            f"incr_scale has shape {tuple(s.shape)}; pass a number or {k} values, one per "
+            "coordinate"
+        )
+    return s.reshape(-1).broadcast_to((k,))
+
+
 def euclidean_wls(
     obs: torch.Tensor,
     incr: torch.Tensor,
@@ -601,7 +619,7 @@ def euclidean_wls(
     v: torch.Tensor,
     *,
     lam: float | torch.Tensor,
-    incr_scale: float | torch.Tensor,
+    incr_scale: float | ArrayLike | torch.Tensor,
     pair_mask: torch.Tensor | None = None,
     frame_mask: torch.Tensor | None = None,
     normalize: bool = True,
@@ -622,7 +640,8 @@ def euclidean_wls(
         v: ``(..., T-1)`` motion coefficients (>= 0).
         lam: ``λ_g`` > 0: a number or a tensor broadcastable to the batch shape ``...``
             (learnable; gradients flow to it).
-        incr_scale: ``s_Δg``: a number or ``(K,)`` tensor of positive increment scales.
+        incr_scale: ``s_Δg``: a number, or ``K`` positive increment scales as a tensor
+            (gradients flow to it), a numpy array or a sequence.
         pair_mask: ``(..., T-1)`` bool, true for motion pairs (default: all pairs).
         frame_mask: ``(..., T)`` bool, true for real frames (default: all real).
         normalize: Apply :func:`normalize_weights` (bound, then divide by the mean ``w``).
@@ -635,7 +654,7 @@ def euclidean_wls(
     Raises:
         SolverError: A system is not positive definite (e.g. ``w <= 0`` with
             ``normalize=False``).
-        ValueError: Shapes do not fit.
+        ValueError: Shapes do not fit, or ``incr_scale`` is not positive or not ``K`` values.
     """
     _check_shapes("euclidean_wls", obs, incr, w, v, 0)
     t, k = obs.shape[-2], obs.shape[-1]
@@ -650,9 +669,7 @@ def euclidean_wls(
     if normalize:
         w, v = normalize_weights(w, v, frame_mask=fm, bounds=bounds)
     lam_t = _as_batch_scalar(lam, obs, "lam")  # (..., 1)
-    if not torch.is_tensor(incr_scale) and not float(incr_scale) > 0:
-        raise ValueError(f"incr_scale={incr_scale} must be > 0")
-    s = _as_tensor(incr_scale, obs).broadcast_to((k,))
+    s = _incr_scale(incr_scale, obs, k)
     zero_v = torch.zeros_like(v)
     v_eff = torch.where(pm, lam_t * v, zero_v)  # (..., T-1)
     vk = v_eff[..., None, :] / (s * s)[:, None]  # (..., K, T-1): V_ii = λ v_i / s_k²
@@ -762,7 +779,8 @@ def quaternion_wls(
     Q_i ⊗ d_i||²`` (proof of Proposition 1). Differentiable end to end.
 
     Args:
-        obs_q_xyzw: ``(..., T, 4)`` observed unit quaternions ``o_t`` (xyzw, any sign).
+        obs_q_xyzw: ``(..., T, 4)`` observed quaternions ``o_t`` (xyzw, any sign), normalised
+            before use (only their direction is meaningful; a zero one on a real frame raises).
         incr_q_xyzw: ``(..., T-1, 4)`` predicted increments ``d_i`` (target ``q_i⁻¹ ⊗ q_j``;
             normalised before use).
         w: ``(..., T)`` observation coefficients (> 0).
@@ -782,7 +800,8 @@ def quaternion_wls(
 
     Raises:
         SolverError: A system is not positive definite.
-        ValueError: Shapes do not fit or a scale is not positive.
+        ValueError: Shapes do not fit, a scale is not positive, or an observation on a real
+            frame has zero norm.
     """
     _check_shapes("quaternion_wls", obs_q_xyzw, incr_q_xyzw, w, v, 4)
     for name, val in (("s_q", s_q), ("s_dq", s_dq)):
@@ -799,6 +818,15 @@ def quaternion_wls(
     ident[..., 3] = 1.0
     incr = torch.where(pm[..., None], incr, ident)  # padded / gap increments are never used
     obs = _fill(obs_q_xyzw, fm[..., None], 0.0)
+    # Only the direction of an observation is meaningful (the paper's o_t^q is N(.)-normalised):
+    # a non-unit o_t would otherwise pull with weight |o_t|. Normalise, and reject zero ones.
+    norm = torch.linalg.vector_norm(obs.detach(), dim=-1)
+    if bool(((norm < 1e-12) & fm).any()):
+        raise ValueError(
+            "quaternion_wls: an observed quaternion on a real frame has zero norm; mark that "
+            "frame out with frame_mask (or give it weight via a valid observation)"
+        )
+    obs = quat.normalize(obs)
     if normalize:
         w, v = normalize_weights(w, v, frame_mask=fm, bounds=bounds)
     lam_t = _as_batch_scalar(lam, obs_q_xyzw, "lam")

@@ -37,7 +37,7 @@ from torch import nn
 
 from openh_kin.episode import ARMS, Intervals
 from openh_kin.errors import FormatError
-from openh_kin.metrics import DEFAULT_HYSTERESIS_RAD, Trajectory, jaw_threshold_from_training
+from openh_kin.metrics import DEFAULT_HYSTERESIS_RAD, Trajectory, jaw_threshold_from_trajectories
 
 __all__ = [
     "IGNORE",
@@ -60,6 +60,7 @@ __all__ = [
     "smooth_short_runs",
     "temporal_map",
     "train_segmenter",
+    "training_keys_hash",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -82,7 +83,7 @@ MAP_THRESHOLDS: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5)
 """Temporal IoU thresholds averaged by the paper's temporal mAP."""
 
 SEGMENTER_SCHEMA = "openh_kin.motion_segmenter"
-SEGMENTER_SCHEMA_VERSION = 1
+SEGMENTER_SCHEMA_VERSION = 2
 N_FEATURES = 6
 FEATURE_NAMES: tuple[str, ...] = ("vx_m_s", "vy_m_s", "vz_m_s", "speed_m_s", "jaw_rad", "jaw_rad_s")
 """Per-frame classifier inputs of one arm (before normalisation)."""
@@ -197,7 +198,10 @@ class MotionThresholds:
         """Derive thresholds from recorded training kinematics (both arms, every valid frame).
 
         * ``jaw_rad``: midpoint of the ``jaw_low_quantile``..``jaw_high_quantile`` jaw range
-          (:func:`~openh_kin.metrics.jaw_threshold_from_training`).
+          of every valid frame with a finite jaw angle
+          (:func:`~openh_kin.metrics.jaw_threshold_from_trajectories`; identical to the
+          threshold ``openh-kin evaluate --no-segmentation`` uses).
+        * speed and jaw-velocity quantiles: every valid frame whose derivatives are finite.
         * ``speed_idle_m_s``: the ``idle_quantile`` of per-frame speed, at least
           ``min_speed_m_s``.
         * ``jaw_velocity_rad_s``: the ``jaw_velocity_quantile`` of ``|jaw velocity|``, at least
@@ -212,7 +216,6 @@ class MotionThresholds:
                 raise ValueError(f"quantile {q} must be in (0, 1)")
         speeds: list[FloatArray] = []
         jvel: list[FloatArray] = []
-        jaws: list[FloatArray] = []
         for tr in trajectories:
             for a in range(len(ARMS)):
                 pos = np.where(tr.valid[a][:, None], tr.position_m[a], np.nan)
@@ -221,12 +224,13 @@ class MotionThresholds:
                 ok = np.isfinite(w)
                 speeds.append(np.linalg.norm(v[ok], axis=1))
                 jvel.append(np.abs(w[ok]))
-                jaws.append(jaw[ok])
         sp = np.concatenate(speeds) if speeds else np.zeros(0)
         if sp.size == 0:
             raise FormatError("no usable training frame to derive motion thresholds from")
-        jaw_thr = jaw_threshold_from_training(
-            jaws, low_quantile=jaw_low_quantile, high_quantile=jaw_high_quantile
+        # the same frames as ``openh-kin evaluate --no-segmentation`` uses: every valid frame
+        # with a finite jaw angle, whatever its position or timestamp
+        jaw_thr = jaw_threshold_from_trajectories(
+            trajectories, low_quantile=jaw_low_quantile, high_quantile=jaw_high_quantile
         )
         speed_thr = max(float(np.quantile(sp, idle_quantile)), min_speed_m_s)
         jv_thr = max(
@@ -908,8 +912,10 @@ class MotionSegmenter:
         feature_std: FloatArray,
         thresholds: MotionThresholds,
         history: Sequence[float] = (),
+        provenance: Mapping[str, Any] | None = None,
     ) -> None:
         self.model = model.eval()
+        self.provenance: dict[str, Any] = dict(provenance or {})
         self.config = model.cfg
         self.feature_mean = np.asarray(feature_mean, dtype=np.float64)
         self.feature_std = np.asarray(feature_std, dtype=np.float64)
@@ -975,6 +981,7 @@ class MotionSegmenter:
             "feature_mean": torch.from_numpy(self.feature_mean.copy()),
             "feature_std": torch.from_numpy(self.feature_std.copy()),
             "history": [float(h) for h in self.history],
+            "provenance": _jsonable(dict(self.provenance)),
             "state_dict": self.model.state_dict(),
         }
         with atomic_path(path, force=force) as tmp:
@@ -1017,7 +1024,63 @@ class MotionSegmenter:
             d["feature_std"].numpy(),
             MotionThresholds.from_dict(d["thresholds"]),
             d.get("history", []),
+            d.get("provenance") or {},  # schema version 1 recorded none
         )
+
+    def check_provenance(
+        self,
+        *,
+        cohort: str,
+        fold: int,
+        splits_checksum: str,
+        training_keys: Sequence[str],
+        source: str = "the motion segmenter",
+    ) -> None:
+        """Check that this classifier was trained on exactly this fold's training episodes.
+
+        Compares the recorded ``cohort``, ``fold``, ``splits_checksum`` and
+        ``training_keys_sha256`` (:func:`training_keys_hash`) with the given ones.
+
+        Raises:
+            SplitError: A value differs, or the classifier records no provenance (written by
+                :meth:`save` before schema version 2, or built by hand); the message names
+                each mismatch.
+        """
+        from openh_kin.errors import SplitError
+
+        want = {
+            "cohort": cohort,
+            "fold": int(fold),
+            "splits_checksum": splits_checksum,
+            "training_keys_sha256": training_keys_hash(training_keys),
+        }
+        if not self.provenance:
+            raise SplitError(
+                f"{source} records no cohort, fold or splits checksum, so it cannot be checked "
+                "against this fold (its training data may include this fold's test episodes); "
+                "retrain it with this version, or pass --allow-foreign-segmenter to use it anyway"
+            )
+        bad = [
+            f"{k} {self.provenance.get(k)!r} (this evaluation: {v!r})"
+            for k, v in want.items()
+            if self.provenance.get(k) != v
+        ]
+        if bad:
+            raise SplitError(
+                f"{source} was trained for a different fold or training set: "
+                + "; ".join(bad)
+                + ". A classifier trained on another fold may have seen this fold's test "
+                "episodes; retrain it for this fold, or pass --allow-foreign-segmenter to use it "
+                "anyway"
+            )
+
+
+def training_keys_hash(keys: Sequence[str]) -> str:
+    """``sha256:`` hex digest of the sorted, newline-joined episode keys (order-independent)."""
+    import hashlib
+
+    text = "\n".join(sorted(str(k) for k in keys))
+    return "sha256:" + hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
 def _jsonable(x: Any) -> Any:
@@ -1036,6 +1099,7 @@ def train_segmenter(
     config: MSTCNConfig | None = None,
     *,
     log: Callable[[int, float], None] | None = None,
+    provenance: Mapping[str, Any] | None = None,
 ) -> MotionSegmenter:
     """Train the MS-TCN on recorded training kinematics; deterministic for a given seed.
 
@@ -1050,6 +1114,9 @@ def train_segmenter(
         thresholds: Motion thresholds derived from the same training data.
         config: Architecture and optimisation settings.
         log: Optional ``log(epoch, mean_loss)`` callback.
+        provenance: Where the training data came from, saved with the classifier and checked
+            by :meth:`MotionSegmenter.check_provenance` (``openh-kin evaluate`` records
+            ``cohort``, ``fold``, ``splits_checksum`` and ``training_keys_sha256``).
 
     Raises:
         FormatError: No usable training run.
@@ -1092,4 +1159,6 @@ def train_segmenter(
             history.append(total / len(normed))
             if log is not None:
                 log(epoch, history[-1])
-    return MotionSegmenter(copy.deepcopy(model).eval(), mean, std, thresholds, history)
+    return MotionSegmenter(
+        copy.deepcopy(model).eval(), mean, std, thresholds, history, provenance=provenance
+    )

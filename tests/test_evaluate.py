@@ -17,7 +17,7 @@ from scipy.spatial.transform import Rotation
 
 from openh_kin import evaluate as ev
 from openh_kin.episode import Intervals
-from openh_kin.errors import DatasetNotFoundError, FormatError, OutputExistsError
+from openh_kin.errors import DatasetNotFoundError, FormatError, OutputExistsError, SplitError
 from openh_kin.metrics import Trajectory, motion_errors, state_errors
 from openh_kin.segmentation import MotionThresholds, MSTCNConfig, train_segmenter
 
@@ -209,6 +209,47 @@ def test_plots_are_written(tmp_path: Path) -> None:
         ev.plot_trajectory(refs[0], {}, p2)
 
 
+def test_missing_predictions_are_an_error_or_counted_and_never_win_a_column(
+    tmp_path: Path,
+) -> None:
+    g = np.random.default_rng(40)
+    refs = [trajectory(g, "a", 90), trajectory(g, "b", 40)]
+    a = [noisy(g, r, 0.01) for r in refs]
+    b = [noisy(g, r, 0.01) for r in refs]
+    for tr in b:  # method B does not predict the first 35 frames (e.g. a warm-up window)
+        tr.position_m[:, :35] = np.nan
+    with pytest.raises(FormatError, match=r"B \(b\.h5\): episode a arm psm1: 35 of 90 .*--allow"):
+        ev.evaluate(refs, {"A": a, "B": b}, 0.5, sources={"B": "b.h5"})
+    rep = ev.evaluate(refs, {"A": a, "B": b}, 0.5, allow_missing=True)
+    ma, mb = rep.methods["A"], rep.methods["B"]
+    # the reference and its defined episodes are the same for both methods
+    for attr in ("path_m", "speed_m_s", "ldj", "closures"):
+        np.testing.assert_array_equal(
+            getattr(ma.motion.reference, attr), getattr(mb.motion.reference, attr)
+        )
+    for k in ("path_cm", "ldj", "rigid_cm", "calibrated_cm"):
+        assert ma.coverage(k)["n_reference_defined"] == mb.coverage(k)["n_reference_defined"]
+        assert not ma.incomplete(k) and mb.incomplete(k)
+    assert mb.coverage("path_cm")["frames_missing"] == 4 * 35
+    assert mb.coverage("calibrated_cm")["n_prediction_undefined"] == 2  # no C frame predicted
+    assert not mb.incomplete("orientation_deg") and not mb.incomplete("jaw_deg")
+    md = ev.render_markdown(rep)
+    row_b = next(line for line in md.splitlines() if line.startswith("| B |"))
+    cells_b = [c.strip() for c in row_b.strip("|").split("|")]
+    assert cells_b[1].endswith("†") and cells_b[2].endswith("†") and cells_b[5].endswith("†")
+    assert "**" not in cells_b[1] + cells_b[2] + cells_b[5]  # partial cells are never bold
+    row_a = next(line for line in md.splitlines() if line.startswith("| A |"))
+    assert [c.strip() for c in row_a.strip("|").split("|")][1].startswith("**")
+    assert "† B, Rigid: scored on 2 of 2 reference-defined episodes" in md
+    assert "† B, Calibrated: scored on 0 of 2" in md
+    d = rep.to_dict()
+    assert d["methods"]["B"]["coverage"]["path_cm"]["frames_missing"] == 140
+    assert d["methods"]["A"]["coverage"]["path_cm"]["frames_missing"] == 0
+    rows = list(csv.DictReader(ev.write_summary_csv(rep, tmp_path / "s.csv").open()))
+    assert rows[1]["frames_missing_rigid_cm"] == str(2 * 2 * (35 - 30))  # S frames only
+    assert rows[1]["n_scored_calibrated_cm"] == "0"
+
+
 # ------------------------------------------------------------------------------ the CLI
 def _parser() -> argparse.ArgumentParser:
     from openh_kin.cli import evaluate as cli
@@ -302,5 +343,43 @@ def test_cli_end_to_end_on_a_written_leaf(
         argv2[1] = str(tmp_path / "partial.h5")
         with pytest.raises(FormatError, match="no prediction"):
             args.func(_parser().parse_args(argv2))
+        # a NaN frame is an error naming the file, unless --allow-missing
+        holes = [
+            ev.Prediction(
+                p.key,
+                p.timestamp_s,
+                np.where(np.arange(p.timestamp_s.shape[0])[:, None] < 3, np.nan, p.position_m),
+                p.quat_xyzw,
+                p.jaw_rad,
+            )
+            for p in preds
+        ]
+        ev.write_predictions(tmp_path / "holes.h5", holes, method="Holes")
+        argv3 = [*argv, "--force", "--no-segmentation"]
+        argv3[1] = str(tmp_path / "holes.h5")
+        with pytest.raises(FormatError, match=r"holes\.h5.*arm psm1: 3 of .*--allow-missing"):
+            args.func(_parser().parse_args(argv3))
+        assert args.func(_parser().parse_args([*argv3, "--allow-missing"])) == 0
+        assert "Holes, Calibrated: scored on" in (out / "tables.md").read_text()
+        # a saved classifier records its fold; loading it for another fold is refused
+        seg_path = tmp_path / "seg.pt"
+        argv4 = [*argv, "--force", "--save-segmenter", str(seg_path)]
+        assert args.func(_parser().parse_args(argv4)) == 0
+        thr_seg = json.loads((out / "summary.json").read_text())["parameters"]
+        assert args.func(_parser().parse_args([*argv, "--force", "--no-segmentation"])) == 0
+        thr_none = json.loads((out / "summary.json").read_text())["parameters"]
+        assert thr_seg["jaw_threshold_rad"] == thr_none["jaw_threshold_rad"]
+        load = [*argv, "--force", "--segmenter", str(seg_path)]
+        assert args.func(_parser().parse_args(load)) == 0
+        from openh_kin.segmentation import MotionSegmenter
+
+        foreign = MotionSegmenter.load(seg_path)
+        assert foreign.provenance["fold"] == 1 and foreign.provenance["cohort"] == "evaltest"
+        foreign.provenance["fold"] = 2  # as if trained for fold 2 (may have seen fold 1's tests)
+        foreign.save(tmp_path / "seg2.pt")
+        other = [*argv, "--force", "--segmenter", str(tmp_path / "seg2.pt")]
+        with pytest.raises(SplitError, match="fold 2 .this evaluation: 1"):
+            args.func(_parser().parse_args(other))
+        assert args.func(_parser().parse_args([*other, "--allow-foreign-segmenter"])) == 0
     finally:
         unregister_cohort("evaltest")

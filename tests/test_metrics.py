@@ -537,3 +537,129 @@ def test_trajectory_checks_shapes_and_pairs() -> None:
         M.state_errors([other], [tr])
     with pytest.raises(FormatError, match="predictions"):
         M.motion_errors([], [tr], 0.5)
+
+
+# ------------------------------------------------------------------------------ missing predictions
+def _with_nan(tr: M.Trajectory, attr: str, arm: int | slice, frames: slice) -> M.Trajectory:
+    vals = {k: getattr(tr, k).copy() for k in ("position_m", "quat_xyzw", "jaw_rad")}
+    vals[attr][arm, frames] = np.nan
+    return M.Trajectory(
+        tr.key, tr.timestamp_s, vals["position_m"], vals["quat_xyzw"], vals["jaw_rad"],
+        tr.interval_id,
+    )  # fmt: skip
+
+
+def test_missing_predictions_raise_by_default_naming_episode_arm_and_count() -> None:
+    g = rng(30)
+    refs = [make_trajectory(g, "a", 90), make_trajectory(g, "b", 60)]
+    preds = [perturb(g, r) for r in refs]
+    preds[1] = _with_nan(preds[1], "jaw_rad", 1, slice(5, 12))
+    for fn in (
+        lambda **kw: M.state_errors(preds, refs, **kw),
+        lambda **kw: M.motion_errors(preds, refs, 0.6, **kw),
+    ):
+        with pytest.raises(FormatError, match=r"episode b arm psm2: 7 of 60 .*allow_missing=True"):
+            fn()
+        fn(allow_missing=True)  # the opt-in scores the predicted frames
+    # NaN where the reference itself is unusable is not a missing prediction
+    ref_gap = _with_nan(refs[0], "position_m", 0, slice(40, 50))
+    pred_gap = _with_nan(preds[0], "position_m", 0, slice(40, 50))
+    assert M.missing_prediction_frames([pred_gap], [ref_gap]).tolist() == [[0, 0]]
+    M.state_errors([pred_gap], [ref_gap])
+
+
+def test_reference_indicators_and_defined_episodes_do_not_depend_on_the_prediction() -> None:
+    g = rng(31)
+    refs = [make_trajectory(g, "a", 90), make_trajectory(g, "b", 40)]
+    full = [perturb(g, r) for r in refs]
+    # method B predicts nothing in the first 35 frames (a warm-up window): episode b keeps only
+    # 5 frames, too short for LDJ, while the reference defines LDJ there
+    warm = [_with_nan(p, "position_m", slice(None), slice(0, 35)) for p in full]
+    ea = M.motion_errors(full, refs, 0.6)
+    eb = M.motion_errors(warm, refs, 0.6, allow_missing=True)
+    alone = M.motion_indicators(refs, 0.6, frame_masks=[r.frame_ok() for r in refs])
+    for attr in ("path_m", "speed_m_s", "ldj", "closures"):
+        np.testing.assert_array_equal(getattr(ea.reference, attr), getattr(alone, attr))
+        np.testing.assert_array_equal(getattr(eb.reference, attr), getattr(alone, attr))
+    for k in M.MotionErrors.METRICS:
+        np.testing.assert_array_equal(ea.reference_defined[k], eb.reference_defined[k])
+        assert ea.n_frames_missing(k) == 0
+    assert ea.reference_defined["ldj"].tolist() == [True, True]
+    # B is compared with the whole reference path, and everything it skipped is counted
+    assert eb.prediction.path_m[0, 0] < eb.reference.path_m[0, 0]
+    assert eb.frames_missing["path_cm"].tolist() == [[35, 35], [35, 35]]
+    assert eb.frames_missing["closures"].tolist() == [[0, 0], [0, 0]]  # jaw was predicted
+    assert eb.prediction_undefined["ldj"].tolist() == [False, True]
+    assert eb.n_scored("ldj") == 1 and eb.n_reference_defined("ldj") == 2
+
+
+def test_state_errors_count_missing_predictions_and_keep_the_reference_episode_set() -> None:
+    g = rng(32)
+    refs = [make_trajectory(g, f"e{i}", 90) for i in range(3)]
+    preds = [perturb(g, r) for r in refs]
+    ra = M.state_errors(preds, refs)
+    # e0: arm psm1 has no position anywhere in C (first 30 frames); e2: nothing predicted
+    p2 = list(preds)
+    p2[0] = _with_nan(preds[0], "position_m", 0, slice(0, 30))
+    p2[2] = M.Trajectory(
+        "e2",
+        refs[2].timestamp_s,
+        np.full((2, 90, 3), np.nan),
+        np.full((2, 90, 4), np.nan),
+        np.full((2, 90), np.nan),
+        refs[2].interval_id,
+    )
+    rb = M.state_errors(p2, refs, allow_missing=True)
+    np.testing.assert_array_equal(ra.included, rb.included)
+    assert rb.n_excluded == 0
+    for m in M.StateErrors.METRICS:
+        np.testing.assert_array_equal(ra.reference_defined[m], rb.reference_defined[m])
+        assert ra.n_frames_missing(m) == 0 and ra.n_scored(m) == 3
+    # calibrated: e0 psm1 has no C frame -> the episode is left out (not silently one arm)
+    assert math.isnan(rb.calibrated_cm[0, 0]) and np.isfinite(rb.calibrated_cm[0, 1])
+    assert rb.prediction_undefined["calibrated_cm"].tolist() == [True, False, True]
+    assert math.isnan(rb.episode("calibrated_cm")[0])
+    assert rb.mean("calibrated_cm") == pytest.approx(ra.episode("calibrated_cm")[1])
+    assert rb.frames_missing["calibrated_cm"][0].tolist() == [30, 0]
+    assert rb.frames_missing["calibrated_cm"][2].tolist() == [90, 90]
+    # rigid is fitted on S only: e0 is still scored, on all of its S frames
+    assert rb.prediction_undefined["rigid_cm"].tolist() == [False, False, True]
+    assert rb.frames_missing["rigid_cm"][0].tolist() == [0, 0]
+    assert rb.rigid_cm[0, 0] == pytest.approx(ra.rigid_cm[0, 0])
+    for m in M.StateErrors.METRICS:
+        assert rb.n_reference_defined(m) == 3
+        assert rb.n_scored(m) + rb.n_prediction_undefined(m) == 3
+
+
+def test_rigid_metric_needs_three_scoring_frames() -> None:
+    g = rng(33)
+    p, r = _noisy_pair(g, 5)
+    for n in (1, 2):
+        s = np.zeros(5, dtype=bool)
+        s[:n] = True
+        assert math.isnan(M.rigid_mae_cm(p, r, s))
+    s = np.array([True, True, True, False, False])
+    assert M.rigid_mae_cm(p, r, s) > 0
+    # batched: 32 frames at 30 fps leave 2 scoring frames -> rigid undefined by the reference,
+    # the other state metrics still scored
+    ref = make_trajectory(g, "short", 32)
+    res = M.state_errors([perturb(g, ref)], [ref])
+    assert res.included.tolist() == [True]
+    assert res.reference_defined["rigid_cm"].tolist() == [[False, False]]
+    assert np.isnan(res.rigid_cm).all() and res.n_reference_defined("rigid_cm") == 0
+    assert res.prediction_undefined["rigid_cm"].tolist() == [False]  # not the method's fault
+    assert np.isfinite(res.calibrated_cm).all()
+
+
+def test_jaw_closures_initial_state_inside_the_hysteresis_band() -> None:
+    thr, h = 0.5, 0.1
+    # starts inside the band below the threshold: closed, so dropping below thr - h is no closure
+    assert M.jaw_closures(np.array([0.45, 0.45, 0.3, 0.3]), thr, h) == 0
+    # starts inside the band above the threshold: open, so the drop is one closure
+    assert M.jaw_closures(np.array([0.55, 0.55, 0.3, 0.3]), thr, h) == 1
+    # the same through the batched indicators (a run starting after a gap counts alike)
+    ref = make_trajectory(rng(34), "e", 8)
+    jaw = np.array([[0.45, 0.45, 0.3, 0.3, 0.55, 0.55, 0.3, 0.3]] * 2)
+    ids = np.array([0, 0, 0, 0, 1, 1, 1, 1])
+    tr = M.Trajectory("e", ref.timestamp_s, ref.position_m, ref.quat_xyzw, jaw, ids)
+    assert M.motion_indicators([tr], thr, hysteresis_rad=h).closures.tolist() == [[1.0, 1.0]]

@@ -643,3 +643,47 @@ def test_single_frame_sequences() -> None:
         incr_scale=1.0,
     )
     torch.testing.assert_close(u, pos)
+
+
+# ------------------------------------------------------------------------------ input handling
+def test_euclidean_incr_scale_accepts_numpy_and_sequences_and_rejects_bad_values() -> None:
+    gen = torch.Generator().manual_seed(40)
+    obs, incr, w, v, pm = euclid_case(gen, t=12)
+    scale = [0.5, 1.0, 2.0]
+    ref = euclidean_wls(obs, incr, w, v, lam=1.5, incr_scale=torch.tensor(scale), pair_mask=pm)
+    for given in (np.array(scale), scale, tuple(scale)):
+        out = euclidean_wls(obs, incr, w, v, lam=1.5, incr_scale=given, pair_mask=pm)
+        torch.testing.assert_close(out, ref, rtol=0, atol=0)
+    one = euclidean_wls(obs, incr, w, v, lam=1.5, incr_scale=np.float64(0.7), pair_mask=pm)
+    torch.testing.assert_close(
+        one, euclidean_wls(obs, incr, w, v, lam=1.5, incr_scale=0.7, pair_mask=pm)
+    )
+    with pytest.raises(ValueError, match="must be > 0"):
+        euclidean_wls(obs, incr, w, v, lam=1.5, incr_scale=np.array([0.5, -1.0, 2.0]))
+    with pytest.raises(ValueError, match="one per coordinate"):
+        euclidean_wls(obs, incr, w, v, lam=1.5, incr_scale=np.array([0.5, 1.0]))
+
+
+def test_quaternion_observations_are_normalised_only_their_direction_counts() -> None:
+    _, obs, incr, w, v, pm = quat_case(41, t=8)
+    ref = run_qwls(obs, incr, w, v, pm)
+    scales = np.random.default_rng(41).uniform(0.2, 5.0, size=(8, 1))
+    scaled = run_qwls(obs * scales, incr, w, v, pm)
+    np.testing.assert_allclose(scaled, ref, atol=1e-12)
+    bad = obs.copy()
+    bad[3] = 0.0
+    with pytest.raises(ValueError, match="zero norm"):
+        run_qwls(bad, incr, w, v, pm)
+    # a zero quaternion on a padded frame is fine (it is never used)
+    out = quaternion_wls(
+        torch.tensor(bad),
+        torch.tensor(incr),
+        torch.tensor(w),
+        torch.tensor(v),
+        lam=LAM,
+        s_q=SQ,
+        s_dq=SDQ,
+        pair_mask=torch.tensor(pm),
+        frame_mask=torch.tensor(np.arange(8) != 3),
+    )
+    assert torch.all(out[3] == 0)

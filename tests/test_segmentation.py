@@ -452,3 +452,100 @@ def test_segmenter_learns_the_classes_on_held_out_episodes() -> None:
     assert scores.accuracy > 85.0
     assert scores.map > 50.0
     assert math.isfinite(scores.edit)
+
+
+# ------------------------------------------------------------------------------ review fixes
+def test_temporal_map_matches_the_unmatched_reference_of_highest_iou() -> None:
+    # reference class 0: A = [0, 4) and B = [5, 10); class 1: [4, 5)
+    ref = np.array([0, 0, 0, 0, 1, 0, 0, 0, 0, 0])
+    # predictions of class 0: P1 = [2, 10) (score 0.9) overlaps both, IoU(A) = 2/10,
+    # IoU(B) = 5/8; P2 = [0, 1) (score 0.6), IoU(A) = 1/4, IoU(B) = 0
+    pred = [0, 1, 0, 0, 0, 0, 0, 0, 0, 0]
+    det = S.temporal_map([(np.array(pred), _probs(pred, [0.6] + [0.9] * 9))], [ref])
+    # highest IoU: P1 takes B at every threshold, so P2 can still take A where 1/4 >= thr:
+    # TP, TP (AP 1) at 0.1 and 0.2; TP, FP (AP 1/2) from 0.3 on. A "first reference above the
+    # threshold" rule would give P1 the segment A at 0.1 and 0.2 and AP 1/2 there.
+    np.testing.assert_allclose(det.ap[:, 0], [1.0, 1.0, 0.5, 0.5, 0.5])
+    np.testing.assert_allclose(det.ap[:, 1], 0.0)  # the class-1 prediction [1, 2) misses
+
+
+def test_ms_tcn_loss_detaches_the_previous_frame_in_the_smoothing_term() -> None:
+    torch.manual_seed(4)
+    z = torch.randn(2, 1, 5, 6, dtype=torch.float64)
+    y = torch.randint(0, 5, (1, 6))
+    m = torch.ones(1, 1, 6, dtype=torch.float64)
+
+    def grad(weight: float) -> torch.Tensor:
+        zz = z.clone().requires_grad_(True)
+        S.ms_tcn_loss(zz, y, m, smooth_weight=weight).backward()  # type: ignore[no-untyped-call]
+        assert zz.grad is not None
+        return zz.grad
+
+    g_smooth = grad(0.15) - grad(0.0)  # the smoothing term's share of the gradient
+    # frame 0 only ever appears as the (detached) previous frame: no smoothing gradient at all
+    torch.testing.assert_close(g_smooth[..., 0], torch.zeros_like(g_smooth[..., 0]))
+    # every later frame gets exactly the gradient of its own pair with the previous one fixed
+    for t in range(1, 6):
+        cur = z[:, :, :, t].clone().requires_grad_(True)
+        prev = torch.log_softmax(z[:, :, :, t - 1], dim=2)
+        d = torch.log_softmax(cur, dim=2) - prev
+        (0.15 * (d * d).clamp(max=16.0).sum() / (5 * 5)).backward()  # type: ignore[no-untyped-call]
+        assert cur.grad is not None
+        torch.testing.assert_close(g_smooth[..., t], cur.grad)
+
+
+def test_jaw_threshold_uses_the_same_frames_with_and_without_segmentation() -> None:
+    from openh_kin.metrics import jaw_threshold_from_training, jaw_threshold_from_trajectories
+
+    g = np.random.default_rng(11)
+    trajs = [phase_trajectory(g, f"e{i}", n=90) for i in range(3)]
+    # valid frames with a finite jaw but no position (e.g. a dropped pose message): their jaw
+    # angles must count in both code paths; make them extreme so a difference would show
+    pos = trajs[0].position_m.copy()
+    jaw = trajs[0].jaw_rad.copy()
+    pos[:, 10:40] = np.nan
+    jaw[:, 10:40] = 3.0
+    valid = np.ones((2, 90), dtype=bool)
+    valid[1, 50:60] = False  # invalid frames count in neither
+    jaw[1, 50:60] = -5.0
+    trajs[0] = Trajectory(
+        "e0", trajs[0].timestamp_s, pos, trajs[0].quat_xyzw, jaw, trajs[0].interval_id, valid
+    )
+    th = S.MotionThresholds.from_training(trajs)
+    no_seg = jaw_threshold_from_trajectories(trajs)
+    # the expression ``openh-kin evaluate --no-segmentation`` used before it called the helper
+    direct = jaw_threshold_from_training([t.jaw_rad[t.valid] for t in trajs])
+    assert th.jaw_rad == no_seg == direct
+
+
+def test_segmenter_records_and_checks_its_fold(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from openh_kin.errors import SplitError
+
+    g = np.random.default_rng(12)
+    trajs = [phase_trajectory(g, f"e{i}", n=60) for i in range(3)]
+    th = S.MotionThresholds.from_training(trajs)
+    keys = [t.key for t in trajs]
+    prov = {
+        "cohort": "main",
+        "fold": 2,
+        "splits_checksum": "sha256:abc",
+        "training_keys_sha256": S.training_keys_hash(keys),
+    }
+    cfg = S.MSTCNConfig(**{**TINY.__dict__, "epochs": 1})
+    seg = S.train_segmenter(trajs, th, cfg, provenance=prov)
+    back = S.MotionSegmenter.load(seg.save(tmp_path / "seg.pt"))
+    assert back.provenance == prov
+    ok = {"cohort": "main", "fold": 2, "splits_checksum": "sha256:abc"}
+    back.check_provenance(**ok, training_keys=list(reversed(keys)))  # order does not matter
+    for change, word in (
+        ({"fold": 1}, "fold 2"),
+        ({"cohort": "cao"}, "cohort 'main'"),
+        ({"splits_checksum": "sha256:def"}, "splits_checksum"),
+    ):
+        with pytest.raises(SplitError, match=word):
+            back.check_provenance(**{**ok, **change}, training_keys=keys)  # type: ignore[arg-type]
+    with pytest.raises(SplitError, match="training_keys_sha256"):
+        back.check_provenance(**ok, training_keys=keys[:2])
+    anonymous = S.train_segmenter(trajs, th, cfg)
+    with pytest.raises(SplitError, match="records no cohort"):
+        anonymous.check_provenance(**ok, training_keys=keys)

@@ -6,6 +6,11 @@ training episodes (``trainval``: every training episode of the fold), trains (or
 MS-TCN motion classifier on the recorded training kinematics, and writes ``tables.md`` (Tables 2
 and 5 layout, per group and worst group), ``episodes.csv`` (tidy per episode and arm),
 ``summary.csv`` and ``summary.json`` into ``--out``; with ``--plots DIR`` also PNG plots.
+
+A loaded ``--segmenter`` must record this cohort, fold, splits checksum and training-episode
+set (written by ``--save-segmenter`` of the same fold); ``--allow-foreign-segmenter`` skips the
+check. A prediction with a NaN frame where the reference is usable is an error unless
+``--allow-missing`` is given (see docs/metrics.md, "Missing predictions").
 """
 
 from __future__ import annotations
@@ -57,6 +62,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     io_.add_argument("--fold", required=True, type=int, help="test fold (1..K)")
     seg = p.add_argument_group("motion segmentation")
     seg.add_argument("--segmenter", type=Path, help="trained classifier to load (else trained)")
+    seg.add_argument(
+        "--allow-foreign-segmenter",
+        action="store_true",
+        help="use a --segmenter whose recorded cohort, fold, splits checksum or training set "
+        "differs from this evaluation (or is not recorded); by default that is an error, since "
+        "it may have been trained on this fold's test episodes",
+    )
     seg.add_argument("--save-segmenter", type=Path, help="write the trained classifier here")
     seg.add_argument("--no-segmentation", action="store_true", help="skip MS-TCN and mAP")
     seg.add_argument("--epochs", type=int, default=None, help="MS-TCN epochs (default: config)")
@@ -67,6 +79,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     out.add_argument("--baseline", help="method on the x axis of paired plots (default: 2nd)")
     add_force(p)
     p.add_argument("--time-tol", type=float, default=1e-4, help="timestamp tolerance, seconds")
+    p.add_argument(
+        "--allow-missing",
+        action="store_true",
+        help="score predictions with NaN frames on the predicted frames only (the reference "
+        "is unchanged); excluded frames are counted per method and column and marked in the "
+        "tables. By default a missing frame is an error",
+    )
 
 
 def _read_episodes(root: Path, cohort: Any, keys: set[str]) -> dict[str, Any]:
@@ -92,7 +111,7 @@ def run(args: argparse.Namespace) -> int:
     from openh_kin.cohorts import load_manifest, resolve_cohort
     from openh_kin.errors import FormatError, SplitError
     from openh_kin.files import check_output, write_json
-    from openh_kin.metrics import Trajectory, jaw_threshold_from_training
+    from openh_kin.metrics import Trajectory, jaw_threshold_from_trajectories
     from openh_kin.splits import load_splits
 
     out_dir: Path = args.out
@@ -135,16 +154,19 @@ def run(args: argparse.Namespace) -> int:
         refs.append(tr)
         if keep is not None:
             keeps[k] = keep
-    train = [traj(k)[0] for k in train_keys if k in episodes]
+    used_train_keys = [k for k in train_keys if k in episodes]
+    train = [traj(k)[0] for k in used_train_keys]
     if not train:
         raise SplitError(f"fold {args.fold}: no readable training episode for the thresholds")
     groups = [splits.episodes[k].stratum for k in test_keys]
 
     methods: dict[str, list[Trajectory]] = {}
+    sources: dict[str, str] = {}
     for path in args.pred:
         name, preds = ev.read_predictions(path)
         if name in methods:
             name = f"{name} ({Path(path).name})"
+        sources[name] = str(path)
         methods[name] = ev.align_predictions(
             preds, refs, time_tol_s=args.time_tol, full_frames=keeps or None
         )
@@ -156,24 +178,54 @@ def run(args: argparse.Namespace) -> int:
             MotionThresholds,
             MSTCNConfig,
             train_segmenter,
+            training_keys_hash,
         )
 
+        provenance = {
+            "cohort": cohort.name,
+            "fold": int(args.fold),
+            "splits_checksum": splits.checksum,
+            "training_keys_sha256": training_keys_hash(used_train_keys),
+        }
         if args.segmenter is not None:
             segmenter = MotionSegmenter.load(args.segmenter)
+            if args.allow_foreign_segmenter:
+                print(
+                    f"warning: --allow-foreign-segmenter: {args.segmenter} is not checked against "
+                    f"fold {args.fold} (recorded: {segmenter.provenance or 'nothing'})",
+                    file=sys.stderr,
+                )
+            else:
+                segmenter.check_provenance(
+                    cohort=cohort.name,
+                    fold=args.fold,
+                    splits_checksum=splits.checksum,
+                    training_keys=used_train_keys,
+                    source=str(args.segmenter),
+                )
         else:
             th = MotionThresholds.from_training(train)
             cfg = MSTCNConfig(seed=args.seed)
             if args.epochs is not None:
                 cfg = MSTCNConfig(seed=args.seed, epochs=args.epochs)
             print(f"training the motion classifier on {len(train)} episodes", file=sys.stderr)
-            segmenter = train_segmenter(train, th, cfg)
+            segmenter = train_segmenter(train, th, cfg, provenance=provenance)
             if args.save_segmenter is not None:
                 segmenter.save(args.save_segmenter, force=args.force)
         jaw_thr = segmenter.thresholds.jaw_rad
     else:
-        jaw_thr = jaw_threshold_from_training([t.jaw_rad[t.valid] for t in train])
+        # the frames MotionThresholds.from_training uses for its jaw threshold (same value)
+        jaw_thr = jaw_threshold_from_trajectories(train)
 
-    report = ev.evaluate(refs, methods, jaw_thr, segmenter=segmenter, groups=groups)
+    report = ev.evaluate(
+        refs,
+        methods,
+        jaw_thr,
+        segmenter=segmenter,
+        groups=groups,
+        allow_missing=args.allow_missing,
+        sources=sources,
+    )
     title = f"{cohort.name}, fold {args.fold}"
     from openh_kin.files import atomic_write_text, hash_file
 
@@ -188,11 +240,17 @@ def run(args: argparse.Namespace) -> int:
         report.to_dict(),
         schema=ev.EVALUATION_SCHEMA,
         schema_version=ev.EVALUATION_SCHEMA_VERSION,
-        parameters={**report.parameters, "cohort": cohort.name, "fold": args.fold},
+        parameters={
+            **report.parameters,
+            "cohort": cohort.name,
+            "fold": args.fold,
+            "allow_foreign_segmenter": bool(args.allow_foreign_segmenter),
+        },
         inputs={
             "splits": {"path": str(args.splits), "checksum": splits.checksum},
             "predictions": {str(p): hash_file(p) for p in args.pred},
             "segmenter": hash_file(args.segmenter) if args.segmenter else None,
+            "segmenter_provenance": segmenter.provenance if segmenter is not None else None,
         },
         force=args.force,
     )

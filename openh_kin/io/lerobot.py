@@ -413,11 +413,10 @@ class LeafReader:
         return name in DEFAULT_FEATURES or (spec is not None and spec.shape in ((1,), ()))
 
     def _columns_to_numpy(
-        self, table: pa.Table, meta: EpisodeMeta
+        self, table: pa.Table, where: str
     ) -> tuple[dict[str, NDArray[Any]], list[Repair]]:
         out: dict[str, NDArray[Any]] = {}
         repairs: list[Repair] = []
-        where = f"{meta.data_file} (episode {meta.episode_index})"
         for name in table.column_names:
             try:
                 arr, rep = to_numpy(
@@ -445,7 +444,7 @@ class LeafReader:
         meta = self.meta(episode_index)
         try:
             tbl, _ = self._read_rows(meta, columns, required=columns)
-            out, _ = self._columns_to_numpy(tbl, meta)
+            out, _ = self._columns_to_numpy(tbl, _where(meta))
         except _ColumnsAbsent as exc:
             raise DatasetNotFoundError(str(exc)) from exc
         except _Rejected as exc:
@@ -488,20 +487,105 @@ class LeafReader:
             except _Rejected:
                 continue
 
-    def _build_episode(self, meta: EpisodeMeta, amap: ArmMap) -> Episode:
-        where = f"{meta.data_file} (episode {meta.episode_index})"
-        arm_cols = list(amap.columns)
+    def _wanted_columns(self, amap: ArmMap, meta: EpisodeMeta | None) -> list[str]:
         wanted = [
-            *arm_cols,
+            *amap.columns,
             "timestamp",
             "frame_index",
             "episode_index",
             "task_index",
             *TOOL_COLUMNS.values(),
         ]
-        if not meta.tasks and not self._tasks:
+        if (meta is None or not meta.tasks) and not self._tasks:
             wanted.append(TASK_COLUMN)  # the task string is needed from the rows only here
-        tbl, file_rows = self._read_rows(meta, wanted, required=arm_cols)
+        return wanted
+
+    def _build_episode(self, meta: EpisodeMeta, amap: ArmMap) -> Episode:
+        tbl, _ = self._read_rows(
+            meta, self._wanted_columns(amap, meta), required=list(amap.columns)
+        )
+        extra = {
+            "data_file": str(meta.data_file),
+            "row_range": (int(meta.row_range[0]), int(meta.row_range[0]) + tbl.num_rows),
+            "videos": {k: str(v.path) for k, v in meta.videos.items()},
+        }
+        return self._episode_from_rows(
+            tbl, meta.episode_index, meta, amap, where=_where(meta), source="file", extra=extra
+        )
+
+    def episode_from_table(
+        self,
+        table: pa.Table,
+        episode_index: int,
+        *,
+        where: str | None = None,
+        provenance: Mapping[str, Any] | None = None,
+    ) -> Episode:
+        """Build the :class:`Episode` of ``episode_index`` from rows loaded elsewhere.
+
+        Exactly what :meth:`read_episode` does once it has read the parquet rows, applied to
+        ``table``: arms located with :attr:`arm_map`; one-element list columns unwrapped; the
+        clock repaired before gaps are found (:func:`~openh_kin.episode.repair_timestamps`,
+        then ``Intervals.from_timestamps`` with ``gap_factor``); quaternions put in ``xyzw``
+        order and renormalised when their norm is off 1 by more than ``quat_norm_tol``; zero
+        or non-finite quaternions and non-finite positions or jaws marked invalid; each defect
+        recorded as a :class:`~openh_kin.episode.Repair` (``strict=True`` raises instead); the
+        task from the episode table, else ``task_index``, else ``instruction.text``, and the
+        tools from ``observation.meta.tool.psm1/2``. For the same rows the result equals
+        :meth:`read_episode`'s (only ``provenance`` differs). Use it for rows another library
+        loaded, e.g. lerobot's ``hf_dataset``
+        (:func:`openh_kin.io.lerobot_adapter.episode_from_lerobot`).
+
+        Args:
+            table: The episode's ``T`` rows in order. Columns the episode does not use
+                (images, other features) are ignored.
+            episode_index: The episode the rows belong to. It names the episode, gives its
+                tasks, declared length and flags when the episode table lists it, and must
+                match an ``episode_index`` column when there is one.
+            where: Names the rows' origin in messages and repairs (default
+                ``"<leaf>/episode_<index> (table)"``).
+            provenance: Entries added to ``Episode.provenance`` (``"source"`` defaults to
+                ``"table"``).
+
+        Returns:
+            The episode in SI units with ``xyzw`` quaternions and gap-aware intervals.
+
+        Raises:
+            FormatError: arm columns are absent (the message lists them), the table has no
+                rows or rows of another episode, a column cannot be converted, or the arms
+                cannot be located (the message says how to pass an ``arm_map``).
+            RepairError: ``strict=True`` and the rows needed a repair.
+        """
+        amap = self.arm_map
+        idx = int(episode_index)
+        pos = self._pos.get(idx)
+        meta = self.episodes[pos] if pos is not None else None
+        here = where or f"{self.episode_key(idx)} (table)"
+        names = set(table.column_names)
+        absent = [c for c in amap.columns if c not in names]
+        if absent:
+            raise FormatError(
+                f"{here}: required columns {absent} are absent (the table has "
+                f"{sorted(names)}); pass the episode's rows with every arm column"
+            )
+        wanted = [c for c in dict.fromkeys(self._wanted_columns(amap, meta)) if c in names]
+        extra = {"source": "table", **dict(provenance or {})}
+        return self._episode_from_rows(
+            table.select(wanted), idx, meta, amap, where=here, source="table", extra=extra
+        )
+
+    def _episode_from_rows(
+        self,
+        tbl: pa.Table,
+        episode_index: int,
+        meta: EpisodeMeta | None,
+        amap: ArmMap,
+        *,
+        where: str,
+        source: str,
+        extra: Mapping[str, Any],
+    ) -> Episode:
+        """The Episode from the rows ``tbl`` (wanted columns only); see episode_from_table."""
         n = tbl.num_rows
         if n == 0:
             raise _Rejected(f"{where}: no rows")
@@ -509,20 +593,25 @@ class LeafReader:
             tbl.drop_columns(
                 [c for c in (*TOOL_COLUMNS.values(), TASK_COLUMN) if c in tbl.column_names]
             ),
-            meta,
+            where,
         )
         ep_col = cols.get("episode_index")
         if ep_col is not None:
             ep_col = np.asarray(ep_col).reshape(n, -1)[:, 0]
-            wrong = ep_col != meta.episode_index
+            wrong = ep_col != episode_index
             if wrong.any():
                 other = np.unique(ep_col[wrong])
                 raise _Rejected(
                     f"{where}: rows hold episode_index values {other[:5].tolist()}, not "
-                    f"{meta.episode_index}"
+                    f"{episode_index}"
                 )
-        if n != meta.length:
-            if self.info.is_v3:
+        if meta is not None and n != meta.length:
+            if source == "table":
+                detail = (
+                    f"{where}: declared length {meta.length} but the table has {n} rows; "
+                    "the table is used"
+                )
+            elif self.info.is_v3:
                 detail = (
                     f"{where}: declared length {meta.length} but dataset_from/to_index give {n} "
                     "rows; the row range is used"
@@ -535,7 +624,6 @@ class LeafReader:
             rep = Repair("length_mismatch", detail)
             self._strict_check(rep, where)
             repairs.append(rep)
-        del file_rows
         # clock: repair before gap detection
         if "frame_index" in cols:
             fi = np.asarray(cols["frame_index"]).reshape(n, -1)[:, 0].astype(np.int64)
@@ -571,18 +659,16 @@ class LeafReader:
         tools = {a: _first_str(tbl, c) for a, c in TOOL_COLUMNS.items()}
         provenance = {
             "leaf_path": str(self.path),
-            "data_file": str(meta.data_file),
-            "row_range": (int(meta.row_range[0]), int(meta.row_range[0]) + n),
             "format_version": self.info.codebase_version,
             "arm_map": self._arm_map_dict,
             "arm_map_source": amap.source,
             "quat_order": amap.quat_order,
-            "videos": {k: str(v.path) for k, v in meta.videos.items()},
+            **extra,
         }
         return Episode(
-            key=self.episode_key(meta.episode_index),
+            key=self.episode_key(episode_index),
             leaf=self.leaf,
-            episode_index=meta.episode_index,
+            episode_index=episode_index,
             fps=fps,
             timestamp_s=ts,
             frame_index=fi,
@@ -592,7 +678,7 @@ class LeafReader:
             tools=tools,
             cohort=self.cohort,
             repairs=tuple(repairs),
-            flags=meta.flags,
+            flags=meta.flags if meta is not None else (),
             provenance=provenance,
         )
 
@@ -644,9 +730,9 @@ class LeafReader:
         return ArmStates(pos, q, jaw, valid), repairs
 
     def _episode_task(
-        self, meta: EpisodeMeta, cols: Mapping[str, NDArray[Any]], tbl: pa.Table
+        self, meta: EpisodeMeta | None, cols: Mapping[str, NDArray[Any]], tbl: pa.Table
     ) -> str:
-        if meta.tasks:
+        if meta is not None and meta.tasks:
             return meta.tasks[0]
         ti = cols.get("task_index")
         if ti is not None and ti.size:
@@ -747,7 +833,7 @@ class LeafReader:
     def _scan_clock(self, meta: EpisodeMeta) -> tuple[int, int, list[Repair]]:
         """Frames, gaps and clock repairs of one episode without the arm columns."""
         tbl, _ = self._read_rows(meta, ["timestamp", "frame_index"])
-        cols, repairs = self._columns_to_numpy(tbl, meta)
+        cols, repairs = self._columns_to_numpy(tbl, _where(meta))
         n = tbl.num_rows
         fi = (
             np.asarray(cols["frame_index"]).reshape(n, -1)[:, 0]
@@ -870,6 +956,10 @@ class LeafReader:
         if check_videos:
             out["video_mismatches"] = self.check_videos()
         return out
+
+
+def _where(meta: EpisodeMeta) -> str:
+    return f"{meta.data_file} (episode {meta.episode_index})"
 
 
 def _first_str(tbl: pa.Table, name: str) -> str:

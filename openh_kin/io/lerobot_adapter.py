@@ -19,6 +19,16 @@ Face Hub. :func:`load_lerobot_dataset` checks those files first and raises
 :class:`~openh_kin.errors.DatasetNotFoundError` naming them, so a local leaf never reaches the hub.
 Set ``HF_HUB_OFFLINE=1`` in the environment as well to make any other hub access fail fast.
 
+Timestamp gaps. LeRobot uses the ``timestamp`` column as the video clock: row ``r`` is served
+the frame shown at ``from_timestamp + timestamp[r]``, while the video holds one frame per row at
+``r / fps``. An episode with a recording gap (``frame_index`` and ``timestamp`` jump, the video
+frames stay consecutive, as in Open-H and in synthetic leaves with ``gap_share > 0``) therefore
+cannot be served by lerobot: 0.3.3 refuses the whole leaf at load (``check_timestamps_sync``),
+0.4 and later load it and return the frame of a later row after each gap. openh-kin's own
+reader pairs row ``r`` with video frame ``r`` and reports the gap.
+:func:`load_lerobot_dataset` refuses such leaves with a :class:`~openh_kin.errors.FormatError`
+naming the episodes (:func:`lerobot_clock_problems`) unless ``allow_timestamp_gaps=True``.
+
 Frames: lerobot returns video frames as ``(3, H, W)`` float32 in ``[0, 1]`` (``uint8 / 255``);
 :func:`frames_from_lerobot` turns them back into ``(N, H, W, 3)`` uint8 RGB, the layout of
 :class:`openh_kin.io.video.VideoReader`.
@@ -30,20 +40,20 @@ import importlib
 import importlib.metadata
 import os
 import re
-from collections.abc import Mapping, Sequence
+import warnings
+from collections.abc import Sequence
 from pathlib import Path
-from types import MappingProxyType
 from typing import Any
 
 import numpy as np
 import pyarrow as pa
 from numpy.typing import NDArray
 
-from openh_kin.episode import ARMS, ArmStates, Episode, Intervals, Repair, repair_timestamps
+from openh_kin.episode import Episode
 from openh_kin.errors import DatasetNotFoundError, FormatError, OpenHError
 
 from ._columns import to_numpy
-from .lerobot import QUAT_ZERO_EPS, TASK_COLUMN, TOOL_COLUMNS, LeafReader
+from .lerobot import LeafReader
 
 __all__ = [
     "LEROBOT_INSTALL_HINT",
@@ -51,6 +61,7 @@ __all__ = [
     "episode_from_lerobot",
     "frames_from_lerobot",
     "installed_lerobot_version",
+    "lerobot_clock_problems",
     "lerobot_format",
     "lerobot_missing_files",
     "load_lerobot_dataset",
@@ -160,6 +171,59 @@ def lerobot_missing_files(
     return out
 
 
+def lerobot_clock_problems(
+    reader: LeafReader, episodes: Sequence[int] | None = None, *, tolerance_s: float = 1e-4
+) -> dict[int, str]:
+    """Episodes whose ``timestamp`` column lerobot cannot use as the clock, with the reason.
+
+    lerobot serves parquet row ``r`` of an episode the video frame at ``timestamp[r]`` (plus the
+    episode's ``from_timestamp`` in v3.0), and lerobot 0.3.3 requires consecutive timestamps to
+    be ``1 / fps`` apart; both hold only when ``|timestamp[r] - r / fps| <= tolerance_s`` for
+    every row, which this checks (for v2.1 leaves, or for leaves with video; a v3.0 leaf without
+    video is served row by row whatever its clock). Episodes that cannot be read are left to
+    lerobot.
+
+    Args:
+        reader: A reader over the leaf.
+        episodes: Episode indices to check, ``None`` for all.
+        tolerance_s: lerobot's ``tolerance_s`` (its default 1e-4 s).
+
+    Returns:
+        ``{episode_index: reason}``, e.g. ``"1 recording gap (frame_index 4 -> 8 after row 4);
+        from row 5 the timestamp is 0.1 s ahead of row / fps"``; empty when lerobot can serve
+        every row.
+    """
+    if reader.info.is_v3 and not reader.info.video_keys:
+        return {}
+    fps = reader.info.fps
+    wanted = [m.episode_index for m in reader.episodes] if episodes is None else episodes
+    out: dict[int, str] = {}
+    for e in wanted:
+        try:
+            cols = reader.read_columns(int(e), ["timestamp", "frame_index"])
+        except (DatasetNotFoundError, FormatError):
+            continue
+        ts = np.asarray(cols["timestamp"], dtype=np.float64).reshape(-1)
+        fi = np.asarray(cols["frame_index"], dtype=np.int64).reshape(-1)
+        off = ts - np.arange(ts.size) / fps
+        bad = np.flatnonzero(~(np.abs(off) <= tolerance_s))
+        if bad.size == 0:
+            continue
+        first = int(bad[0])
+        jumps = np.flatnonzero(np.diff(fi) != 1)
+        parts = []
+        if jumps.size:
+            j = int(jumps[0])
+            noun = "recording gap" if jumps.size == 1 else "recording gaps"
+            parts.append(
+                f"{jumps.size} {noun} (first: frame_index {int(fi[j])} -> {int(fi[j + 1])} "
+                f"after row {j})"
+            )
+        parts.append(f"from row {first} the timestamp is {float(off[first]):+.4g} s off row / fps")
+        out[int(e)] = "; ".join(parts)
+    return out
+
+
 def _rel(path: Path, leaf: Path) -> str:
     try:
         return Path(path).relative_to(leaf).as_posix()
@@ -172,6 +236,7 @@ def load_lerobot_dataset(
     *,
     episodes: Sequence[int] | None = None,
     skip_missing_videos: bool = False,
+    allow_timestamp_gaps: bool = False,
     video_backend: str | None = None,
     tolerance_s: float = 1e-4,
     repo_id: str | None = None,
@@ -184,6 +249,10 @@ def load_lerobot_dataset(
         episodes: Episode indices to load (lerobot's ``episodes=``), ``None`` for all.
         skip_missing_videos: With ``episodes=None``, load only the episodes whose data and video
             files all exist (e.g. ``cautery``: 22 episodes, 12 with video) instead of raising.
+        allow_timestamp_gaps: Load a leaf whose episodes lerobot cannot serve correctly
+            (recording gaps, see :func:`lerobot_clock_problems`) anyway, with a
+            :class:`UserWarning` naming them. lerobot 0.3.3 still refuses it; lerobot >= 0.4
+            serves the rows before each episode's first gap correctly and later frames after it.
         video_backend: ``"torchcodec"`` or ``"pyav"``; ``None`` lets lerobot choose
             (torchcodec when it loads, which needs the system FFmpeg libraries).
         tolerance_s: lerobot's timestamp tolerance in seconds (its default ``1e-4``).
@@ -199,6 +268,8 @@ def load_lerobot_dataset(
         FormatError: the installed lerobot cannot read the leaf's format (v2.1 needs 0.3.3,
             v3.0 needs >= 0.4).
         DatasetNotFoundError: a file lerobot needs is missing (lerobot would go to the hub).
+        FormatError: also when selected episodes have timestamp gaps and
+            ``allow_timestamp_gaps`` is false (the message names them and the fixes).
     """
     leaf = Path(leaf_path).expanduser()
     reader = LeafReader(leaf)
@@ -231,6 +302,25 @@ def load_lerobot_dataset(
             f"{shown}{' ...' if len(missing) > 8 else ''}; pass episodes=[...] or "
             "skip_missing_videos=True to load the complete episodes only"
         )
+    clock = lerobot_clock_problems(reader, selected, tolerance_s=tolerance_s)
+    if clock:
+        shown = "; ".join(f"episode {e}: {why}" for e, why in sorted(clock.items())[:5])
+        more = f" (and {len(clock) - 5} more)" if len(clock) > 5 else ""
+        head = (
+            f"{leaf}: {len(clock)} of the selected episodes have timestamp gaps that lerobot "
+            f"cannot serve: {shown}{more}. LeRobot uses `timestamp` as the video clock, so "
+            "lerobot 0.3.3 refuses the leaf (check_timestamps_sync) and lerobot >= 0.4 returns "
+            "the frame of a later row after each gap; openh-kin's LeafReader reads these "
+            "episodes correctly"
+        )
+        if not allow_timestamp_gaps:
+            raise FormatError(
+                f"{head}. For synthetic data meant for lerobot generate it with "
+                "`openh-kin synth --gap-share 0` (make_cohort(gap_share=0.0)); otherwise load "
+                "the gap-free episodes with episodes=[...], or pass allow_timestamp_gaps=True "
+                "to load anyway"
+            )
+        warnings.warn(f"{head} (loaded anyway: allow_timestamp_gaps=True)", stacklevel=2)
     name = re.sub(r"[^A-Za-z0-9._-]", "_", leaf.resolve().name) or "leaf"
     return cls(
         repo_id or f"local/{name}",
@@ -273,11 +363,12 @@ def episode_from_lerobot(
     """Convert one episode of a ``LeRobotDataset`` into an :class:`~openh_kin.episode.Episode`.
 
     The values come from lerobot's own table (``dataset.hf_dataset``: the rows lerobot loaded);
-    where each arm's fields are is decided exactly as :class:`LeafReader` decides it (its
-    :attr:`~LeafReader.arm_map`: feature names, then ``meta/modality.json``, then an explicit
-    override), and clocks are repaired and gaps found with the same functions. For a leaf that
-    both read, the result equals ``LeafReader(dataset.root).read_episode(episode_index)``
-    (tested); ``provenance["source"]`` is ``"lerobot"``.
+    they are turned into an episode by :meth:`LeafReader.episode_from_table`, the code path of
+    :meth:`LeafReader.read_episode` (arm map, clock repair and gaps, quaternion order,
+    renormalisation and validity, repairs, task and tools). For a leaf that both read, the
+    result equals ``LeafReader(dataset.root).read_episode(episode_index)`` (tested) except for
+    ``provenance``: ``provenance["source"]`` is ``"lerobot"`` and ``"hf_rows"`` gives the rows'
+    ``(start, stop)`` in ``hf_dataset``.
 
     Args:
         dataset: A ``LeRobotDataset`` (lerobot 0.3.3 or >= 0.4).
@@ -291,87 +382,18 @@ def episode_from_lerobot(
 
     Raises:
         DatasetNotFoundError: the dataset holds no rows of that episode.
-        FormatError: arms cannot be located (the message says how to pass an override).
+        FormatError: arms cannot be located (the message says how to pass an override), or
+            the rows cannot be converted (see :meth:`LeafReader.episode_from_table`).
+        RepairError: the reader is ``strict`` and the rows needed a repair.
     """
     rd = reader if reader is not None else LeafReader(Path(dataset.root), **reader_kwargs)
-    amap = rd.arm_map
     start, stop = _episode_rows(dataset, episode_index)
     table: pa.Table = dataset.hf_dataset.with_format("arrow")[start:stop]
-    n = table.num_rows
-    where = f"lerobot dataset {dataset.root} (episode {episode_index})"
-    cols: dict[str, NDArray[Any]] = {}
-    repairs: list[Repair] = []
-    for name in table.column_names:
-        spec = rd.info.features.get(name)
-        if spec is not None and spec.dtype in ("video", "image"):
-            continue
-        scalar = spec is None or spec.shape in ((1,), ())
-        arr, rep = to_numpy(table.column(name), name, scalar=scalar, where=where)
-        cols[name] = arr
-        if rep is not None:
-            repairs.append(rep)
-    fi = np.asarray(cols["frame_index"]).reshape(n, -1)[:, 0].astype(np.int64)
-    fps = rd.info.fps
-    ts, rep_ts = repair_timestamps(np.asarray(cols["timestamp"]).reshape(n, -1)[:, 0], fi, fps)
-    if rep_ts is not None:
-        repairs.append(Repair(rep_ts.kind, f"{where}: {rep_ts.detail}", rep_ts.count))
-    intervals = Intervals.from_timestamps(ts, fps, frame_index=fi, gap_factor=rd.gap_factor)
-    arms: dict[str, ArmStates] = {}
-    for arm, src in amap.arms.items():
-        pos = src.position.gather(cols)
-        q = src.quaternion.gather(cols)[:, list(src.to_xyzw)]
-        jaw = src.jaw.gather(cols)[:, 0]
-        norm = np.sqrt(np.sum(q * q, axis=1))
-        bad_q = ~np.all(np.isfinite(q), axis=1) | ~(norm >= QUAT_ZERO_EPS)
-        off = ~bad_q & (np.abs(norm - 1.0) > rd.quat_norm_tol)
-        if np.any(off):
-            q[off] /= norm[off, None]
-            repairs.append(
-                Repair(
-                    "quaternion_renormalized",
-                    f"{where}: {arm}: {int(off.sum())} quaternions renormalised",
-                    int(off.sum()),
-                )
-            )
-        bad = bad_q | ~np.all(np.isfinite(pos), axis=1) | ~np.isfinite(jaw)
-        arms[arm] = ArmStates(pos, q, jaw, ~bad)
-    task = ""
-    ti = cols.get("task_index")
-    if ti is not None and ti.size:
-        task = rd.tasks.get(int(np.asarray(ti).reshape(n, -1)[0, 0]), "")
-    if not task and TASK_COLUMN in cols and n:
-        task = str(cols[TASK_COLUMN][0])
-    tools = {a: str(cols[c][0]) if c in cols and n else "" for a, c in TOOL_COLUMNS.items()}
-    provenance: Mapping[str, Any] = MappingProxyType(
-        {
-            "source": "lerobot",
-            "leaf_path": str(rd.path),
-            "hf_rows": (start, stop),
-            "format_version": rd.info.codebase_version,
-            "arm_map": MappingProxyType(amap.to_dict()),
-            "quat_order": amap.quat_order,
-        }
-    )
-    flags: tuple[str, ...] = ()
-    try:
-        flags = rd.meta(episode_index).flags
-    except DatasetNotFoundError:
-        flags = ()
-    return Episode(
-        key=rd.episode_key(int(episode_index)),
-        leaf=rd.leaf,
-        episode_index=int(episode_index),
-        fps=fps,
-        timestamp_s=ts,
-        frame_index=fi,
-        arms={a: arms[a] for a in ARMS},
-        intervals=intervals,
-        task=task,
-        tools=tools,
-        cohort=rd.cohort,
-        repairs=tuple(repairs),
-        flags=flags,
-        provenance=provenance,
+    return rd.episode_from_table(
+        table,
+        int(episode_index),
+        where=f"lerobot dataset {dataset.root} (episode {episode_index})",
+        provenance={"source": "lerobot", "hf_rows": (start, stop)},
     )
 
 

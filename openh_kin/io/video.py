@@ -68,6 +68,7 @@ __all__ = [
     "VideoReader",
     "VideoWriter",
     "check_frame_count",
+    "concat_videos",
     "encode_video",
     "probe_video",
     "resolve_encoder",
@@ -595,6 +596,126 @@ def encode_video(
         for frame in it:
             writer.write(frame)
     return writer.close()
+
+
+def concat_videos(
+    paths: Sequence[str | os.PathLike[str]],
+    path: str | os.PathLike[str],
+    *,
+    fps: float,
+    force: bool = False,
+) -> VideoInfo:
+    """Join constant-rate videos end to end into one file without re-encoding.
+
+    The packets of each input are copied (stream copy) with their presentation and decode
+    times shifted by the frames before it, so frame ``i`` of input ``k`` is shown at
+    ``(n_0 + ... + n_{k-1} + i) / fps``: the layout of a LeRobot v3.0 mp4, where an episode's
+    ``from_timestamp`` is the frames before it over ``fps``. Every input must start with a
+    keyframe at time 0 (what :class:`VideoWriter` writes), hold one frame per ``1 / fps``
+    from there, and be coded with the same codec, size, pixel format and codec header
+    (``extradata``: the same encoder settings) as the first. Decoding the output gives,
+    frame for frame, the pixels of decoding each input alone.
+
+    Args:
+        paths: The inputs, in order (at least one).
+        path: Output file (``.mp4``, ``.mov`` or ``.mkv``), written atomically.
+        fps: The inputs' frame rate, frames per second.
+        force: Replace an existing ``path``.
+
+    Returns:
+        The output's :class:`VideoInfo`.
+
+    Raises:
+        VideoError: No inputs; an input is not on the ``1 / fps`` grid from 0, lacks frames,
+            does not start with a keyframe, or differs from the first input in codec, size,
+            pixel format or codec header; or its time base cannot represent the shift exactly.
+        DatasetNotFoundError: An input does not exist.
+        OutputExistsError: ``path`` exists and ``force`` is false.
+    """
+    out_path = Path(path)
+    where = f"concat_videos({out_path})"
+    rate = _fps_fraction(fps, where)
+    inputs = [Path(p) for p in paths]
+    if not inputs:
+        raise VideoError(f"{where}: no input videos given")
+    fmt_name = _CONTAINER_FORMATS.get(out_path.suffix.lower())
+    if fmt_name is None:
+        raise VideoError(
+            f"{where}: unsupported file suffix {out_path.suffix!r}; use one of "
+            f"{sorted(_CONTAINER_FORMATS)}"
+        )
+    counts: list[int] = []
+    for p in inputs:  # validate every input before writing anything
+        with VideoReader(p, fps=float(rate)) as r:
+            if r.missing or r.n_found != len(r):
+                raise VideoError(
+                    f"{where}: input {p} lacks frames {_ranges(r.missing)} of its 1/fps grid; "
+                    "re-encode it"
+                )
+            if r._first_pts != 0 or not r._key_pts.size or r._key_pts[0] != 0:
+                raise VideoError(
+                    f"{where}: input {p} does not start with a keyframe at time 0; inputs must "
+                    "be whole files written from their first frame (VideoWriter output)"
+                )
+            counts.append(len(r))
+    with atomic_path(out_path, force=force) as tmp:
+        out = av.open(str(tmp), mode="w", format=fmt_name)
+        try:
+            ostream: Any = None
+            ref: tuple[str, int, int, str, bytes] | None = None
+            before = 0
+            for p, n in zip(inputs, counts, strict=True):
+                src = _open_input(p)
+                try:
+                    stream = _video_stream(src, p)
+                    ctx = stream.codec_context
+                    sig = (
+                        ctx.codec.canonical_name,
+                        int(ctx.width),
+                        int(ctx.height),
+                        str(ctx.pix_fmt),
+                        bytes(ctx.extradata or b""),
+                    )
+                    if ref is None:
+                        ref = sig
+                        ostream = out.add_stream_from_template(stream, opaque=True)
+                        ostream.time_base = stream.time_base
+                    elif sig != ref:
+                        names = ("codec", "width", "height", "pixel format", "codec header")
+                        diff = [k for k, a, b in zip(names, sig, ref, strict=True) if a != b]
+                        raise VideoError(
+                            f"{where}: input {p} differs from {inputs[0]} in {', '.join(diff)}; "
+                            "stream copy needs identically encoded inputs (re-encode them with "
+                            "the same settings)"
+                        )
+                    tb = stream.time_base
+                    if tb is None:
+                        raise VideoError(f"{where}: input {p} has no time base")
+                    shift = Fraction(before) / rate / Fraction(tb)
+                    if shift.denominator != 1:
+                        raise VideoError(
+                            f"{where}: input {p}: time base {tb} cannot place a frame at "
+                            f"{before}/{rate} s exactly"
+                        )
+                    for packet in src.demux(stream):
+                        if packet.dts is None:
+                            continue  # the demuxer's flush packet
+                        if packet.pts is not None:
+                            packet.pts += int(shift)
+                        packet.dts += int(shift)
+                        packet.stream = ostream
+                        out.mux(packet)
+                finally:
+                    src.close()
+                before += n
+            out.close()
+        except BaseException as exc:
+            with suppress(av.FFmpegError):
+                out.close()
+            if isinstance(exc, av.FFmpegError):
+                raise VideoError(f"{where}: copying packets failed: {exc}") from exc
+            raise
+    return probe_video(out_path)
 
 
 # --------------------------------------------------------------------------------------------

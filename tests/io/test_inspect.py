@@ -6,7 +6,7 @@ import json
 import shutil
 
 import pytest
-from conftest import edit_json
+from factories import edit_json
 
 from openh_kin.cli.main import main
 

@@ -12,7 +12,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
-from conftest import edit_json, edit_jsonl, rewrite_parquet, synthetic_episode
+from factories import edit_json, edit_jsonl, rewrite_parquet, synthetic_episode
 
 from openh_kin.errors import DatasetNotFoundError, FormatError, OutputExistsError, RepairError
 from openh_kin.io._leaf_writer import QUANTILE_KEYS, jhu_state_names
@@ -774,3 +774,86 @@ def test_reader_pickles_without_open_files(make_leaf):
     again = clone.read_episode(0)
     np.testing.assert_array_equal(again.arms["psm1"].quat_xyzw, first.arms["psm1"].quat_xyzw)
     assert again.key == first.key
+
+
+# --------------------------------------------------------------------------------------------
+# episode_from_table: the reader's logic on rows loaded elsewhere
+# --------------------------------------------------------------------------------------------
+def assert_same_episode(a, b) -> None:
+    assert (a.key, a.episode_index, a.leaf, a.fps) == (b.key, b.episode_index, b.leaf, b.fps)
+    np.testing.assert_array_equal(a.timestamp_s, b.timestamp_s)
+    np.testing.assert_array_equal(a.frame_index, b.frame_index)
+    np.testing.assert_array_equal(a.state8(), b.state8())
+    np.testing.assert_array_equal(a.valid, b.valid)
+    assert a.intervals == b.intervals
+    assert (a.task, dict(a.tools), a.flags) == (b.task, dict(b.tools), b.flags)
+    assert a.repair_counts() == b.repair_counts()
+
+
+def _damage_quaternions(t: pa.Table) -> pa.Table:
+    i = t.schema.get_field_index(STATE)
+    v = t.column(i).combine_chunks().flatten().to_numpy().reshape(-1, 16).copy()
+    v[2:5, 3:7] *= 1.5
+    v[7, 11:15] = 0.0
+    arr = pa.FixedSizeListArray.from_arrays(pa.array(v.reshape(-1).astype(np.float32)), 16)
+    return t.set_column(i, STATE, arr)
+
+
+@pytest.mark.parametrize("version", VERSIONS)
+def test_episode_from_table_equals_read_episode(make_leaf, version):
+    built = make_leaf(n_episodes=3, version=version, gaps={1: (6,)}, quat_order="wxyz")
+    path = (
+        data_file(built.path, 1)
+        if version == "v2.1"
+        else built.path / "data/chunk-000/file-000.parquet"
+    )
+    rewrite_parquet(path, _damage_quaternions)
+    r = LeafReader(built.path)
+    for e in range(3):
+        ours = r.read_episode(e)
+        rows = r.meta(e).row_range if version == "v3.0" else (0, r.meta(e).length)
+        table = pq.read_table(data_file(built.path, e) if version == "v2.1" else path)
+        table = table.slice(rows[0], rows[1] - rows[0])  # every column, as loaded elsewhere
+        theirs = r.episode_from_table(table, e, provenance={"hf_rows": rows})
+        assert_same_episode(theirs, ours)
+        assert theirs.provenance["source"] == "table"
+        assert theirs.provenance["hf_rows"] == rows
+        assert theirs.provenance["quat_order"] == {"psm1": "wxyz", "psm2": "wxyz"}
+        assert "data_file" in ours.provenance and "data_file" not in theirs.provenance
+    start = r.meta(1).row_range[0] if version == "v3.0" else 0
+    damaged = r.episode_from_table(pq.read_table(path).slice(start, 30), 1)
+    assert damaged.repair_counts() == {"quaternion_renormalized": 3, "quaternion_invalid": 1}
+    assert damaged.intervals.gap_after.tolist() == [6]
+    assert any("(table)" in x.detail for x in damaged.repairs)
+
+
+def test_episode_from_table_repairs_strict_and_errors(make_leaf):
+    built = make_leaf(n_episodes=2)
+    table = pq.read_table(data_file(built.path, 0))
+    # one-element lists (the Open-H quirk) are unwrapped and recorded, as by read_episode
+    i = table.schema.get_field_index("frame_index")
+    col = table.column(i).combine_chunks()
+    offsets = pa.array(np.arange(len(col) + 1, dtype=np.int32))
+    wrapped = table.set_column(i, "frame_index", pa.ListArray.from_arrays(offsets, col))
+    r = LeafReader(built.path)
+    ep = r.episode_from_table(wrapped, 0, where="my rows")
+    assert [x.kind for x in ep.repairs] == ["singleton_list_column"]
+    assert "my rows" in ep.repairs[0].detail
+    np.testing.assert_array_equal(ep.frame_index, built.episodes[0].frame_index)
+    with pytest.raises(RepairError, match="singleton_list_column.*my rows"):
+        LeafReader(built.path, strict=True).episode_from_table(wrapped, 0, where="my rows")
+    # fewer rows than the episode table declares: used, and recorded
+    short = r.episode_from_table(table.slice(0, 10), 0)
+    assert short.n_frames == 10
+    assert short.repair_counts() == {"length_mismatch": 1}
+    assert "the table has 10 rows" in short.repairs[0].detail
+    with pytest.raises(FormatError, match=r"required columns \['observation.state'\] are absent"):
+        r.episode_from_table(table.drop_columns([STATE]), 0)
+    with pytest.raises(FormatError, match=r"episode_index values \[0\], not 1"):
+        r.episode_from_table(table, 1)
+    with pytest.raises(FormatError, match="no rows"):
+        r.episode_from_table(table.slice(0, 0), 0)
+    assert not r.rejected  # rows from elsewhere never mark the leaf's episodes rejected
+    # an episode the table does not list: named by the index given, no declared length
+    unlisted = r.episode_from_table(table.drop_columns(["episode_index"]), 7)
+    assert unlisted.key.endswith("episode_000007") and unlisted.repairs == ()

@@ -30,7 +30,7 @@ from pathlib import Path  # noqa: E402
 from typing import Any  # noqa: E402
 
 import numpy as np  # noqa: E402
-from conftest import BuiltLeaf, synthetic_episode  # noqa: E402
+from factories import BuiltLeaf, synthetic_episode  # noqa: E402
 
 from openh_kin.errors import DatasetNotFoundError, FormatError  # noqa: E402
 from openh_kin.io.lerobot import LeafReader, LeafWriter  # noqa: E402
@@ -253,8 +253,9 @@ def test_gap_episode_is_not_servable_by_lerobot(tmp_path: Path) -> None:
     clock, so an episode with a recording gap (frame index and timestamp jump by 4 frames while
     the video holds consecutive frames) cannot be served correctly by lerobot. 0.3.3 refuses the
     leaf at load; >= 0.4 loads it, then silently returns the frame 3 positions later for rows
-    after the gap, and raises once the query runs past the end of the video. LeafReader pairs video frame i with row i and reports
-    the gap."""
+    after the gap, and raises once the query runs past the end of the video. LeafReader pairs
+    video frame i with row i and reports the gap. ``load_lerobot_dataset`` therefore refuses
+    such leaves unless told ``allow_timestamp_gaps=True``."""
     lengths = [12, 10]
     episodes, frames = [], {}
     with LeafWriter(tmp_path / "leaf", fps=FPS, version=READS, cameras={CAM: HW}) as w:
@@ -265,11 +266,25 @@ def test_gap_episode_is_not_servable_by_lerobot(tmp_path: Path) -> None:
             episodes.append(ep)
     reader = LeafReader(tmp_path / "leaf")
     assert reader.read_episode(1).intervals.n_gaps == 1
+    # the adapter refuses by default, naming the episode and the fix
+    with pytest.raises(FormatError, match=r"episode 1: 1 recording gap .*--gap-share 0"):
+        load_lerobot_dataset(tmp_path / "leaf", video_backend="pyav")
+    # the gap-free episode loads; the opt-in loads everything, with a warning
+    assert (
+        load_lerobot_dataset(tmp_path / "leaf", episodes=[0], video_backend="pyav").num_episodes
+        == 1
+    )
     if READS == "v2.1":
-        with pytest.raises(ValueError, match="timestamps unexpectedly violate the tolerance"):
-            load_lerobot_dataset(tmp_path / "leaf", video_backend="pyav")
+        with (
+            pytest.warns(UserWarning, match="episode 1: 1 recording gap"),
+            pytest.raises(ValueError, match="timestamps unexpectedly violate the tolerance"),
+        ):
+            load_lerobot_dataset(tmp_path / "leaf", video_backend="pyav", allow_timestamp_gaps=True)
         return
-    ds = load_lerobot_dataset(tmp_path / "leaf", video_backend="pyav")
+    with pytest.warns(UserWarning, match="episode 1: 1 recording gap"):
+        ds = load_lerobot_dataset(
+            tmp_path / "leaf", video_backend="pyav", allow_timestamp_gaps=True
+        )
     with reader.open_video(1, CAM) as vr:
         ours = vr.read(list(range(lengths[1])))
     t = 5  # first frame after the gap: timestamp (5 + 3) / fps

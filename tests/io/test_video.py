@@ -666,6 +666,10 @@ def test_reader_never_used_in_forked_child_is_freed_safely(tmp_path: Path) -> No
     used = VideoReader(path, fps=30)
     used.read([5])
     holder = [idle, it]
+    # free earlier tests' garbage here, so that the child's collection finds only these readers
+    # (decoders of other libraries, e.g. torchvision's in the lerobot venvs, have the same
+    # problem and are not ours to park)
+    gc.collect()
     rfd, wfd = os.pipe()
     pid = os.fork()
     if pid == 0:  # child

@@ -17,6 +17,7 @@ import pytest
 
 pytest.importorskip("lerobot.datasets.lerobot_dataset")
 
+from openh_kin.errors import FormatError
 from openh_kin.io.lerobot import LeafReader
 from openh_kin.io.lerobot_adapter import (
     frames_from_lerobot,
@@ -53,15 +54,21 @@ def test_gap_free_synthetic_leaves_are_served_by_lerobot(tmp_path: Path, cohort:
             assert item["task"] == rec["task"]
 
 
-def test_synthetic_leaves_with_gaps_load_in_lerobot(tmp_path: Path) -> None:
-    if READS != "v3.0":
-        pytest.skip("lerobot 0.3.3 refuses timestamp jumps at load (a format limit)")
+def test_synthetic_leaves_with_gaps_are_refused_unless_allowed(tmp_path: Path) -> None:
     m = make_cohort(
-        tmp_path, "main", episodes=3, seed=2, version="v3.0", resolution=(64, 64),
+        tmp_path, "main", episodes=3, seed=2, version=READS, resolution=(64, 64),
         episode_frames=(30, 36), gap_share=1.0,
     )  # fmt: skip
     for lf in m.leaves:
-        ds = load_lerobot_dataset(tmp_path / lf["path"], video_backend="pyav")
+        with pytest.raises(FormatError, match=r"episode 0: 1 recording gap.*--gap-share 0"):
+            load_lerobot_dataset(tmp_path / lf["path"], video_backend="pyav")
+    if READS != "v3.0":
+        return  # lerobot 0.3.3 refuses timestamp jumps at load even when we allow them
+    for lf in m.leaves:
+        with pytest.warns(UserWarning, match="timestamp gaps that lerobot cannot serve"):
+            ds = load_lerobot_dataset(
+                tmp_path / lf["path"], video_backend="pyav", allow_timestamp_gaps=True
+            )
         assert len(ds) == lf["n_frames"]
         reader = LeafReader(tmp_path / lf["path"])
         rec = lf["episodes"][0]
