@@ -28,6 +28,7 @@ from openh_kin.errors import FormatError
 __all__ = [
     "ARMS",
     "DEFAULT_GAP_FACTOR",
+    "MOTION_CLASSES",
     "ArmStates",
     "Episode",
     "Intervals",
@@ -38,6 +39,19 @@ __all__ = [
 
 ARMS: tuple[str, str] = ("psm1", "psm2")
 """Arm order of every stacked array: ``(A, T, ...)`` with ``A = 0`` for PSM1."""
+
+MOTION_CLASSES: tuple[str, ...] = (
+    "idle",
+    "open_jaw_motion",
+    "jaw_closing",
+    "closed_jaw_motion",
+    "jaw_opening",
+)
+"""The paper's five motion classes; a class label is an index into this tuple.
+
+Used by the synthetic ground truth (:mod:`openh_kin.synth`) and the segmentation
+(:mod:`openh_kin.segmentation`), so both always number the classes the same way.
+"""
 
 DEFAULT_GAP_FACTOR = 1.5
 """A timestamp step larger than this many frame periods ``1/fps`` is a recording gap."""

@@ -35,7 +35,7 @@ import torch.nn.functional as F
 from numpy.typing import ArrayLike, NDArray
 from torch import nn
 
-from openh_kin.episode import ARMS, Intervals
+from openh_kin.episode import ARMS, MOTION_CLASSES, Intervals
 from openh_kin.errors import FormatError
 from openh_kin.metrics import DEFAULT_HYSTERESIS_RAD, Trajectory, jaw_threshold_from_trajectories
 
@@ -67,14 +67,6 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
 
-MOTION_CLASSES: tuple[str, ...] = (
-    "idle",
-    "open_jaw_motion",
-    "jaw_closing",
-    "closed_jaw_motion",
-    "jaw_opening",
-)
-"""The paper's five motion classes, in label-index order."""
 
 IGNORE = -1
 """Label of a frame without a class (non-finite or invalid state)."""

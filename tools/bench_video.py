@@ -57,10 +57,7 @@ def bare_encode(path: Path, frames: list[np.ndarray], writer: VideoWriter) -> No
     with av.open(str(path), "w") as c:
         s = c.add_stream(writer.encoder, rate=30, options=writer._options())
         s.width, s.height, s.pix_fmt = w, h, "yuv420p"
-        s.codec_context.gop_size = writer.gop
-        if writer.encoder == "mpeg4" and writer.crf is not None:
-            s.codec_context.qscale = True
-            s.codec_context.global_quality = int(writer.crf) * 118
+        s.codec_context.gop_size = writer.gop  # the options carry crf / the mpeg4 quantiser
         for i, f in enumerate(frames):
             vf = av.VideoFrame.from_ndarray(f, format="rgb24")
             vf.pts, vf.time_base = i, Fraction(1, 30)

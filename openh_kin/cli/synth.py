@@ -109,7 +109,11 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     )
     real = p.add_argument_group("Open-H realism")
     real.add_argument(
-        "--gap-share", type=float, default=0.2, help="share of episodes with recording gaps"
+        "--gap-share",
+        type=float,
+        default=0.2,
+        help="share of episodes with recording gaps (use 0 for leaves meant for lerobot, which "
+        "cannot serve episodes with timestamp gaps)",
     )
     real.add_argument(
         "--gap-frames",
@@ -135,7 +139,9 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
         "missing_video, stale_splits, missing_episodes_jsonl",
     )
     run_g = p.add_argument_group("running")
-    run_g.add_argument("--workers", type=int, default=1, help="rendering processes")
+    run_g.add_argument(
+        "--workers", type=int, default=1, help="processes rendering and encoding episodes"
+    )
     run_g.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     add_force(run_g)  # type: ignore[arg-type]
     p.set_defaults(func=run)

@@ -9,6 +9,12 @@ presentation times stay continuous across episodes. The JHU layout uses the real
 (``observation.state`` with nested ``names``); the Hamlyn layout uses
 ``observation.state.left_arm_cartesian`` (PSM2) and ``right_arm_cartesian`` (PSM1).
 
+Videos are encoded per episode, either here (``frames=``) or beforehand, e.g. in worker
+processes, through :meth:`LeafWriter.video_spec` (``videos=``); v3.0 joins each camera's
+episode files by stream copy at :meth:`LeafWriter.close`. Camera statistics sample frames as
+lerobot does (:func:`image_sample_indices`, :func:`image_downsample_step`) and are exact for the
+sampled pixels (:class:`ImageStats`).
+
 Everything is written into a hidden staging folder next to the target and renamed into place
 by :meth:`LeafWriter.close`, so a leaf appears whole or not at all (each file is therefore also
 written atomically); an existing leaf is replaced only with ``force=True``.
@@ -23,6 +29,8 @@ import os
 import shutil
 import tempfile
 from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, replace
+from fractions import Fraction
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -32,15 +40,22 @@ import pyarrow.parquet as pq
 from numpy.typing import NDArray
 
 from openh_kin.episode import ARMS, Episode
-from openh_kin.errors import FormatError, OutputExistsError
+from openh_kin.errors import FormatError, OpenHError, OutputExistsError
 
 from ._columns import to_numpy
 from ._leaf_meta import LeafInfo, format_template, read_info
 
 if TYPE_CHECKING:
-    from openh_kin.io.video import VideoInfo, VideoWriter
+    from openh_kin.io.video import VideoInfo
 
-__all__ = ["LeafWriter"]
+__all__ = [
+    "EncodedVideo",
+    "ImageStats",
+    "LeafWriter",
+    "VideoSpec",
+    "image_downsample_step",
+    "image_sample_indices",
+]
 
 V21_DATA_PATH = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
 V21_VIDEO_PATH = "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
@@ -106,35 +121,260 @@ def _stats(values: NDArray[Any], *, quantiles: bool) -> dict[str, list[Any]]:
     return out
 
 
-class _ImageStats:
-    """Per-channel stats of sampled frames in ``[0, 1]``, shape ``(3, 1, 1)`` as LeRobot."""
+IMAGE_STATS_MIN_SAMPLES = 100
+"""Episodes shorter than this sample every frame for image statistics (lerobot's minimum)."""
+IMAGE_STATS_MAX_SAMPLES = 10_000
+IMAGE_STATS_POWER = 0.75
+IMAGE_STATS_TARGET_SIZE = 150
+IMAGE_STATS_DOWNSAMPLE_FROM = 300
+
+
+def image_sample_indices(n_frames: int) -> NDArray[np.int64]:
+    """Frames of an episode whose pixels enter its image statistics (lerobot's choice).
+
+    ``k = n_frames`` below 100 frames, else ``max(100, min(int(n_frames ** 0.75), 10000))``
+    frames, at ``round(linspace(0, n_frames - 1, k))`` (numpy rounding: half to even), as
+    ``lerobot.datasets.compute_stats.sample_indices`` (0.3.3 and 0.6.1). E.g. 134 frames ->
+    100 samples, 1000 -> 177, 10000 -> 1000.
+
+    Raises:
+        FormatError: ``n_frames < 1``.
+    """
+    n = int(n_frames)
+    if n < 1:
+        raise FormatError(f"n_frames={n_frames}: an episode needs at least one frame")
+    lo = min(IMAGE_STATS_MIN_SAMPLES, n)
+    k = max(lo, min(int(n**IMAGE_STATS_POWER), IMAGE_STATS_MAX_SAMPLES))
+    return np.round(np.linspace(0, n - 1, k)).astype(np.int64)
+
+
+def image_downsample_step(height: int, width: int) -> int:
+    """Pixel stride of the sampled frames (lerobot's ``auto_downsample_height_width``).
+
+    1 when both sides are below 300 pixels, else ``int(long side / 150)`` (``int(width / 150)``
+    when ``width > height``, else ``int(height / 150)``): every ``step``-th row and column is
+    used, so 320x180 -> 160x90 and 960x540 -> 160x90.
+    """
+    if max(width, height) < IMAGE_STATS_DOWNSAMPLE_FROM:
+        return 1
+    side = width if width > height else height
+    return max(1, int(side / IMAGE_STATS_TARGET_SIZE))
+
+
+class ImageStats:
+    """Per-channel statistics of one episode's frames of one camera, as LeRobot stores them.
+
+    Frames are fed in order with :meth:`add`; the frames at :func:`image_sample_indices`
+    are downsampled by :func:`image_downsample_step` and their pixels counted in a
+    ``(3, 256)`` histogram per channel (RGB), which is all that is kept: the statistics
+    are then exact for those pixels (min, max, mean, population std, and ``numpy.quantile``'s
+    linear-interpolation quantiles), divided by 255, shape ``(3, 1, 1)``; ``count`` is the
+    number of sampled frames. This is lerobot's sampling; lerobot >= 0.5 estimates the
+    quantiles from a 5000-bin histogram of the float values, so its quantiles can differ from
+    these exact ones by about 1/5000 of the value range. The object is small and picklable
+    (worker processes compute it next to the encoder, see :meth:`VideoSpec.encode`).
+
+    Args:
+        n_frames: The episode's frame count (decides the sampled frames).
+    """
 
     def __init__(self, n_frames: int) -> None:
-        self.step = max(1, n_frames // 100)
-        self.samples: list[NDArray[np.float64]] = []
-        self.i = 0
+        self.n_frames = int(n_frames)
+        wanted, reps = np.unique(image_sample_indices(self.n_frames), return_counts=True)
+        self._wanted = wanted
+        self._reps = reps
+        self._next = 0
+        self._seen = 0
+        self.hist = np.zeros((3, 256), dtype=np.int64)
+        self.n_sampled = 0
 
     def add(self, frame: NDArray[np.uint8]) -> None:
-        if self.i % self.step == 0:
+        """Feed the next frame, ``(H, W, 3)`` uint8 RGB."""
+        k = self._next
+        if k < self._wanted.size and self._seen == self._wanted[k]:
             h, w = frame.shape[:2]
-            s = max(1, max(h, w) // 150)
-            self.samples.append(frame[::s, ::s].reshape(-1, 3).astype(np.float64) / 255.0)
-        self.i += 1
+            s = image_downsample_step(h, w)
+            px = np.ascontiguousarray(frame[::s, ::s]).reshape(-1, 3).astype(np.intp)
+            px += np.array([0, 256, 512], dtype=np.intp)
+            counts = np.bincount(px.ravel(), minlength=768).reshape(3, 256)
+            reps = int(self._reps[k])
+            self.hist += counts * reps
+            self.n_sampled += reps
+            self._next += 1
+        self._seen += 1
 
     def stats(self, *, quantiles: bool) -> dict[str, list[Any]]:
-        px = np.concatenate(self.samples, axis=0)
-        raw = {
-            "min": px.min(axis=0),
-            "max": px.max(axis=0),
-            "mean": px.mean(axis=0),
-            "std": px.std(axis=0),
+        """The LeRobot stats dict of the sampled pixels.
+
+        ``min max mean std`` (and ``q01 .. q99``) as ``(3, 1, 1)`` lists in ``[0, 1]``,
+        ``count`` as ``[n_sampled]``.
+
+        Raises:
+            FormatError: fewer frames were fed than the sampled indices need.
+        """
+        if self.n_sampled == 0 or self._next < self._wanted.size:
+            raise FormatError(
+                f"image statistics: {self._seen} frames were given for an episode of "
+                f"{self.n_frames}; every frame must be fed"
+            )
+        values = np.arange(256, dtype=np.float64)
+        total = self.hist.sum(axis=1).astype(np.float64)
+        nonzero = self.hist > 0
+        lo = np.argmax(nonzero, axis=1).astype(np.float64)
+        hi = 255.0 - np.argmax(nonzero[:, ::-1], axis=1)
+        mean = (self.hist * values).sum(axis=1) / total
+        var = (self.hist * (values[None, :] - mean[:, None]) ** 2).sum(axis=1) / total
+        raw: dict[str, NDArray[np.float64]] = {
+            "min": lo,
+            "max": hi,
+            "mean": mean,
+            "std": np.sqrt(var),
         }
         if quantiles:
-            for key, row in zip(QUANTILE_KEYS, np.quantile(px, QUANTILES, axis=0), strict=True):
-                raw[key] = row
-        out: dict[str, list[Any]] = {k: v.reshape(3, 1, 1).tolist() for k, v in raw.items()}
-        out["count"] = [len(self.samples)]
+            cum = np.cumsum(self.hist, axis=1)
+            for key, q in zip(QUANTILE_KEYS, QUANTILES, strict=True):
+                raw[key] = np.array([_hist_quantile(cum[c], q) for c in range(3)], dtype=np.float64)
+        out: dict[str, list[Any]] = {
+            k: (v / 255.0).reshape(3, 1, 1).tolist() for k, v in raw.items()
+        }
+        out["count"] = [int(self.n_sampled)]
         return out
+
+
+def _hist_quantile(cum: NDArray[np.int64], q: float) -> float:
+    """``numpy.quantile(x, q)`` (linear method) from cumulative counts.
+
+    ``cum[v]`` is the number of values ``<= v`` (values are the integers 0..255).
+    """
+    n = int(cum[-1])
+    pos = q * (n - 1)
+    k = math.floor(pos)
+    frac = pos - k
+    a = int(np.searchsorted(cum, k, side="right"))
+    if frac == 0.0:
+        return float(a)
+    b = int(np.searchsorted(cum, k + 1, side="right"))
+    return float(a + frac * (b - a))
+
+
+@dataclass(frozen=True)
+class VideoSpec:
+    """How a :class:`LeafWriter` encodes one camera's per-episode videos (picklable).
+
+    Get it from :meth:`LeafWriter.video_spec` and send it to worker processes: there
+    :meth:`encode` writes an episode's video and image statistics, and the main process hands
+    the result to :meth:`LeafWriter.add_episode` (``videos=``), which checks and moves it into
+    the leaf. Encoding thus runs in parallel while the writer stays the only code that knows
+    the leaf layout.
+
+    Attributes:
+        key: Camera (video feature) name.
+        fps: Leaf frame rate, frames per second.
+        height: Frame height in pixels.
+        width: Frame width in pixels.
+        codec: Encoder name given to the writer (see :func:`openh_kin.io.video.resolve_encoder`).
+    """
+
+    key: str
+    fps: float
+    height: int
+    width: int
+    codec: str
+
+    def encode(
+        self,
+        path: str | os.PathLike[str],
+        frames: Iterable[NDArray[np.uint8]],
+        *,
+        n_frames: int,
+        threads: int | None = None,
+        force: bool = False,
+    ) -> EncodedVideo:
+        """Encode one episode's frames into ``path`` and collect its image statistics.
+
+        Args:
+            path: The mp4 to write (anywhere; ``add_episode`` moves it into the leaf).
+            frames: ``(height, width, 3)`` uint8 RGB frames, exactly ``n_frames`` of them.
+            n_frames: The episode's row count.
+            threads: Encoder threads (``None``: the encoder's choice; 1 in worker processes).
+            force: Replace an existing ``path``.
+
+        Returns:
+            The :class:`EncodedVideo` to pass to :meth:`LeafWriter.add_episode`.
+
+        Raises:
+            FormatError: a frame has the wrong shape or dtype, or the count is not
+                ``n_frames`` (nothing is left at ``path``).
+            VideoError: the encoder fails.
+        """
+        from openh_kin.io.video import encode_video
+
+        img = ImageStats(n_frames)
+        where = f"camera {self.key}"
+        counted = _checked_frames(frames, (self.height, self.width), img, where)
+        info = encode_video(
+            path, counted, fps=self.fps, codec=self.codec, threads=threads, force=force
+        )
+        if counted.count != n_frames:
+            Path(path).unlink(missing_ok=True)
+            raise FormatError(f"{where}: {counted.count} frames given for {n_frames} rows")
+        return EncodedVideo(spec=self, path=Path(path), n_frames=n_frames, info=info, stats=img)
+
+
+@dataclass(frozen=True)
+class EncodedVideo:
+    """One episode's video of one camera, encoded by :meth:`VideoSpec.encode`.
+
+    Attributes:
+        spec: The settings it was encoded with (must equal the writer's).
+        path: The mp4 file (moved into the leaf by :meth:`LeafWriter.add_episode`).
+        n_frames: Frames it holds (the episode's rows).
+        info: Its :class:`~openh_kin.io.video.VideoInfo` right after encoding.
+        stats: Its :class:`ImageStats`.
+    """
+
+    spec: VideoSpec
+    path: Path
+    n_frames: int
+    info: VideoInfo
+    stats: ImageStats
+
+
+class _CheckedFrames:
+    """Iterate frames, checking shape and dtype, feeding image stats and counting."""
+
+    def __init__(
+        self,
+        frames: Iterable[NDArray[np.uint8]],
+        hw: tuple[int, int],
+        img: ImageStats,
+        where: str,
+    ) -> None:
+        self._it = iter(frames)
+        self._shape = (*hw, 3)
+        self._img = img
+        self._where = where
+        self.count = 0
+
+    def __iter__(self) -> _CheckedFrames:
+        return self
+
+    def __next__(self) -> NDArray[np.uint8]:
+        a = np.asarray(next(self._it))
+        if a.shape != self._shape or a.dtype != np.uint8:
+            raise FormatError(
+                f"{self._where}: frame {self.count} has shape {a.shape} dtype {a.dtype}, "
+                f"expected {self._shape} uint8"
+            )
+        self._img.add(a)
+        self.count += 1
+        return a
+
+
+def _checked_frames(
+    frames: Iterable[NDArray[np.uint8]], hw: tuple[int, int], img: ImageStats, where: str
+) -> _CheckedFrames:
+    return _CheckedFrames(frames, hw, img, where)
 
 
 def _aggregate(stats: list[dict[str, list[Any]]]) -> dict[str, list[Any]]:
@@ -160,6 +400,15 @@ def _aggregate(stats: list[dict[str, list[Any]]]) -> dict[str, list[Any]]:
             qs = np.stack([np.asarray(s[key], dtype=np.float64) for s in stats])
             out[key] = (wb * qs).sum(axis=0).tolist()
     return out
+
+
+def _move(src: Path, dst: Path) -> None:
+    """Rename ``src`` onto ``dst`` (copy and delete across file systems)."""
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        os.replace(src, dst)
+    except OSError:
+        shutil.move(src, dst)
 
 
 def _json_text(obj: Any) -> str:
@@ -266,11 +515,13 @@ class LeafWriter:
         self._has_action = False
         self._video_info: dict[str, VideoInfo] = {}
         self._videos_written = 0
+        self._incoming = self._stage / ".incoming"
         # v3.0 state
         self._pq_writer: pq.ParquetWriter | None = None
         self._file = (0, 0)
         self._file_bytes = 0
-        self._vwriters: dict[str, VideoWriter] = {}
+        self._v3_parts: dict[str, list[Path]] = {}
+        self._v3_frames: dict[str, int] = {}
         self._closed = False
 
     # -- context manager ----------------------------------------------------------------------
@@ -291,10 +542,36 @@ class LeafWriter:
         if self._pq_writer is not None:
             with contextlib.suppress(Exception):
                 self._pq_writer.close()
-        for vw in self._vwriters.values():
-            with contextlib.suppress(Exception):
-                vw.abort()
         shutil.rmtree(self._stage, ignore_errors=True)
+
+    # -- pre-encoded videos -----------------------------------------------------------------------
+    def video_spec(self, key: str) -> VideoSpec:
+        """The encoding settings of camera ``key`` (send them to worker processes).
+
+        Raises:
+            FormatError: ``key`` is not one of the writer's cameras.
+        """
+        if key not in self.cameras:
+            raise FormatError(f"{self.path}: no camera {key!r}; cameras are {sorted(self.cameras)}")
+        h, w = self.cameras[key]
+        return VideoSpec(key=key, fps=self.fps, height=h, width=w, codec=self.codec)
+
+    def incoming_path(self, key: str, episode_index: int) -> Path:
+        """Where a worker may encode episode ``episode_index`` of camera ``key``.
+
+        The path lies inside the writer's hidden staging folder, so moving the file into the
+        leaf is a rename, and :meth:`abort` (or an exception in the ``with`` block) removes it
+        with everything else.
+
+        Raises:
+            FormatError: ``key`` is not one of the writer's cameras, or the writer is closed.
+        """
+        if self._closed:
+            raise FormatError(f"{self.path}: writer is closed")
+        self.video_spec(key)
+        folder = self._incoming / key
+        folder.mkdir(parents=True, exist_ok=True)
+        return folder / f"episode_{int(episode_index):06d}.mp4"
 
     # -- schema -----------------------------------------------------------------------------------
     def _build_features(self, extra: Mapping[str, NDArray[Any]], has_action: bool) -> None:
@@ -348,6 +625,7 @@ class LeafWriter:
         episode: Episode,
         *,
         frames: Mapping[str, Iterable[NDArray[np.uint8]]] | None = None,
+        videos: Mapping[str, EncodedVideo] | None = None,
         action: NDArray[Any] | None = None,
         extra_columns: Mapping[str, NDArray[Any]] | None = None,
     ) -> int:
@@ -356,15 +634,22 @@ class LeafWriter:
         Args:
             episode: States (SI, ``xyzw``); ``timestamp = episode.timestamp_s`` (float32),
                 ``frame_index`` as in the episode, task and tools from the episode.
-            frames: ``{video_key: (H, W, 3) uint8 RGB frames}``, exactly ``T`` per camera. In
-                v2.1 a camera may be left out (its file is then missing, as in real leaves);
-                in v3.0 every camera needs frames for every episode.
+            frames: ``{video_key: (H, W, 3) uint8 RGB frames}``, exactly ``T`` per camera,
+                encoded here. In v2.1 a camera may be left out (its file is then missing, as
+                in real leaves); in v3.0 every camera needs frames or a video for every
+                episode.
+            videos: ``{video_key: EncodedVideo}``: the episode's video already encoded with
+                :meth:`video_spec` ``(key).encode(...)`` (e.g. in a worker process, into
+                :meth:`incoming_path`). It is checked (same settings as this writer, ``T``
+                frames on the ``1 / fps`` grid from 0, the camera's size and codec) and moved
+                into the leaf; its image statistics are used as they are.
             action: ``(T, 16)`` setpoints in the JHU layout; default: the measured state.
             extra_columns: More columns, ``(T,)`` or ``(T, D)``, the same for every episode.
 
         Raises:
-            FormatError: wrong shapes, unknown cameras, frame counts that differ from ``T``, or
-                columns that differ from the first episode's.
+            FormatError: wrong shapes, unknown cameras, a camera given both frames and a
+                video, frame counts that differ from ``T``, a pre-encoded video that fails
+                the checks, or columns that differ from the first episode's.
         """
         if self._closed:
             raise FormatError(f"{self.path}: writer is closed")
@@ -441,21 +726,37 @@ class LeafWriter:
             for name, col in zip(table.column_names, table.itercolumns(), strict=True)
             if self._features[name]["dtype"] != "string"
         }
+        frames = dict(frames or {})
+        videos = dict(videos or {})
+        for what, given in (("frames", frames), ("videos", videos)):
+            unknown = set(given) - set(self.cameras)
+            if unknown:
+                raise FormatError(f"{episode.key}: {what} for unknown cameras {sorted(unknown)}")
+        both = set(frames) & set(videos)
+        if both:
+            raise FormatError(
+                f"{episode.key}: cameras {sorted(both)} are given both frames and a pre-encoded "
+                "video; give one of them"
+            )
+        if v3 and self.cameras and set(frames) | set(videos) != set(self.cameras):
+            raise FormatError(
+                f"{episode.key}: v3.0 concatenates every camera's episodes; give frames or a "
+                f"video for all of {sorted(self.cameras)} (got {sorted({*frames, *videos})})"
+            )
+        for key, ev in videos.items():
+            self._check_encoded(key, ev, T, episode.key)
         record: dict[str, Any] = {"episode_index": idx, "tasks": [task], "length": T}
         record.update(self._write_data(table, idx))
-        frames = dict(frames or {})
-        unknown = set(frames) - set(self.cameras)
-        if unknown:
-            raise FormatError(f"{episode.key}: frames for unknown cameras {sorted(unknown)}")
-        if v3 and self.cameras and set(frames) != set(self.cameras):
-            raise FormatError(
-                f"{episode.key}: v3.0 concatenates every camera's frames; give frames for all of "
-                f"{sorted(self.cameras)} (got {sorted(frames)})"
-            )
         for key, it in frames.items():
-            img = _ImageStats(T)
-            record.update(self._write_video(key, it, idx, T, img))
-            stats[key] = img.stats(quantiles=v3)
+            spec = self.video_spec(key)
+            try:
+                videos[key] = spec.encode(self.incoming_path(key, idx), it, n_frames=T)
+            except FormatError as exc:
+                raise FormatError(f"episode {idx}: {exc}") from exc
+        for key in self.cameras:
+            if key in videos:
+                record.update(self._place_video(key, videos[key], idx))
+                stats[key] = videos[key].stats.stats(quantiles=v3)
         record["stats"] = stats
         self._episodes.append(record)
         self._n_frames += T
@@ -500,32 +801,50 @@ class LeafWriter:
             "dataset_to_index": self._n_frames + table.num_rows,
         }
 
-    def _write_video(
-        self,
-        key: str,
-        frames: Iterable[NDArray[np.uint8]],
-        idx: int,
-        n_frames: int,
-        img: _ImageStats,
-    ) -> dict[str, Any]:
-        from openh_kin.io.video import VideoWriter, encode_video
+    def _check_encoded(self, key: str, ev: EncodedVideo, n_rows: int, who: str) -> None:
+        """Check a pre-encoded video before anything of the episode is written."""
+        from openh_kin.io.video import VideoReader
 
-        h, w = self.cameras[key]
-        count = 0
+        where = f"{who}: pre-encoded video of {key}"
+        if not isinstance(ev, EncodedVideo):
+            raise FormatError(
+                f"{where}: expected an EncodedVideo from LeafWriter.video_spec(key).encode(...), "
+                f"got {type(ev).__name__}"
+            )
+        spec = self.video_spec(key)
+        if ev.spec != spec:
+            raise FormatError(
+                f"{where}: encoded with {ev.spec}, but this writer encodes {spec}; encode it "
+                "with writer.video_spec(key)"
+            )
+        if ev.n_frames != n_rows or ev.stats.n_frames != n_rows:
+            raise FormatError(
+                f"{where}: {ev.n_frames} frames for an episode of {n_rows} rows; "
+                "one frame per row is needed"
+            )
+        if not ev.path.is_file():
+            raise FormatError(f"{where}: {ev.path} does not exist (moved or deleted?)")
+        try:
+            with VideoReader(ev.path, fps=self.fps) as r:
+                n_window, n_found, missing = len(r), r.n_found, r.missing
+                codec, size = r.codec, (r.height, r.width)
+        except OpenHError as exc:
+            raise FormatError(f"{where}: {ev.path} cannot be read: {exc}") from exc
+        if n_window != n_rows or n_found != n_rows or missing:
+            raise FormatError(
+                f"{where}: {ev.path} holds {n_found} frames on the 1/fps grid (window "
+                f"{n_window}, missing {list(missing)[:5]}) for {n_rows} rows"
+            )
+        first = self._video_info.get(key)
+        want_codec = first.codec if first is not None else ev.info.codec
+        if size != self.cameras[key] or codec != want_codec:
+            raise FormatError(
+                f"{where}: {ev.path} is {codec} {size[1]}x{size[0]}, expected {want_codec} "
+                f"{self.cameras[key][1]}x{self.cameras[key][0]}"
+            )
 
-        def checked() -> Iterable[NDArray[np.uint8]]:
-            nonlocal count
-            for fr in frames:
-                a = np.asarray(fr)
-                if a.shape != (h, w, 3) or a.dtype != np.uint8:
-                    raise FormatError(
-                        f"episode {idx} camera {key}: frame {count} has shape {a.shape} dtype "
-                        f"{a.dtype}, expected ({h}, {w}, 3) uint8"
-                    )
-                img.add(a)
-                count += 1
-                yield a
-
+    def _place_video(self, key: str, ev: EncodedVideo, idx: int) -> dict[str, Any]:
+        """Move a checked episode video into the leaf (v2.1) or queue it for joining (v3.0)."""
         if self.version == "v2.1":
             chunk = idx // self.chunks_size
             rel = format_template(
@@ -537,35 +856,51 @@ class LeafWriter:
                 file_index=0,
             )
             target = self._stage / rel
-            target.parent.mkdir(parents=True, exist_ok=True)
-            vi = encode_video(target, checked(), fps=self.fps, codec=self.codec)
-            self._video_info.setdefault(key, vi)
+            _move(ev.path, target)
+            self._video_info.setdefault(key, replace(ev.info, path=target))
             self._videos_written += 1
-            if count != n_frames:
-                raise FormatError(
-                    f"episode {idx} camera {key}: {count} frames given for {n_frames} rows"
-                )
             return {}
-        vw = self._vwriters.get(key)
-        if vw is None:
-            rel = format_template(self.video_path, video_key=key, chunk_index=0, file_index=0)
-            target = self._stage / rel
-            target.parent.mkdir(parents=True, exist_ok=True)
-            vw = VideoWriter(target, fps=self.fps, width=w, height=h, codec=self.codec)
-            self._vwriters[key] = vw
-        start = vw.next_timestamp_s
-        for fr in checked():
-            vw.write(fr)
-        if count != n_frames:
-            raise FormatError(
-                f"episode {idx} camera {key}: {count} frames given for {n_frames} rows"
-            )
+        part = self._incoming / key / f"episode_{idx:06d}.mp4"
+        if ev.path != part:
+            _move(ev.path, part)
+        self._video_info.setdefault(key, replace(ev.info, path=part))
+        self._v3_parts.setdefault(key, []).append(part)
+        rate = self._rate()
+        start = self._v3_frames.get(key, 0)
+        self._v3_frames[key] = start + ev.n_frames
         return {
             f"videos/{key}/chunk_index": 0,
             f"videos/{key}/file_index": 0,
-            f"videos/{key}/from_timestamp": start,
-            f"videos/{key}/to_timestamp": vw.next_timestamp_s,
+            f"videos/{key}/from_timestamp": float(Fraction(start) / rate),
+            f"videos/{key}/to_timestamp": float(Fraction(start + ev.n_frames) / rate),
         }
+
+    def _rate(self) -> Fraction:
+        from openh_kin.io.video import _fps_fraction
+
+        return _fps_fraction(self.fps, f"LeafWriter({self.path})")
+
+    def _join_v3_videos(self) -> None:
+        """Join each camera's episode videos into its v3.0 file (stream copy) and check it."""
+        from openh_kin.io.video import check_frame_count, concat_videos
+
+        for key, parts in self._v3_parts.items():
+            rel = format_template(self.video_path, video_key=key, chunk_index=0, file_index=0)
+            target = self._stage / rel
+            self._video_info[key] = concat_videos(parts, target, fps=self.fps)
+            for e in self._episodes:
+                res = check_frame_count(
+                    target,
+                    e["length"],
+                    fps=self.fps,
+                    from_timestamp_s=e[f"videos/{key}/from_timestamp"],
+                    to_timestamp_s=e[f"videos/{key}/to_timestamp"],
+                    episode_index=e["episode_index"],
+                    key=key,
+                )
+                if not res.ok:
+                    raise FormatError(f"{self.path}: joined video is wrong: {res.message}")
+        self._v3_parts.clear()
 
     # -- closing ----------------------------------------------------------------------------------
     def _fps_json(self) -> int | float:
@@ -625,9 +960,8 @@ class LeafWriter:
         if self._pq_writer is not None:
             self._pq_writer.close()
             self._pq_writer = None
-        for key, vw in self._vwriters.items():
-            self._video_info[key] = vw.close()
-        self._vwriters.clear()
+        self._join_v3_videos()
+        shutil.rmtree(self._incoming, ignore_errors=True)
         for key in self.cameras:
             self._features[key]["info"] = self._video_block(key)
         n_eps = len(self._episodes)

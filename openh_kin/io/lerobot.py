@@ -62,7 +62,7 @@ from ._leaf_meta import (
     parse_splits,
     read_info,
 )
-from ._leaf_writer import LeafWriter
+from ._leaf_writer import EncodedVideo, ImageStats, LeafWriter, VideoSpec
 
 if TYPE_CHECKING:
     from openh_kin.io.video import VideoReader
@@ -70,13 +70,16 @@ if TYPE_CHECKING:
 __all__ = [
     "ArmMap",
     "ArmSource",
+    "EncodedVideo",
     "EpisodeMeta",
     "FeatureSpec",
     "FieldRef",
+    "ImageStats",
     "LeafInfo",
     "LeafReader",
     "LeafWriter",
     "VideoRef",
+    "VideoSpec",
     "find_leaves",
     "flatten_names",
 ]

@@ -647,15 +647,15 @@ def concat_videos(
     counts: list[int] = []
     for p in inputs:  # validate every input before writing anything
         with VideoReader(p, fps=float(rate)) as r:
-            if r.missing or r.n_found != len(r):
-                raise VideoError(
-                    f"{where}: input {p} lacks frames {_ranges(r.missing)} of its 1/fps grid; "
-                    "re-encode it"
-                )
             if r._first_pts != 0 or not r._key_pts.size or r._key_pts[0] != 0:
                 raise VideoError(
                     f"{where}: input {p} does not start with a keyframe at time 0; inputs must "
                     "be whole files written from their first frame (VideoWriter output)"
+                )
+            if r.missing or r.n_found != len(r):
+                raise VideoError(
+                    f"{where}: input {p} lacks frames {_ranges(r.missing)} of its 1/fps grid; "
+                    "re-encode it"
                 )
             counts.append(len(r))
     with atomic_path(out_path, force=force) as tmp:

@@ -24,9 +24,9 @@ import os
 import zlib
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -52,6 +52,9 @@ from openh_kin.synth.kinematics import (
 from openh_kin.synth.presets import CohortPreset, LeafPreset, cohort_preset
 from openh_kin.synth.render import ArmPose, Renderer
 
+if TYPE_CHECKING:
+    from openh_kin.io._leaf_writer import EncodedVideo, VideoSpec
+
 __all__ = [
     "GENERATOR_VERSION",
     "MANIFEST_SCHEMA",
@@ -68,7 +71,7 @@ __all__ = [
     "synthesize_episode",
 ]
 
-GENERATOR_VERSION = "1.0"
+GENERATOR_VERSION = "1.1"
 """Bumped whenever the output for a given seed and configuration changes."""
 MANIFEST_SCHEMA = "openh_kin.synth.manifest"
 MANIFEST_SCHEMA_VERSION = 1
@@ -263,7 +266,7 @@ class SynthEpisode:
         plan: The plan it was made from.
         episode: States, timestamps and frame indices of the written rows.
         action: ``(T, 16)`` setpoints in the JHU layout.
-        frames: ``(T, H, W, 3)`` uint8 RGB video frames.
+        frames: ``(T, H, W, 3)`` uint8 RGB video frames (``None`` once encoded by a worker).
         ground_truth: Landmarks, classes and geometry.
         label_chunks: Compressed labels, one chunk per frame (:func:`compress_frames`).
         depth_chunks: Compressed float16 instrument depth (0 off instruments), per frame.
@@ -275,7 +278,7 @@ class SynthEpisode:
     plan: EpisodePlan
     episode: Episode
     action: NDArray[np.float64]
-    frames: NDArray[np.uint8]
+    frames: NDArray[np.uint8] | None
     ground_truth: EpisodeGroundTruth
     label_chunks: tuple[bytes, ...]
     depth_chunks: tuple[bytes, ...]
@@ -552,30 +555,55 @@ def load_manifest(path: str | os.PathLike[str]) -> Manifest:
     return Manifest(Path(path), data)
 
 
+def _render_and_encode(
+    ctx: _LeafContext, plan: EpisodePlan, spec: VideoSpec, path: Path, threads: int | None
+) -> tuple[SynthEpisode, EncodedVideo]:
+    """Synthesise one episode and encode its video (runs in a worker process).
+
+    Returns the episode without its frames (they stay in this process) and the encoded video
+    with its image statistics, for ``LeafWriter.add_episode(videos=...)``.
+    """
+    res = synthesize_episode(ctx, plan)
+    assert res.frames is not None  # synthesize_episode always returns frames
+    enc = spec.encode(path, res.frames, n_frames=plan.n_frames, threads=threads)
+    return replace(res, frames=None), enc
+
+
 def _results(
-    ctx: _LeafContext, plans: Sequence[EpisodePlan], workers: int
-) -> Iterator[SynthEpisode]:
-    """Synthesised episodes in plan order, rendered by up to ``workers`` processes."""
+    ctx: _LeafContext,
+    plans: Sequence[EpisodePlan],
+    workers: int,
+    spec: VideoSpec,
+    paths: Sequence[Path],
+) -> Iterator[tuple[SynthEpisode, EncodedVideo]]:
+    """Synthesised and encoded episodes in plan order, made by up to ``workers`` processes.
+
+    With several workers each encodes single-threaded (the workers fill the cores); alone,
+    SVT-AV1 picks its thread count (its output does not depend on it); other encoders always
+    use one thread so that ``workers`` never changes a byte.
+    """
+    threads = 1 if workers > 1 or spec.codec not in ("libsvtav1", "av1") else None
+    jobs = list(zip(plans, paths, strict=True))
     if workers <= 1 or len(plans) <= 1:
-        for p in plans:
-            yield synthesize_episode(ctx, p)
+        for p, path in jobs:
+            yield _render_and_encode(ctx, p, spec, path, threads)
         return
     import multiprocessing as mp
 
     method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
     window = 2 * workers
     with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context(method)) as pool:
-        pending: list[Future[SynthEpisode]] = []
-        it = iter(plans)
-        for p in it:
-            pending.append(pool.submit(synthesize_episode, ctx, p))
+        pending: list[Future[tuple[SynthEpisode, EncodedVideo]]] = []
+        it = iter(jobs)
+        for p, path in it:
+            pending.append(pool.submit(_render_and_encode, ctx, p, spec, path, threads))
             if len(pending) >= window:
                 break
         while pending:
             res = pending.pop(0).result()
             nxt = next(it, None)
             if nxt is not None:
-                pending.append(pool.submit(synthesize_episode, ctx, nxt))
+                pending.append(pool.submit(_render_and_encode, ctx, nxt[0], spec, nxt[1], threads))
             yield res
 
 
@@ -694,9 +722,11 @@ def make_cohort(
                 codec=config.codec,
                 force=force,
             ) as writer:
-                for res in _results(ctx, plans, config.workers):
+                spec = writer.video_spec(camera_key)
+                paths = [writer.incoming_path(camera_key, p.episode_index) for p in plans]
+                for res, video in _results(ctx, plans, config.workers, spec, paths):
                     idx = writer.add_episode(
-                        res.episode, frames={camera_key: iter(res.frames)}, action=res.action
+                        res.episode, videos={camera_key: video}, action=res.action
                     )
                     if idx != res.plan.episode_index:
                         raise FormatError(

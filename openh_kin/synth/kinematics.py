@@ -31,6 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from openh_kin import quaternion as quat
+from openh_kin.episode import MOTION_CLASSES
 from openh_kin.synth.camera import PinholeCamera
 
 __all__ = [
@@ -54,14 +55,6 @@ __all__ = [
 
 FloatArray = NDArray[np.float64]
 
-MOTION_CLASSES: tuple[str, ...] = (
-    "idle",
-    "open_jaw_motion",
-    "jaw_closing",
-    "closed_jaw_motion",
-    "jaw_opening",
-)
-"""Names of the motion class ids ``0..4`` stored in the ground truth."""
 IDLE, OPEN_MOTION, CLOSING, CLOSED_MOTION, OPENING = range(5)
 
 

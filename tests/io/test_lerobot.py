@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 import json
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -12,10 +13,16 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
-from factories import edit_json, edit_jsonl, rewrite_parquet, synthetic_episode
+from factories import edit_json, edit_jsonl, rewrite_parquet, synthetic_episode, synthetic_frames
 
 from openh_kin.errors import DatasetNotFoundError, FormatError, OutputExistsError, RepairError
-from openh_kin.io._leaf_writer import QUANTILE_KEYS, jhu_state_names
+from openh_kin.io._leaf_writer import (
+    QUANTILE_KEYS,
+    ImageStats,
+    image_downsample_step,
+    image_sample_indices,
+    jhu_state_names,
+)
 from openh_kin.io.lerobot import ArmMap, LeafReader, LeafWriter, find_leaves, flatten_names
 from openh_kin.quaternion import geodesic_angle
 
@@ -857,3 +864,174 @@ def test_episode_from_table_repairs_strict_and_errors(make_leaf):
     # an episode the table does not list: named by the index given, no declared length
     unlisted = r.episode_from_table(table.drop_columns(["episode_index"]), 7)
     assert unlisted.key.endswith("episode_000007") and unlisted.repairs == ()
+
+
+# --------------------------------------------------------------------------------------------
+# image statistics: lerobot's sampling, exact numbers
+# --------------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("n", "k"),
+    [(1, 1), (7, 7), (99, 99), (100, 100), (134, 100), (464, 100), (466, 100), (1000, 177),
+     (5000, 594), (10000, 1000), (20000, 1681), (10**7, 10000)],
+)  # fmt: skip
+def test_image_sample_indices_follow_lerobot(n, k):
+    # k: lerobot's documented estimate_num_samples table (k = n below 100, int(n**0.75) above)
+    idx = image_sample_indices(n)
+    assert idx.size == k and idx[0] == 0 and idx[-1] == n - 1
+    assert np.all(np.diff(idx) >= 1)
+    np.testing.assert_array_equal(idx, np.round(np.linspace(0, n - 1, k)).astype(int))
+    with pytest.raises(FormatError, match="at least one frame"):
+        image_sample_indices(0)
+
+
+@pytest.mark.parametrize(
+    ("hw", "step"),
+    [((32, 48), 1), ((299, 200), 1), ((180, 320), 2), ((540, 960), 6), ((300, 100), 2),
+     ((1080, 1920), 12), ((480, 640), 4)],
+)  # fmt: skip
+def test_image_downsample_step_follows_lerobot(hw, step):
+    assert image_downsample_step(*hw) == step
+
+
+@pytest.mark.parametrize(("n", "hw"), [(134, (180, 320)), (40, (32, 48)), (1, (64, 96))])
+def test_image_stats_are_exact_on_the_sampled_pixels(n, hw):
+    rng = np.random.default_rng(n)
+    frames = rng.integers(0, 256, size=(n, *hw, 3), dtype=np.uint8)
+    frames[..., 2] //= 3  # channels with different ranges
+    img = ImageStats(n)
+    for f in frames:
+        img.add(f)
+    st = img.stats(quantiles=True)
+    s = image_downsample_step(*hw)
+    px = frames[image_sample_indices(n)][:, ::s, ::s].reshape(-1, 3).astype(np.float64) / 255.0
+    oracle = {
+        "min": px.min(axis=0),
+        "max": px.max(axis=0),
+        "mean": px.mean(axis=0),
+        "std": px.std(axis=0),
+        **dict(
+            zip(QUANTILE_KEYS, np.quantile(px, [0.01, 0.1, 0.5, 0.9, 0.99], axis=0), strict=True)
+        ),
+    }
+    for key, want in oracle.items():
+        got = np.asarray(st[key])
+        assert got.shape == (3, 1, 1), key
+        np.testing.assert_allclose(got[:, 0, 0], want, rtol=1e-12, atol=1e-15, err_msg=key)
+    assert st["count"] == [min(n, 100)]
+    assert set(img.stats(quantiles=False)) == {"min", "max", "mean", "std", "count"}
+
+
+def test_image_stats_need_every_frame():
+    img = ImageStats(50)
+    for _ in range(49):
+        img.add(np.zeros((8, 8, 3), np.uint8))
+    with pytest.raises(FormatError, match="49 frames were given for an episode of 50"):
+        img.stats(quantiles=False)
+
+
+@pytest.mark.parametrize("version", VERSIONS)
+def test_written_image_stats_are_the_sampled_ones(make_leaf, version):
+    built = make_leaf(n_episodes=2, n_frames=[24, 130], version=version, with_video=True)
+    cam = built.camera
+    meta = built.path / "meta"
+    if version == "v2.1":
+        rows = [json.loads(x) for x in (meta / "episodes_stats.jsonl").read_text().splitlines()]
+        st = rows[1]["stats"][cam]
+    else:
+        ep_tbl = pq.read_table(meta / "episodes/chunk-000/file-000.parquet").to_pylist()
+        st = {k.split("/")[-1]: v for k, v in ep_tbl[1].items() if k.startswith(f"stats/{cam}/")}
+    px = built.frames[1][image_sample_indices(130)].reshape(-1, 3) / 255.0  # 32x48: no stride
+    assert st["count"] == [100]
+    np.testing.assert_allclose(np.asarray(st["mean"])[:, 0, 0], px.mean(axis=0), rtol=1e-10)
+    np.testing.assert_allclose(np.asarray(st["std"])[:, 0, 0], px.std(axis=0), rtol=1e-10)
+    assert ("q50" in st) == (version == "v3.0")
+
+
+# --------------------------------------------------------------------------------------------
+# pre-encoded episode videos (workers encode, the writer checks and places)
+# --------------------------------------------------------------------------------------------
+CAM = "observation.images.endoscope.left"
+
+
+@pytest.mark.parametrize("version", VERSIONS)
+def test_pre_encoded_videos_equal_frames_given(tmp_path, version):
+    lengths = [9, 14, 11]
+    eps = [synthetic_episode(n, seed=i, index=i) for i, n in enumerate(lengths)]
+    frames = [synthetic_frames(n, (32, 48), seed=i) for i, n in enumerate(lengths)]
+    kw = {"version": version, "cameras": {CAM: (32, 48)}, "codec": "mpeg4"}
+    with LeafWriter(tmp_path / "a" / "leaf", **kw) as w:
+        for ep, fr in zip(eps, frames, strict=True):
+            w.add_episode(ep, frames={CAM: fr})
+    with LeafWriter(tmp_path / "b" / "leaf", **kw) as w:
+        spec = w.video_spec(CAM)
+        # as a worker would: encode into the writer's staging area, out of order
+        encoded = {
+            i: spec.encode(w.incoming_path(CAM, i), iter(frames[i]), n_frames=lengths[i])
+            for i in (2, 0, 1)
+        }
+        assert all(str(w._stage) in str(v.path) for v in encoded.values())
+        for i, ep in enumerate(eps):
+            w.add_episode(ep, videos={CAM: encoded[i]})
+    a, b = tmp_path / "a" / "leaf", tmp_path / "b" / "leaf"
+    files_a = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
+    assert files_a == sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file())
+    for rel in files_a:  # same encoder, same frames: every file is byte-identical
+        assert (a / rel).read_bytes() == (b / rel).read_bytes(), rel
+    assert not any(p.name.startswith(".") for p in b.rglob("*"))
+
+
+def test_pre_encoded_video_checks(tmp_path):
+    from openh_kin.io._leaf_writer import EncodedVideo, VideoSpec
+    from openh_kin.io.video import encode_video
+
+    ep = synthetic_episode(10, seed=1)
+    fr = synthetic_frames(10, (32, 48), seed=1)
+    w = LeafWriter(tmp_path / "leaf", cameras={CAM: (32, 48)}, codec="mpeg4")
+    spec = w.video_spec(CAM)
+    good = spec.encode(tmp_path / "good.mp4", fr, n_frames=10)
+    with pytest.raises(FormatError, match="given both frames and a pre-encoded video"):
+        w.add_episode(ep, frames={CAM: fr}, videos={CAM: good})
+    with pytest.raises(FormatError, match="videos for unknown cameras"):
+        w.add_episode(ep, videos={"observation.images.other": good})
+    other = VideoSpec(CAM, 30.0, 32, 48, "libsvtav1")
+    with pytest.raises(FormatError, match="encode it with writer.video_spec"):
+        w.add_episode(ep, videos={CAM: replace(good, spec=other)})
+    with pytest.raises(FormatError, match="9 frames for an episode of 10 rows"):
+        w.add_episode(ep, videos={CAM: replace(good, n_frames=9)})
+    fast = tmp_path / "fast.mp4"  # 60 fps: two frames per 1/30 s period
+    encode_video(fast, fr, fps=60, codec="mpeg4")
+    with pytest.raises(FormatError, match="cannot be read.*both map to episode frame"):
+        w.add_episode(ep, videos={CAM: replace(good, path=fast)})
+    short = tmp_path / "short.mp4"
+    encode_video(short, fr[:8], fps=30, codec="mpeg4")
+    with pytest.raises(FormatError, match="holds 8 frames on the 1/fps grid"):
+        w.add_episode(ep, videos={CAM: replace(good, path=short)})
+    with pytest.raises(FormatError, match="expected an EncodedVideo"):
+        w.add_episode(ep, videos={CAM: str(good.path)})  # type: ignore[dict-item]
+    with pytest.raises(FormatError, match=r"frame 3 has shape \(32, 47, 3\)"):
+        spec.encode(tmp_path / "bad.mp4", [*fr[:3], fr[3][:, :47]], n_frames=10)
+    with pytest.raises(FormatError, match="8 frames given for 10 rows"):
+        spec.encode(tmp_path / "bad.mp4", fr[:8], n_frames=10)
+    assert not (tmp_path / "bad.mp4").exists()
+    assert w.add_episode(ep, videos={CAM: good}) == 0  # nothing was written by the failures
+    assert not good.path.exists()  # moved into the leaf
+    assert isinstance(good, EncodedVideo)
+    w.incoming_path(CAM, 5).write_bytes(b"a worker's leftover")
+    info = w.close()
+    assert info.total_episodes == 1
+    assert not any(p.name.startswith(".") for p in (tmp_path / "leaf").rglob("*"))
+    r = LeafReader(tmp_path / "leaf")
+    assert r.check_videos() == {}
+    with pytest.raises(FormatError, match="no camera 'nope'"):
+        LeafWriter(tmp_path / "x", cameras={CAM: (32, 48)}).video_spec("nope")
+
+
+def test_abort_removes_pre_encoded_videos(tmp_path):
+    with (
+        pytest.raises(RuntimeError, match="boom"),
+        LeafWriter(tmp_path / "leaf", cameras={CAM: (32, 48)}, codec="mpeg4") as w,
+    ):
+        spec = w.video_spec(CAM)
+        spec.encode(w.incoming_path(CAM, 0), synthetic_frames(5, (32, 48)), n_frames=5)
+        raise RuntimeError("boom")
+    assert list(tmp_path.iterdir()) == []

@@ -454,3 +454,45 @@ def test_lerobot_created_meta_files_are_what_leafreader_expects(native: dict[str
         np.testing.assert_allclose(starts, np.cumsum([0, *NATIVE_LENGTHS[:-1]]) / FPS, atol=1e-9)
         with VideoReader(mp4, fps=FPS) as whole:
             assert len(whole) == sum(NATIVE_LENGTHS)
+
+
+# -- image statistics: the same sampling as lerobot's compute_stats --------------------------------
+@pytest.mark.parametrize(("n", "hw"), [(134, (180, 320)), (30, (64, 96)), (600, (90, 160))])
+def test_image_stats_match_lerobot_compute_stats(n: int, hw: tuple[int, int]) -> None:
+    """lerobot's own functions (sample_indices, auto_downsample_height_width, get_feature_stats)
+    on the same frames give the stats LeafWriter writes: the same frames, pixels and counts
+    (0.6's quantiles are histogram estimates: equal within its 5000-bin resolution)."""
+    from lerobot.datasets import compute_stats as cs
+
+    from openh_kin.io._leaf_writer import ImageStats
+
+    rng = np.random.default_rng(n)
+    frames = rng.integers(0, 256, size=(n, *hw, 3), dtype=np.uint8)
+    frames[..., 1] //= 2
+    ours = ImageStats(n)
+    for f in frames:
+        ours.add(f)
+    st = ours.stats(quantiles=READS == "v3.0")
+    chw = [
+        cs.auto_downsample_height_width(frames[i].transpose(2, 0, 1)) for i in cs.sample_indices(n)
+    ]
+    theirs = cs.get_feature_stats(np.stack(chw), axis=(0, 2, 3), keepdims=True)
+    theirs = {k: v if k == "count" else np.squeeze(v / 255.0, axis=0) for k, v in theirs.items()}
+    assert st["count"] == theirs["count"].tolist()
+    # 0.3.3 computes in float64 (agrees to rounding); >= 0.5 accumulates the mean of squares in
+    # float32, which puts its std ~1e-3 off the exact value (checked: ours equals numpy float64)
+    loose = READS == "v3.0"
+    exact = 1e-6 if loose else 1e-10  # lerobot's float32 (or float64) values / 255
+    tol = {
+        "min": exact,
+        "max": exact,
+        "mean": 1e-4 if loose else 1e-10,
+        "std": 5e-3 if loose else 1e-10,
+    }
+    for key, rtol in tol.items():
+        np.testing.assert_allclose(np.asarray(st[key]), theirs[key], rtol=rtol, err_msg=key)
+    for key in ("q01", "q10", "q50", "q90", "q99"):
+        if READS == "v3.0":
+            np.testing.assert_allclose(np.asarray(st[key]), theirs[key], atol=2e-4, err_msg=key)
+        else:  # lerobot 0.3.3 writes no quantiles
+            assert key not in st and key not in theirs

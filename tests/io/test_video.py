@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pickle
+from collections.abc import Callable
 from fractions import Fraction
 from pathlib import Path
 
@@ -16,6 +17,7 @@ from openh_kin.io.video import (
     VideoReader,
     VideoWriter,
     check_frame_count,
+    concat_videos,
     encode_video,
     probe_video,
     resolve_encoder,
@@ -303,6 +305,67 @@ def test_iteration_does_not_seek_per_frame(tmp_path: Path, monkeypatch: pytest.M
 
 
 # --- v3.0 concatenated files -----------------------------------------------------------------
+
+
+@pytest.mark.parametrize("codec", CODECS)
+@pytest.mark.parametrize("fps", [30, Fraction(30000, 1001)])
+def test_concat_videos_is_a_lossless_join(tmp_path: Path, codec: str, fps: float) -> None:
+    """Stream copy: every episode's window of the joined file decodes to the same pixels as
+    the episode's own file, at from_timestamp = frames before / fps exactly."""
+    lengths = [5, 1, 9, 4]
+    parts = []
+    for k, n in enumerate(lengths):
+        parts.append(tmp_path / f"e{k}.mp4")
+        encode_video(parts[-1], [id_frame(20 * k + i) for i in range(n)], fps=fps, codec=codec)
+    out = tmp_path / "joined.mp4"
+    info = concat_videos(parts, out, fps=fps)
+    assert info.n_frames == sum(lengths) and info.codec == EXPECTED_CODEC_NAME[codec]
+    before = 0
+    for part, n in zip(parts, lengths, strict=True):
+        frm, to = (
+            float(Fraction(before) / Fraction(fps)),
+            float(Fraction(before + n) / Fraction(fps)),
+        )
+        with (
+            VideoReader(part, fps=fps) as a,
+            VideoReader(out, fps=fps, from_timestamp_s=frm, to_timestamp_s=to) as b,
+        ):
+            assert len(b) == n and b.missing == ()
+            np.testing.assert_array_equal(np.stack(list(b)), a.read(list(range(n))))
+            np.testing.assert_allclose(b.timestamps_s, frm + np.arange(n) / float(fps), atol=1e-9)
+        before += n
+    with VideoReader(out, fps=fps) as whole:
+        ids = [frame_id(f) for f in whole]
+    assert ids == [20 * k + i for k, n in enumerate(lengths) for i in range(n)]
+    with pytest.raises(OutputExistsError):
+        concat_videos(parts, out, fps=fps)
+
+
+def test_concat_videos_refuses_what_it_cannot_join(tmp_path: Path) -> None:
+    a, b, c = tmp_path / "a.mp4", tmp_path / "b.mp4", tmp_path / "c.mp4"
+    encode_video(a, [id_frame(i) for i in range(4)], fps=30, codec="mpeg4")
+    encode_video(b, [id_frame(i)[:32] for i in range(4)], fps=30, codec="mpeg4")  # 64x32
+    encode_video(c, [id_frame(i) for i in range(4)], fps=30, codec="libsvtav1")
+    out = tmp_path / "out.mp4"
+    with pytest.raises(VideoError, match=r"b\.mp4 differs from .*a\.mp4 in height, codec header"):
+        concat_videos([a, b], out, fps=30)
+    with pytest.raises(VideoError, match="differs from .* in codec, codec header"):
+        concat_videos([a, c], out, fps=30)
+    late = tmp_path / "late.mp4"
+    write_raw(late, [3, 4, 5])  # first frame at 0.1 s
+    with pytest.raises(VideoError, match="does not start with a keyframe at time 0"):
+        concat_videos([a, late], out, fps=30)
+    holey = tmp_path / "holey.mp4"
+    write_raw(holey, [0, 1, 3])
+    with pytest.raises(VideoError, match="lacks frames 2 of its 1/fps grid"):
+        concat_videos([holey], out, fps=30)
+    with pytest.raises(VideoError, match="no input videos"):
+        concat_videos([], out, fps=30)
+    with pytest.raises(VideoError, match="unsupported file suffix '.avi'"):
+        concat_videos([a], tmp_path / "out.avi", fps=30)
+    with pytest.raises(DatasetNotFoundError):
+        concat_videos([a, tmp_path / "nope.mp4"], out, fps=30)
+    assert not out.exists()
 
 
 @pytest.mark.parametrize("codec", ["libsvtav1", "h264"])
@@ -618,26 +681,25 @@ def test_reader_pickles_and_reopens(tmp_path: Path) -> None:
     assert "len=10" in repr(r)
 
 
-def test_reader_survives_fork(tmp_path: Path) -> None:
-    # A DataLoader worker forks with the parent's reader already decoding; the child must
-    # neither hang nor touch the parent's decoder (PyAV's per-thread swscale context and the
-    # decoder threads do not survive a fork).
+def _run_in_fork(work: Callable[[], object], timeout_s: int = 20) -> object:
+    """Run ``work`` in a forked child and return what it returned (pickled through a pipe).
+
+    The child restores the default SIGALRM action before arming the alarm, so a hang inside C
+    code (where a Python-level handler installed by another test would never run) kills the
+    child and fails the test instead of hanging the whole run.
+    """
     import os
     import signal
 
-    path = tmp_path / "v.mp4"
-    encode_video(path, [id_frame(i) for i in range(20)], fps=30, codec="libsvtav1")
-    r = VideoReader(path, fps=30)
-    r.read([5])
-    av.VideoFrame(W, H, "yuv420p").to_ndarray(format="rgb24")  # PyAV's thread-local sws
     rfd, wfd = os.pipe()
     pid = os.fork()
     if pid == 0:  # child
         code = 1
-        signal.alarm(20)  # a hang kills the child (the test then fails) instead of the run
         try:
-            ids = [frame_id(f) for f in r.read([9, 1])] + [frame_id(f) for f in r][:3]
-            os.write(wfd, pickle.dumps(ids))
+            os.close(rfd)
+            signal.signal(signal.SIGALRM, signal.SIG_DFL)
+            signal.alarm(timeout_s)
+            os.write(wfd, pickle.dumps(work()))
             code = 0
         finally:
             os._exit(code)
@@ -645,8 +707,24 @@ def test_reader_survives_fork(tmp_path: Path) -> None:
     with os.fdopen(rfd, "rb") as fh:
         data = fh.read()
     _, status = os.waitpid(pid, 0)
-    assert os.waitstatus_to_exitcode(status) == 0
-    assert pickle.loads(data) == [9, 1, 0, 1, 2]
+    assert os.waitstatus_to_exitcode(status) == 0, f"forked child failed: status {status}"
+    return pickle.loads(data)
+
+
+def test_reader_survives_fork(tmp_path: Path) -> None:
+    # A DataLoader worker forks with the parent's reader already decoding; the child must
+    # neither hang nor touch the parent's decoder (PyAV's per-thread swscale context and the
+    # decoder threads do not survive a fork).
+    path = tmp_path / "v.mp4"
+    encode_video(path, [id_frame(i) for i in range(20)], fps=30, codec="libsvtav1")
+    r = VideoReader(path, fps=30)
+    r.read([5])
+    av.VideoFrame(W, H, "yuv420p").to_ndarray(format="rgb24")  # PyAV's thread-local sws
+
+    def child() -> list[int]:
+        return [frame_id(f) for f in r.read([9, 1])] + [frame_id(f) for f in r][:3]
+
+    assert _run_in_fork(child) == [9, 1, 0, 1, 2]
     assert [frame_id(f) for f in r.read([6])] == [6]
 
 
@@ -655,8 +733,6 @@ def test_reader_never_used_in_forked_child_is_freed_safely(tmp_path: Path) -> No
     # in the child; freeing the parent's decoder there would join frame threads that do not
     # exist (a hang with PyAV 15). The fork hook parks it instead.
     import gc
-    import os
-    import signal
 
     path = tmp_path / "v.mp4"
     encode_video(path, [id_frame(i) for i in range(20)], fps=30, codec="libsvtav1")
@@ -670,25 +746,14 @@ def test_reader_never_used_in_forked_child_is_freed_safely(tmp_path: Path) -> No
     # (decoders of other libraries, e.g. torchvision's in the lerobot venvs, have the same
     # problem and are not ours to park)
     gc.collect()
-    rfd, wfd = os.pipe()
-    pid = os.fork()
-    if pid == 0:  # child
-        code = 1
-        signal.alarm(20)
-        try:
-            holder.clear()
-            del idle, it
-            gc.collect()
-            os.write(wfd, pickle.dumps([frame_id(f) for f in used.read([9, 1])]))
-            code = 0
-        finally:
-            os._exit(code)
-    os.close(wfd)
-    with os.fdopen(rfd, "rb") as fh:
-        data = fh.read()
-    _, status = os.waitpid(pid, 0)
-    assert os.waitstatus_to_exitcode(status) == 0
-    assert pickle.loads(data) == [9, 1]
+
+    def child() -> list[int]:
+        holder.clear()
+        gc.collect()
+        return [frame_id(f) for f in used.read([9, 1])]
+
+    del idle, it
+    assert _run_in_fork(child) == [9, 1]
     assert [frame_id(f) for f in holder[1]][:2] == [2, 3]  # the parent's iteration goes on
 
 

@@ -232,6 +232,29 @@ def test_v30_leaves_read_back(tmp_path: Path) -> None:
                 assert len(vr) == ep.n_frames
 
 
+@pytest.mark.parametrize("version", ["v2.1", "v3.0"])
+def test_workers_do_not_change_a_byte(tmp_path: Path, version: str) -> None:
+    """Workers encode each episode's video and the writer moves (v2.1) or stream-joins (v3.0)
+    them; the leaf is byte-identical to the one-process run, videos included (SVT-AV1 output
+    does not depend on its thread count), and no staging file is left behind."""
+    kw = {**FAST, "codec": "libsvtav1", "resolution": (64, 64), "version": version}
+    for w in (1, 2):
+        make_cohort(tmp_path / f"w{w}", "main", episodes=4, seed=3, gap_share=0.5, workers=w, **kw)
+    for suffix in (".parquet", ".h5", ".mp4", ".jsonl" if version == "v2.1" else "stats.json"):
+        one, two = _files(tmp_path / "w1", suffix), _files(tmp_path / "w2", suffix)
+        assert one and one.keys() == two.keys()
+        assert all(one[k] == two[k] for k in one), suffix
+    leftovers = [p for p in (tmp_path / "w2").rglob("*") if p.name.startswith(".")]
+    assert leftovers == []
+    m = load_manifest(manifest_path(tmp_path / "w2", "main"))
+    for lf in m.leaves:  # every episode's frames are where the episode table says
+        r = LeafReader(tmp_path / "w2" / lf["path"])
+        assert r.check_videos() == {}
+        assert sum(1 for _ in (tmp_path / "w2" / lf["path"]).rglob("*.mp4")) == (
+            lf["n_episodes"] if version == "v2.1" else 1
+        )
+
+
 def test_bad_arguments_and_existing_outputs(tmp_path: Path) -> None:
     with pytest.raises(FormatError, match="exactly one"):
         make_cohort(tmp_path, "main", **FAST)
