@@ -773,8 +773,8 @@ def make_cohort(
         "cohort": cohort,
         "seed": config.seed,
         "offset_convention": (
-            "video frame t shows the state recorded at row t + offset_frames "
-            "(frame index frame_index[t] + offset_frames)"
+            "video frame t shows the state recorded at frame index frame_index[t] + "
+            "offset_frames (row t + offset_frames when no recording gap lies between)"
         ),
         "leaves": leaf_records,
         "quirks": quirk_records,

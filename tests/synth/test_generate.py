@@ -68,7 +68,7 @@ def test_more_episodes_keep_the_earlier_ones(tmp_path: Path) -> None:
 
 
 def test_offsets_follow_the_convention(main_cohort: tuple[Path, Manifest]) -> None:
-    """Video frame t shows the state recorded at row t + k (DESIGN.md)."""
+    """Video frame t shows the state at frame index frame_index[t] + k: row t + k away from gaps."""
     out, m = main_cohort
     checked = 0
     for lf in m.leaves:
