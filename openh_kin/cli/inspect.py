@@ -3,7 +3,9 @@
 For each leaf (a folder with ``meta/info.json``) it prints the format version, episodes, frames,
 fps, duration, cameras and codecs, the arm fields found and their quaternion order, recording
 gaps, repairs by kind, rejected and flagged episodes; ``--json`` prints the same as JSON
-(:meth:`openh_kin.io.lerobot.LeafReader.summary` per leaf).
+(:meth:`openh_kin.io.lerobot.LeafReader.summary` per leaf). A leaf that raises an
+:class:`openh_kin.errors.OpenHError` while being read is reported as ``{"leaf", "path", "error"}``
+(text: ``LEAF  unreadable: reason``) and the others are still read; the exit status is then 1.
 """
 
 from __future__ import annotations
@@ -28,8 +30,10 @@ examples:
   openh-kin inspect ~/data/open-h/Surgical/hamlyn --quat-order xyzw
   openh-kin inspect my_leaf --arm-map arm_map.json --strict
 
-A leaf is any folder with meta/info.json (LeRobot v2.1 or v3.0). Exit status 1 when PATH holds
-no leaf, or with --strict when a leaf needs a repair.
+A leaf is any folder with meta/info.json (LeRobot v2.1 or v3.0). A leaf that cannot be read
+(e.g. a broken info.json) is reported as unreadable with its reason and the others are still
+inspected. Exit status 1 when PATH holds no leaf, when any leaf is unreadable, or with --strict
+when a leaf needs a repair (--strict stops at that leaf).
 """
 
 
@@ -95,11 +99,15 @@ def inspect_path(
 ) -> list[dict[str, Any]]:
     """Summaries (:meth:`LeafReader.summary`) of every leaf under ``path``, sorted by path.
 
+    A leaf whose reading raises an :class:`~openh_kin.errors.OpenHError` (other than the
+    :class:`~openh_kin.errors.RepairError` of ``strict``) gives ``{"leaf": name, "path": str,
+    "error": message}`` in its place; the other leaves are still read.
+
     Raises:
         DatasetNotFoundError: ``path`` does not exist or holds no leaf.
-        RepairError: ``strict`` and a leaf needs a repair.
+        RepairError: ``strict`` and a leaf needs a repair (the message names the leaf).
     """
-    from openh_kin.errors import DatasetNotFoundError
+    from openh_kin.errors import DatasetNotFoundError, OpenHError, RepairError
     from openh_kin.io.lerobot import LeafReader, find_leaves
 
     root = Path(path).expanduser()
@@ -109,24 +117,44 @@ def inspect_path(
             f"{root} holds no LeRobot leaf: a leaf is a folder with meta/info.json (for Open-H, "
             "e.g. Surgical/jhu/lcsr/arcade/cholecystectomy); check the path"
         )
-    out = []
+    out: list[dict[str, Any]] = []
     for leaf in progress(leaves, total=len(leaves), desc="leaves", enabled=show_progress):
-        with LeafReader(
-            leaf,
-            strict=strict,
-            gap_factor=gap_factor,
-            root=root,
-            quat_order=quat_order,
-            arm_map=arm_map,
-        ) as reader:
-            out.append(
-                reader.summary(
-                    check_videos=check_videos,
-                    read_data=read_data,
-                    progress=_bar(reader.leaf, len(reader.episodes), show_progress),
+        try:
+            with LeafReader(
+                leaf,
+                strict=strict,
+                gap_factor=gap_factor,
+                root=root,
+                quat_order=quat_order,
+                arm_map=arm_map,
+            ) as reader:
+                out.append(
+                    reader.summary(
+                        check_videos=check_videos,
+                        read_data=read_data,
+                        progress=_bar(reader.leaf, len(reader.episodes), show_progress),
+                    )
                 )
-            )
+        except RepairError as exc:
+            if strict:
+                name = _leaf_label(leaf, root)
+                raise RepairError(f"leaf {name}: {exc}") from exc
+            out.append(_unreadable(leaf, root, exc))
+        except OpenHError as exc:
+            out.append(_unreadable(leaf, root, exc))
     return out
+
+
+def _leaf_label(leaf: Path, root: Path) -> str:
+    try:
+        rel = leaf.resolve().relative_to(root.resolve())
+    except ValueError:
+        rel = None
+    return rel.as_posix() if rel is not None and rel.parts else leaf.resolve().name
+
+
+def _unreadable(leaf: Path, root: Path, exc: Exception) -> dict[str, Any]:
+    return {"leaf": _leaf_label(leaf, root), "path": str(leaf), "error": str(exc)}
 
 
 def _bar(desc: str, total: int, enabled: bool) -> Callable[[Iterable[Any]], Iterable[Any]]:
@@ -155,7 +183,12 @@ def _index_runs(indices: Iterable[int], limit: int = 8) -> str:
 
 
 def format_summary(s: Mapping[str, Any]) -> str:
-    """The text block ``openh-kin inspect`` prints for one leaf summary."""
+    """The text block ``openh-kin inspect`` prints for one leaf summary.
+
+    An unreadable leaf (``{"leaf", "path", "error"}``) prints as ``LEAF  unreadable: reason``.
+    """
+    if "error" in s:
+        return f"{s['leaf']}  unreadable: {s['error']}"
     lines = [f"{s['leaf']}  [LeRobot {s['format_version']}, robot {s['robot_type']}]  {s['path']}"]
     fps = s["fps"]
     fps_text = f"{int(fps)}" if float(fps).is_integer() else f"{fps:g}"
@@ -188,11 +221,11 @@ def format_summary(s: Mapping[str, Any]) -> str:
     else:
         g = s["gaps"]
         lines.append(f"  gaps      {g['total']} gaps in {g['episodes_with_gaps']} episodes")
-    reps = s["repairs"]
+    reps = s["repairs"]  # counts are in each kind's own unit (rows, columns, quaternions)
     if reps:
         per_ep = s.get("repaired_episodes", {})
         parts = [
-            f"{k}: {v} values" + (f" in {per_ep[k]} episodes" if k in per_ep else " (leaf)")
+            f"{k}: {v}" + (f" in {per_ep[k]} episodes" if k in per_ep else " (leaf)")
             for k, v in sorted(reps.items())
         ]
         lines.append("  repairs   " + "; ".join(parts))
@@ -221,7 +254,14 @@ def format_summary(s: Mapping[str, Any]) -> str:
         if not cams:
             lines.append("  videos    no camera to check")
         elif not vm:
-            lines.append("  videos    every frame count matches its parquet rows")
+            checked, missing = s.get("videos_checked", 0), s.get("videos_missing", 0)
+            if checked == 0:
+                lines.append(f"  videos    no video file to check ({missing} without a file)")
+            else:
+                lines.append(
+                    f"  videos    every video present matches its parquet rows ({checked} "
+                    f"checked, {missing} without a file)"
+                )
         else:
             n = sum(len(v) for v in vm.values())
             lines.append(f"  videos    {n} frame-count mismatches in {len(vm)} episodes:")
@@ -234,7 +274,7 @@ def format_summary(s: Mapping[str, Any]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run ``openh-kin inspect``."""
+    """Run ``openh-kin inspect``; 1 when any leaf is unreadable."""
     summaries = inspect_path(
         args.path,
         check_videos=args.check_videos,
@@ -244,15 +284,28 @@ def run(args: argparse.Namespace) -> int:
         quat_order=args.quat_order,
         arm_map=args.arm_map,
     )
+    bad = [s for s in summaries if "error" in s]
+    good = [s for s in summaries if "error" not in s]
     if args.json:
         print(json.dumps({"path": str(args.path), "leaves": summaries}, indent=2, sort_keys=True))
-        return 0
-    blocks = [format_summary(s) for s in summaries]
-    print("\n\n".join(blocks))
-    if len(summaries) > 1:
-        eps = sum(s["episodes"] for s in summaries)
-        frames = sum(s["frames"] for s in summaries)
-        rej = sum(len(s["rejected"]) for s in summaries)
-        print(f"\n{len(summaries)} leaves, {eps} episodes, {frames} frames, {rej} rejected")
-    sys.stdout.flush()
+        sys.stdout.flush()
+    else:
+        blocks = [format_summary(s) for s in summaries]
+        print("\n\n".join(blocks))
+        if len(summaries) > 1:
+            eps = sum(s["episodes"] for s in good)
+            frames = sum(s["frames"] for s in good)
+            rej = sum(len(s["rejected"]) for s in good)
+            tail = f", {len(bad)} unreadable" if bad else ""
+            print(
+                f"\n{len(summaries)} leaves, {eps} episodes, {frames} frames, {rej} rejected{tail}"
+            )
+        sys.stdout.flush()
+    if bad:
+        print(
+            f"openh-kin: error: {len(bad)} of {len(summaries)} leaves unreadable: "
+            + ", ".join(s["leaf"] for s in bad),
+            file=sys.stderr,
+        )
+        return 1
     return 0

@@ -527,6 +527,13 @@ def _arm_from_found(
                 f"refusing to guess; {OVERRIDE_HINT}"
             )
         order = hint
+    elif hint is not None and hint != order:
+        feats = sorted({q[0] for q in quat})
+        raise FormatError(
+            f"{leaf}: {arm}: the names of {', '.join(feats)} say the quaternion order is "
+            f"{order}, but quat_order (--quat-order) says {hint}; drop quat_order to use the "
+            f"names, or pass an arm map (--arm-map) to override them"
+        )
     if len(fd.jaw) != 1:
         raise FormatError(
             f"{leaf}: {arm} needs exactly one jaw/gripper element; names give "

@@ -191,9 +191,15 @@ def read_info(leaf: Path) -> tuple[LeafInfo, list[Repair], list[str]]:
     try:
         raw = json.loads(path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise FormatError(f"{path} is not valid JSON: {exc}") from exc
+        raise FormatError(
+            f"{path} is not valid JSON: {exc}; restore it from the dataset source (re-download "
+            "the leaf's meta/ folder) or remove the leaf"
+        ) from exc
     if not isinstance(raw, dict):
-        raise FormatError(f"{path}: expected a JSON object, found {type(raw).__name__}")
+        raise FormatError(
+            f"{path}: expected a JSON object, found {type(raw).__name__}; restore it from the "
+            "dataset source (re-download the leaf's meta/ folder)"
+        )
     repairs: list[Repair] = []
     notes: list[str] = []
 
@@ -800,17 +806,27 @@ _SPLIT_RE = re.compile(r"\s*(\d+)\s*:\s*(\d+)\s*")
 
 def parse_splits(
     info: LeafInfo, episode_indices: Sequence[int]
-) -> tuple[dict[str, tuple[int, int]], list[Repair], list[str]]:
+) -> tuple[dict[str, tuple[int, int]], dict[str, tuple[int, int]], list[Repair], list[str]]:
     """Parse ``splits`` (``"a:b"``, end-exclusive as in LeRobot) and check them.
 
+    ``total_episodes`` is a count, and episode indices may be non-contiguous (an index at or
+    above the count is legal), so ranges are checked against ``limit = max(total_episodes,
+    max(episode_indices) + 1)``, not against ``total_episodes``.
+
     Returns:
-        ``{name: (start, stop)}`` clipped to ``total_episodes`` (names kept as written, any
-        case), leaf-level repairs (``splits_out_of_range`` for ranges past ``total_episodes``,
-        ``splits_unparsed`` for values that are not ``"a:b"``) and notes (episodes covered by
-        no split).
+        ``(ranges, ranges_inclusive, repairs, notes)``: ``ranges`` is ``{name: (start, stop)}``
+        read end-exclusive (LeRobot's reading, the one openh-kin uses), clipped to ``limit``;
+        ``ranges_inclusive`` is the same strings read end-inclusive (``"a:b"`` as ``(a, b + 1)``,
+        clipped to ``limit``), for leaves whose writer meant ``a..b``; names are kept as
+        written, any case. Repairs are leaf-level: ``splits_out_of_range`` for a range past
+        ``limit``, ``splits_unparsed`` for a value that is not ``"a:b"`` with ``a <= b``.
+        Notes list the episodes covered by no split; when reading the ranges end-inclusive
+        would cover every episode, the note says so and gives both readings.
     """
     total = info.total_episodes
+    limit = max(total, max(episode_indices) + 1) if episode_indices else total
     ranges: dict[str, tuple[int, int]] = {}
+    inclusive: dict[str, tuple[int, int]] = {}
     repairs: list[Repair] = []
     notes: list[str] = []
     for name, value in info.splits.items():
@@ -828,23 +844,46 @@ def parse_splits(
                 )
             )
             continue
-        if b > total:
+        if b > limit:
             repairs.append(
                 Repair(
                     "splits_out_of_range",
-                    f"split {name!r} = {value!r} reaches past total_episodes={total}; "
-                    f"clipped to {min(a, total)}:{total}",
+                    f"split {name!r} = {value!r} reaches past the episodes (total_episodes="
+                    f"{total}, largest index {limit - 1}); clipped to {min(a, limit)}:{limit}",
                 )
             )
-        ranges[name] = (min(a, total), min(b, total))
+        ranges[name] = (min(a, limit), min(b, limit))
+        inclusive[name] = (min(a, limit), min(b + 1, limit))
     if ranges:
-        uncovered = [i for i in episode_indices if not any(a <= i < b for a, b in ranges.values())]
-        if uncovered:
+        uncovered = [i for i in episode_indices if not _covered(i, ranges)]
+        if uncovered and all(_covered(i, inclusive) for i in episode_indices):
+            readings = "; ".join(
+                f"{name!r} = {info.splits[name]!r} covers {_span(ranges[name])} end-exclusive "
+                f"(LeRobot), {_span(inclusive[name])} end-inclusive"
+                for name in ranges
+            )
+            notes.append(
+                f"{len(uncovered)} episodes are in no split ({_ranges_text(uncovered)}) read "
+                "end-exclusive as LeRobot does; the ranges look end-inclusive: read "
+                f"end-inclusive they cover every episode ({readings}); openh-kin keeps the "
+                "end-exclusive reading (LeafReader.split_ranges_inclusive has the other)"
+            )
+        elif uncovered:
             notes.append(
                 f"{len(uncovered)} episodes are in no split ({_ranges_text(uncovered)}); "
                 "splits may be stale"
             )
-    return ranges, repairs, notes
+    return ranges, inclusive, repairs, notes
+
+
+def _covered(i: int, ranges: Mapping[str, tuple[int, int]]) -> bool:
+    return any(a <= i < b for a, b in ranges.values())
+
+
+def _span(r: tuple[int, int]) -> str:
+    """``(0, 3)`` (end-exclusive) -> ``"0-2"``; an empty range -> ``"nothing"``."""
+    a, b = r
+    return "nothing" if b <= a else (f"{a}" if b == a + 1 else f"{a}-{b - 1}")
 
 
 def _ranges_text(indices: Sequence[int], limit: int = 6) -> str:

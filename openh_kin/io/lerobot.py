@@ -209,7 +209,10 @@ class LeafReader:
         repairs: Leaf-level repairs (fps, splits, missing episode table, duplicates).
         notes: Leaf-level observations that change nothing returned (uncovered splits,
             non-contiguous indices, declared totals that disagree).
-        split_ranges: Parsed ``splits``: ``{name: (start, stop)}`` end-exclusive.
+        split_ranges: Parsed ``splits``: ``{name: (start, stop)}`` end-exclusive (LeRobot's
+            reading, the one used), clipped to ``max(total_episodes, largest index + 1)``.
+        split_ranges_inclusive: The same strings read end-inclusive, ``"a:b"`` as
+            ``(a, b + 1)`` (same clipping), for leaves whose writer meant ``a..b``.
     """
 
     def __init__(
@@ -240,7 +243,9 @@ class LeafReader:
         self._pos = {m.episode_index: i for i, m in enumerate(self.episodes)}
         self._rejected: dict[int, str] = dict(table.rejected)
         indices = [m.episode_index for m in self.episodes]
-        self.split_ranges, split_repairs, split_notes = parse_splits(info, indices)
+        (self.split_ranges, self.split_ranges_inclusive, split_repairs, split_notes) = parse_splits(
+            info, indices
+        )
         self.repairs: tuple[Repair, ...] = (*repairs, *table.repairs, *split_repairs)
         extra: list[str] = []
         if indices and indices != list(range(indices[0], indices[0] + len(indices))):
@@ -309,7 +314,10 @@ class LeafReader:
         try:
             obj = json.loads(p.read_text(encoding="utf-8"))
         except json.JSONDecodeError as exc:
-            raise FormatError(f"{p} is not valid JSON: {exc}") from exc
+            raise FormatError(
+                f"{p} is not valid JSON: {exc}; restore it from the dataset source, or remove "
+                "it and pass an arm map (--arm-map)"
+            ) from exc
         return obj if isinstance(obj, dict) else None
 
     @property
@@ -869,14 +877,17 @@ class LeafReader:
         Args:
             check_videos: Also compare video frame counts with parquet rows (decodes headers).
             read_data: Read every episode (repairs, gaps, rejections); else metadata only.
-            progress: Wraps the episode iterable (e.g. a progress bar).
+            progress: Wraps the episode iterable (e.g. a progress bar); used for the data
+                pass and again for the video check.
 
         Returns:
             A dict with ``leaf``, ``path``, ``format_version``, ``robot_type``, ``fps``,
             ``episodes``, ``declared_episodes``, ``frames``, ``declared_frames``, ``duration_s``,
             ``cameras``, ``arms``, ``gaps``, ``repairs`` (``{kind: count}``), ``leaf_repairs``,
-            ``notes``, ``rejected``, ``flagged``, ``splits`` and, with ``check_videos``,
-            ``video_mismatches``.
+            ``notes``, ``rejected``, ``flagged``, ``splits``, ``splits_inclusive`` and, with
+            ``check_videos``, ``video_mismatches``, ``videos_checked`` (episode-camera files
+            present in episodes not rejected) and ``videos_missing`` (episode-camera pairs
+            with no file, in episodes not rejected).
         """
         info = self.info
         cameras = {}
@@ -954,10 +965,16 @@ class LeafReader:
             "rejected": {int(k): v for k, v in sorted(self._rejected.items())},
             "flagged": {m.episode_index: list(m.flags) for m in self.episodes if m.flags},
             "splits": {k: list(v) for k, v in self.split_ranges.items()},
+            "splits_inclusive": {k: list(v) for k, v in self.split_ranges_inclusive.items()},
             "read_data": read_data,
         }
         if check_videos:
-            out["video_mismatches"] = self.check_videos()
+            out["video_mismatches"] = self.check_videos(progress=progress)
+            live = [m for m in self.episodes if m.episode_index not in self._rejected]
+            out["videos_checked"] = sum(len(m.videos) for m in live)
+            out["videos_missing"] = sum(
+                1 for m in live for k in info.video_keys if k not in m.videos
+            )
         return out
 
 

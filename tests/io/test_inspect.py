@@ -50,7 +50,7 @@ def test_json_output_and_repairs(make_leaf, capsys):
     assert leaf["flagged"] == {"1": [f"missing_video:{built.camera}"]}
     assert leaf["rejected"] == {}
     rc, out, _ = run(capsys, built.path)
-    assert "fps_non_integer: 1 values (leaf)" in out
+    assert "fps_non_integer: 1 (leaf)" in out
     assert f"missing_video:{built.camera}: 1 episodes (1)" in out
 
 
@@ -123,3 +123,61 @@ def test_help_has_examples(capsys):
     out = capsys.readouterr().out
     assert "examples:" in out and "openh-kin inspect ~/data/open-h" in out
     assert "--check-videos" in out and "--json" in out
+
+
+def test_unreadable_leaf_is_reported_and_the_others_read(make_leaf, capsys):
+    good = make_leaf(n_episodes=2, name="good")
+    bad = make_leaf(n_episodes=1, name="bad")
+    shutil.move(bad.path, good.path.parent / "bad")
+    info = good.path.parent / "bad/meta/info.json"
+    info.write_text(info.read_text()[:40])  # truncated
+    rc, out, err = run(capsys, good.path.parent)
+    assert rc == 1
+    lines = out.splitlines()
+    assert lines[0].startswith(f"bad  unreadable: {info} is not valid JSON")
+    assert "restore it from the dataset source" in lines[0]
+    assert any(line.startswith("good  [LeRobot v2.1") for line in lines)
+    assert out.rstrip().endswith("2 leaves, 2 episodes, 54 frames, 0 rejected, 1 unreadable")
+    assert err == "openh-kin: error: 1 of 2 leaves unreadable: bad\n"
+    rc, out, err = run(capsys, good.path.parent, "--json")
+    assert rc == 1 and err.count("\n") == 1
+    by_leaf = {x["leaf"]: x for x in json.loads(out)["leaves"]}
+    assert set(by_leaf) == {"bad", "good"}
+    assert by_leaf["bad"]["path"] == str(good.path.parent / "bad")
+    assert "is not valid JSON" in by_leaf["bad"]["error"]
+    assert by_leaf["good"]["episodes"] == 2
+
+
+def test_check_videos_counts_missing_files_and_uses_the_bar(make_leaf, capsys, monkeypatch):
+    import openh_kin.cli.inspect as cli
+
+    built = make_leaf(n_episodes=2, with_video=True)
+    rc, out, _ = run(capsys, built.path, "--check-videos")
+    assert rc == 0
+    assert "videos    every video present matches its parquet rows (2 checked, 0 without" in out
+    (built.path / f"videos/chunk-000/{built.camera}/episode_000001.mp4").unlink()
+    rc, out, _ = run(capsys, built.path, "--check-videos")
+    assert "(1 checked, 1 without a file)" in out
+    (built.path / f"videos/chunk-000/{built.camera}/episode_000000.mp4").unlink()
+    rc, out, _ = run(capsys, built.path, "--check-videos")
+    assert "every video" not in out
+    assert "videos    no video file to check (2 without a file)" in out
+    # The per-leaf bar wraps the data pass and the video check.
+    descs: list[str] = []
+    real = cli.progress
+
+    def spy(items, **kw):
+        descs.append(kw.get("desc", ""))
+        return real(items, **kw)
+
+    monkeypatch.setattr(cli, "progress", spy)
+    cli.inspect_path(built.path, check_videos=True, show_progress=False)
+    assert descs == ["leaves", "leaf", "leaf"]
+
+
+def test_repair_counts_are_labelled_by_unit(make_leaf, capsys):
+    built = make_leaf(n_episodes=2)
+    edit_json(built.path / "meta/info.json", lambda i: i.update(fps=30.3785))
+    rc, out, _ = run(capsys, built.path)
+    assert rc == 0
+    assert "fps_non_integer: 1 (leaf)" in out and "values" not in out
