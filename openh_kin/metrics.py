@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from openh_kin import quaternion
 from openh_kin.episode import ARMS, Episode, Intervals
 from openh_kin.errors import FormatError
 
@@ -330,13 +331,8 @@ def _orientation_error_deg(a: FloatArray, b: FloatArray) -> FloatArray:
     ok = np.isfinite(na) & np.isfinite(nb) & (na > 1e-12) & (nb > 1e-12)
     ua = np.where(ok[..., None], a, 0.0) / np.where(ok, na, 1.0)[..., None]
     ub = np.where(ok[..., None], b, 0.0) / np.where(ok, nb, 1.0)[..., None]
-    x1, y1, z1, w1 = -ua[..., 0], -ua[..., 1], -ua[..., 2], ua[..., 3]  # conjugate of q^
-    x2, y2, z2, w2 = ub[..., 0], ub[..., 1], ub[..., 2], ub[..., 3]
-    x = w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2
-    y = w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2
-    z = w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2
-    w = w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2
-    ang = (360.0 / math.pi) * np.arctan2(np.sqrt(x * x + y * y + z * z), np.abs(w))
+    # (360/π) arccos|<q^, q>| = degrees of the geodesic angle 2 atan2(|vec(q^* ⊗ q)|, |w|)
+    ang = np.degrees(quaternion.geodesic_angle(ua, ub))
     return np.where(ok, ang, np.nan)
 
 
