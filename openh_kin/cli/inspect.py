@@ -78,7 +78,11 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         "--quat-order",
         choices=("xyzw", "wxyz"),
         default=None,
-        help="stored quaternion order where the names locate the quaternion but not its order",
+        help=(
+            "stored quaternion order where the names locate the quaternion but not its order;"
+            " it must agree with the order the feature names give, if they give one (a"
+            " conflict is an error: use --arm-map to override the names)"
+        ),
     )
     arms.add_argument(
         "--arm-map", type=Path, default=None, help="ArmMap JSON file (see docs/formats.md)"

@@ -585,27 +585,18 @@ class LeafReader:
             table.select(wanted), idx, meta, amap, where=here, source="table", extra=extra
         )
 
-    def _episode_from_rows(
+    def _check_rows(
         self,
-        tbl: pa.Table,
+        cols: Mapping[str, NDArray[Any]],
+        n: int,
         episode_index: int,
         meta: EpisodeMeta | None,
-        amap: ArmMap,
         *,
         where: str,
         source: str,
-        extra: Mapping[str, Any],
-    ) -> Episode:
-        """The Episode from the rows ``tbl`` (wanted columns only); see episode_from_table."""
-        n = tbl.num_rows
-        if n == 0:
-            raise _Rejected(f"{where}: no rows")
-        cols, repairs = self._columns_to_numpy(
-            tbl.drop_columns(
-                [c for c in (*TOOL_COLUMNS.values(), TASK_COLUMN) if c in tbl.column_names]
-            ),
-            where,
-        )
+    ) -> list[Repair]:
+        """Reject rows of another episode; a ``length_mismatch`` repair when ``n`` is off."""
+        repairs: list[Repair] = []
         ep_col = cols.get("episode_index")
         if ep_col is not None:
             ep_col = np.asarray(ep_col).reshape(n, -1)[:, 0]
@@ -635,7 +626,19 @@ class LeafReader:
             rep = Repair("length_mismatch", detail)
             self._strict_check(rep, where)
             repairs.append(rep)
-        # clock: repair before gap detection
+        return repairs
+
+    def _clock(
+        self, cols: Mapping[str, NDArray[Any]], n: int, where: str
+    ) -> tuple[NDArray[np.float64], NDArray[np.int64], list[Repair]]:
+        """Timestamps (s, ``(n,)``), frame indices ``(n,)`` and the clock repairs of ``n`` rows.
+
+        ``frame_index_missing`` (0..n-1 used), ``timestamps_missing`` (frame_index / fps) or
+        ``timestamps_broken`` (see :func:`openh_kin.episode.repair_timestamps`); with
+        ``strict`` each raises :class:`RepairError`. Repairing the clock comes before gap
+        detection, so a broken clock is never taken for a gap.
+        """
+        repairs: list[Repair] = []
         if "frame_index" in cols:
             fi = np.asarray(cols["frame_index"]).reshape(n, -1)[:, 0].astype(np.int64)
         else:
@@ -658,6 +661,33 @@ class LeafReader:
             )
             self._strict_check(rep, where)
             repairs.append(rep)
+        return np.asarray(ts, dtype=np.float64), fi, repairs
+
+    def _episode_from_rows(
+        self,
+        tbl: pa.Table,
+        episode_index: int,
+        meta: EpisodeMeta | None,
+        amap: ArmMap,
+        *,
+        where: str,
+        source: str,
+        extra: Mapping[str, Any],
+    ) -> Episode:
+        """The Episode from the rows ``tbl`` (wanted columns only); see episode_from_table."""
+        n = tbl.num_rows
+        if n == 0:
+            raise _Rejected(f"{where}: no rows")
+        cols, repairs = self._columns_to_numpy(
+            tbl.drop_columns(
+                [c for c in (*TOOL_COLUMNS.values(), TASK_COLUMN) if c in tbl.column_names]
+            ),
+            where,
+        )
+        repairs.extend(self._check_rows(cols, n, episode_index, meta, where=where, source=source))
+        ts, fi, clock_reps = self._clock(cols, n, where)
+        repairs.extend(clock_reps)
+        fps = self.info.fps
         intervals = Intervals.from_timestamps(ts, fps, frame_index=fi, gap_factor=self.gap_factor)
         arms: dict[str, ArmStates] = {}
         for arm, src in amap.arms.items():
@@ -842,26 +872,27 @@ class LeafReader:
 
     # -- summary ----------------------------------------------------------------------------
     def _scan_clock(self, meta: EpisodeMeta) -> tuple[int, int, list[Repair]]:
-        """Frames, gaps and clock repairs of one episode without the arm columns."""
-        tbl, _ = self._read_rows(meta, ["timestamp", "frame_index"])
-        cols, repairs = self._columns_to_numpy(tbl, _where(meta))
+        """Frames, gaps and repairs of one episode without the arm columns.
+
+        Used by :meth:`summary` when the arms cannot be located. The rows are checked and the
+        clock repaired by the same code as :meth:`read_episode` (``length_mismatch``,
+        ``frame_index_missing``, ``timestamps_missing``, ``timestamps_broken``,
+        ``singleton_list_column``), so repair counts do not depend on whether the arms were
+        found. Raises ``_Rejected`` as :meth:`read_episode` would for these rows.
+        """
+        where = _where(meta)
+        tbl, _ = self._read_rows(meta, ["timestamp", "frame_index", "episode_index"])
         n = tbl.num_rows
-        fi = (
-            np.asarray(cols["frame_index"]).reshape(n, -1)[:, 0]
-            if "frame_index" in cols
-            else np.arange(n)
+        if n == 0:
+            raise _Rejected(f"{where}: no rows")
+        cols, repairs = self._columns_to_numpy(tbl, where)
+        repairs.extend(
+            self._check_rows(cols, n, meta.episode_index, meta, where=where, source="file")
         )
-        ts = (
-            np.asarray(cols["timestamp"]).reshape(n, -1)[:, 0]
-            if "timestamp" in cols
-            else fi / self.info.fps
-        )
-        fixed, rep = repair_timestamps(ts, fi, self.info.fps)
-        if rep is not None:
-            self._strict_check(rep, str(meta.data_file))
-            repairs.append(rep)
+        ts, fi, clock_reps = self._clock(cols, n, where)
+        repairs.extend(clock_reps)
         iv = Intervals.from_timestamps(
-            fixed, self.info.fps, frame_index=fi, gap_factor=self.gap_factor
+            ts, self.info.fps, frame_index=fi, gap_factor=self.gap_factor
         )
         return n, iv.n_gaps, repairs
 

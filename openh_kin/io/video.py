@@ -743,8 +743,20 @@ def _detach_readers_after_fork() -> None:
     _OPEN_READERS.clear()
 
 
+def _collect_before_fork() -> None:
+    """In the parent, free unreachable PyAV objects before a fork (``os.fork``, fork workers).
+
+    A decoder left to the cyclic collector (ours or any other PyAV user's) would otherwise be
+    freed in the child, where its frame threads do not exist, and hang there. Collecting in the
+    parent first costs one ``gc.collect()`` per fork; live readers are parked in the child.
+    """
+    import gc
+
+    gc.collect()
+
+
 if hasattr(os, "register_at_fork"):
-    os.register_at_fork(after_in_child=_detach_readers_after_fork)
+    os.register_at_fork(before=_collect_before_fork, after_in_child=_detach_readers_after_fork)
 
 
 @functools.cache

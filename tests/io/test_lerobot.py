@@ -257,6 +257,46 @@ def test_refuses_to_guess_quaternion_order_then_accepts_overrides(make_leaf, tmp
     assert ArmMap.from_dict(mm.arm_map.to_dict()).arms == ArmMap.from_dict(amap).arms
 
 
+def test_clock_repairs_do_not_depend_on_finding_the_arms(make_leaf):
+    # summary() scans only the clock when the arms cannot be located; it must record the same
+    # repairs as reading the episodes does
+    built = make_leaf(n_episodes=3, layout="hamlyn", with_modality=False)
+    epoch = pa.array(1.7e9 + np.arange(24) / 30, type=pa.float32())
+    rewrite_parquet(
+        data_file(built.path, 0),
+        lambda t: t.set_column(t.column_names.index("timestamp"), "timestamp", epoch),
+    )
+    rewrite_parquet(data_file(built.path, 1), lambda t: t.drop_columns(["timestamp"]))
+    rewrite_parquet(
+        data_file(built.path, 2), lambda t: t.drop_columns(["frame_index"]).slice(0, 35)
+    )
+
+    def drop_names(info):
+        for k in ("observation.state.left_arm_cartesian", "observation.state.right_arm_cartesian"):
+            info["features"][k]["names"] = None
+
+    edit_json(built.path / "meta/info.json", drop_names)
+    blind = LeafReader(built.path).summary()
+    assert "error" in blind["arms"]
+    located = LeafReader(built.path, quat_order="xyzw").summary()
+    assert "error" not in located["arms"]
+    expected = {
+        "timestamps_broken": 24,
+        "timestamps_missing": 1,
+        "frame_index_missing": 1,
+        "length_mismatch": 1,
+    }
+    assert located["repairs"] == expected
+    assert blind["repairs"] == expected
+    assert blind["repaired_episodes"] == located["repaired_episodes"] == dict.fromkeys(expected, 1)
+    assert (blind["frames"], blind["gaps"]) == (located["frames"], located["gaps"])
+    assert blind["frames"] == 24 + 30 + 35 and blind["rejected"] == {}
+    with pytest.raises(
+        RepairError, match=r"episode_000000\.parquet \(episode 0\): first timestamp"
+    ):
+        LeafReader(built.path, strict=True).summary()
+
+
 def test_explicit_quat_order_conflicting_with_names_raises(make_leaf):
     built = make_leaf(n_episodes=1)  # names say xyzw
     assert LeafReader(built.path, quat_order="xyzw").arm_map.quat_order["psm1"] == "xyzw"
@@ -385,35 +425,100 @@ def test_v3_missing_episode_table_uses_data_row_groups(make_leaf):
     np.testing.assert_array_equal(r.read_episode(2).frame_index, built.episodes[2].frame_index)
 
 
-def test_v3_reads_only_the_episode_row_group(make_leaf, monkeypatch):
-    built = make_leaf(n_episodes=4, version="v3.0")
-    r = LeafReader(built.path)
-    calls: list[tuple[str, object]] = []
+def v3_data_file(leaf: Path) -> Path:
+    return leaf / "data/chunk-000/file-000.parquet"
+
+
+EPISODE_COLUMNS = {
+    STATE,
+    "timestamp",
+    "frame_index",
+    "episode_index",
+    "task_index",
+    "observation.meta.tool.psm1",
+    "observation.meta.tool.psm2",
+}
+
+
+def _record_parquet_reads(monkeypatch) -> list[tuple[str, object, object]]:
+    """Patch ParquetFile's readers to log (method, groups, columns) of every call."""
+    calls: list[tuple[str, object, object]] = []
     orig_rg = pq.ParquetFile.read_row_group
     orig_rgs = pq.ParquetFile.read_row_groups
     orig_read = pq.ParquetFile.read
 
-    def rg(self, i, *args, **kwargs):
-        calls.append(("read_row_group", i))
-        return orig_rg(self, i, *args, **kwargs)
+    def rg(self, i, columns=None, *args, **kwargs):
+        calls.append(("read_row_group", i, None if columns is None else tuple(columns)))
+        return orig_rg(self, i, columns, *args, **kwargs)
 
-    def rgs(self, groups, *args, **kwargs):
-        calls.append(("read_row_groups", tuple(groups)))
-        return orig_rgs(self, groups, *args, **kwargs)
+    def rgs(self, groups, columns=None, *args, **kwargs):
+        calls.append(
+            ("read_row_groups", tuple(groups), None if columns is None else tuple(columns))
+        )
+        return orig_rgs(self, groups, columns, *args, **kwargs)
 
-    def read(self, *args, **kwargs):
-        calls.append(("read", None))
-        return orig_read(self, *args, **kwargs)
+    def read(self, columns=None, *args, **kwargs):
+        calls.append(("read", None, None if columns is None else tuple(columns)))
+        return orig_read(self, columns, *args, **kwargs)
 
     monkeypatch.setattr(pq.ParquetFile, "read_row_group", rg)
     monkeypatch.setattr(pq.ParquetFile, "read_row_groups", rgs)
     monkeypatch.setattr(pq.ParquetFile, "read", read)
+    return calls
+
+
+def test_v3_reads_only_the_episode_row_group_and_columns(make_leaf, monkeypatch):
+    built = make_leaf(n_episodes=4, version="v3.0")
+    r = LeafReader(built.path)
+    file_cols = set(pq.ParquetFile(v3_data_file(built.path)).schema_arrow.names)
+    assert {"action", "index"} <= file_cols  # columns that must not be read
+    calls = _record_parquet_reads(monkeypatch)
     ep = r.read_episode(2)
-    assert calls == [("read_row_group", 2)]
+    assert [(m, g) for m, g, _ in calls] == [("read_row_group", 2)]
+    cols = calls[0][2]
+    assert cols is not None and len(cols) == len(set(cols))
+    assert set(cols) == EPISODE_COLUMNS & file_cols
     np.testing.assert_array_equal(ep.frame_index, built.episodes[2].frame_index)
     calls.clear()
     r.read_columns(1, [STATE])
-    assert calls == [("read_row_group", 1)]
+    assert calls == [("read_row_group", 1, (STATE,))]
+    calls.clear()
+    r.read_columns(3, ["index", "timestamp"])
+    assert calls == [("read_row_group", 3, ("index", "timestamp"))]
+
+
+def test_v3_empty_first_row_group_and_episode_across_row_groups(make_leaf, monkeypatch):
+    # rewrite the one data file as: an empty row group, then episode 0 split over two row
+    # groups, then episode 1 sharing a row group with the start of episode 2
+    built = make_leaf(n_episodes=3, version="v3.0")
+    path = v3_data_file(built.path)
+    tbl = pq.read_table(path)
+    assert tbl.num_rows == 24 + 30 + 36
+    with pq.ParquetWriter(path, tbl.schema) as w:
+        w.write_table(tbl.slice(0, 0))
+        w.write_table(tbl.slice(0, 10))
+        w.write_table(tbl.slice(10, 14))
+        w.write_table(tbl.slice(24, 40))
+        w.write_table(tbl.slice(64, 26))
+    md = pq.ParquetFile(path).metadata
+    assert [md.row_group(i).num_rows for i in range(md.num_row_groups)] == [0, 10, 14, 40, 26]
+    r = LeafReader(built.path)
+    assert [m.row_range for m in r.episodes] == [(0, 24), (24, 54), (54, 90)]
+    calls = _record_parquet_reads(monkeypatch)
+    eps = [r.read_episode(i) for i in range(3)]
+    assert [(m, g) for m, g, _ in calls] == [
+        ("read_row_groups", (1, 2)),  # the empty group 0 is skipped
+        ("read_row_group", 3),  # episode 1 is the first 30 rows of group 3
+        ("read_row_groups", (3, 4)),  # episode 2: the last 10 rows of 3, all of 4
+    ]
+    for ep, src in zip(eps, built.episodes, strict=True):
+        np.testing.assert_array_equal(ep.frame_index, src.frame_index)
+        np.testing.assert_array_equal(ep.arms["psm1"].jaw_rad, f32(src.arms["psm1"].jaw_rad))
+        assert ep.repairs == ()
+    calls.clear()
+    idx = r.read_columns(2, ["index"])["index"]
+    np.testing.assert_array_equal(idx, np.arange(54, 90))
+    assert calls == [("read_row_groups", (3, 4), ("index",))]
 
 
 def test_find_leaves_and_leaf_names(make_leaf, tmp_path):

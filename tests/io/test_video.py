@@ -691,6 +691,8 @@ def _run_in_fork(work: Callable[[], object], timeout_s: int = 20) -> object:
     import os
     import signal
 
+    # openh_kin.io.video collects garbage in the parent before every fork (its at-fork hook), so
+    # a decoder left behind by an earlier test is not freed in the child.
     rfd, wfd = os.pipe()
     pid = os.fork()
     if pid == 0:  # child
