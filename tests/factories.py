@@ -207,3 +207,40 @@ def rewrite_parquet(
     with pq.ParquetWriter(path, new_groups[0].schema) as w:
         for g in new_groups:
             w.write_table(g, row_group_size=row_group_size or max(g.num_rows, 1))
+
+
+def write_zero_leaf(
+    root: Path,
+    rel: str,
+    lengths: list[int],
+    *,
+    camera: str | None = "observation.images.endoscope.left",
+    force: bool = False,
+) -> Path:
+    """A real v2.1 leaf at ``root / rel`` written by LeafWriter: zero states, tiny H.264 videos.
+
+    One episode per entry of ``lengths`` (frames); ``camera=None`` writes no video. For tests that
+    need leaves on disk (cohorts, splits) but not meaningful kinematics.
+    """
+    from openh_kin.episode import ArmStates, Episode, Intervals
+    from openh_kin.io.lerobot import LeafWriter
+
+    def episode(t: int) -> Episode:
+        arm = ArmStates(np.zeros((t, 3)), np.tile([0, 0, 0, 1.0], (t, 1)), np.zeros(t), np.ones(t))
+        return Episode(
+            key="k",
+            leaf="l",
+            episode_index=0,
+            fps=30.0,
+            timestamp_s=np.arange(t) / 30.0,
+            frame_index=np.arange(t),
+            arms={"psm1": arm, "psm2": arm},
+            intervals=Intervals.single(t),
+        )
+
+    cameras = {camera: (16, 16)} if camera else None
+    with LeafWriter(root / rel, cameras=cameras, codec="libx264", force=force) as w:
+        for t in lengths:
+            frames = {camera: [np.zeros((16, 16, 3), np.uint8)] * t} if camera else None
+            w.add_episode(episode(t), frames=frames)
+    return root / rel

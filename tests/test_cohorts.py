@@ -5,8 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
 import pytest
+from factories import write_zero_leaf
 
 from openh_kin.cohorts import (
     Cohort,
@@ -24,7 +24,6 @@ from openh_kin.cohorts import (
     scan_cohort,
     unregister_cohort,
 )
-from openh_kin.episode import ArmStates, Episode, Intervals
 from openh_kin.errors import DatasetNotFoundError, FormatError, SplitError
 
 CAM = "observation.images.endoscope.left"
@@ -32,27 +31,7 @@ CAM = "observation.images.endoscope.left"
 
 def write_leaf(root: Path, rel: str, lengths: list[int], camera: str | None = CAM) -> Path:
     """A real v2.1 leaf written by LeafWriter: tiny H.264 videos, zero states."""
-    from openh_kin.io.lerobot import LeafWriter
-
-    def episode(t: int) -> Episode:
-        arm = ArmStates(np.zeros((t, 3)), np.tile([0, 0, 0, 1.0], (t, 1)), np.zeros(t), np.ones(t))
-        return Episode(
-            key="k",
-            leaf="l",
-            episode_index=0,
-            fps=30.0,
-            timestamp_s=np.arange(t) / 30.0,
-            frame_index=np.arange(t),
-            arms={"psm1": arm, "psm2": arm},
-            intervals=Intervals.single(t),
-        )
-
-    cameras = {camera: (16, 16)} if camera else None
-    with LeafWriter(root / rel, cameras=cameras, codec="libx264") as w:
-        for t in lengths:
-            frames = {camera: [np.zeros((16, 16, 3), np.uint8)] * t} if camera else None
-            w.add_episode(episode(t), frames=frames)
-    return root / rel
+    return write_zero_leaf(root, rel, lengths, camera=camera)
 
 
 @pytest.fixture

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from factories import write_zero_leaf
 
 from openh_kin.cli.split import main
-from openh_kin.episode import ArmStates, Episode, Intervals
 
 CAM = "observation.images.endoscope.left"
 MAIN_LEAVES = (
@@ -21,25 +21,7 @@ MAIN_LEAVES = (
 
 def write_leaf(root: Path, rel: str, lengths: list[int], *, force: bool = False) -> Path:
     """A real v2.1 leaf written by LeafWriter: tiny H.264 videos, zero states."""
-    from openh_kin.io.lerobot import LeafWriter
-
-    def episode(t: int) -> Episode:
-        arm = ArmStates(np.zeros((t, 3)), np.tile([0, 0, 0, 1.0], (t, 1)), np.zeros(t), np.ones(t))
-        return Episode(
-            key="k",
-            leaf="l",
-            episode_index=0,
-            fps=30.0,
-            timestamp_s=np.arange(t) / 30.0,
-            frame_index=np.arange(t),
-            arms={"psm1": arm, "psm2": arm},
-            intervals=Intervals.single(t),
-        )
-
-    with LeafWriter(root / rel, cameras={CAM: (16, 16)}, codec="libx264", force=force) as w:
-        for t in lengths:
-            w.add_episode(episode(t), frames={CAM: [np.zeros((16, 16, 3), np.uint8)] * t})
-    return root / rel
+    return write_zero_leaf(root, rel, lengths, camera=CAM, force=force)
 
 
 @pytest.fixture(scope="module")
