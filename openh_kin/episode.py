@@ -18,12 +18,15 @@ from __future__ import annotations
 
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from openh_kin.errors import FormatError
+
+if TYPE_CHECKING:
+    from openh_kin.trajectory import Trajectory
 
 __all__ = [
     "ARMS",
@@ -33,6 +36,8 @@ __all__ = [
     "Episode",
     "Intervals",
     "Repair",
+    "episode_key",
+    "find_runs",
     "repair_timestamps",
     "timestamps_broken",
 ]
@@ -59,6 +64,49 @@ DEFAULT_GAP_FACTOR = 1.5
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
+
+
+def episode_key(leaf: str, episode_index: int) -> str:
+    """The episode key ``f"{leaf}/episode_{episode_index:06d}"`` used by every file we write.
+
+    ``leaf`` is the leaf path relative to the Open-H root (``Surgical/jhu/lcsr/arcade/cautery``);
+    splits, manifests, offsets and stores all key episodes this way, so it is built only here.
+    """
+    return f"{leaf}/episode_{int(episode_index):06d}"
+
+
+def find_runs(labels: NDArray[Any], keep: NDArray[np.bool_] | None = None) -> IntArray:
+    """Maximal runs of equal consecutive ``labels``, as half-open ``(start, stop)`` rows.
+
+    The one run-finder of the library (intervals, metrics, segments, smoothing, inventories).
+
+    Args:
+        labels: ``(T,)`` values (interval ids, class labels...); a run is a stretch of equal
+            consecutive values.
+        keep: Optional ``(T,)`` bool; frames where it is false belong to no run and end the run
+            they interrupt (so two kept frames on either side of a dropped one are never joined).
+
+    Returns:
+        ``(K, 2)`` int64 ``(start, stop)`` in increasing order; ``K = 0`` when nothing is kept.
+    """
+    lab = np.asarray(labels)
+    n = lab.shape[0]
+    if lab.ndim != 1:
+        raise ValueError(f"labels must be 1-D, got shape {lab.shape}")
+    k = np.ones(n, dtype=bool) if keep is None else np.asarray(keep, dtype=bool)
+    if k.shape != (n,):
+        raise ValueError(f"keep has shape {k.shape}, expected ({n},)")
+    if n == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    same = np.zeros(n, dtype=bool)
+    same[1:] = (lab[1:] == lab[:-1]) & k[1:] & k[:-1]
+    starts = np.flatnonzero(k & ~same)
+    # a run ends before the next start or before the first dropped frame after it
+    ends_mask = np.zeros(n, dtype=bool)
+    ends_mask[:-1] = k[:-1] & ~same[1:]
+    ends_mask[-1] = k[-1]
+    stops = np.flatnonzero(ends_mask) + 1
+    return np.stack([starts, stops], axis=1).astype(np.int64)
 
 
 @dataclass(frozen=True)
@@ -255,12 +303,7 @@ class Intervals:
     @property
     def runs(self) -> IntArray:
         """``(K, 2)`` int64 half-open ``(start, stop)`` frame ranges of the intervals."""
-        ids = self.interval_id
-        if ids.size == 0:
-            return np.zeros((0, 2), dtype=np.int64)
-        starts = np.flatnonzero(np.concatenate([[True], np.diff(ids) != 0]))
-        stops = np.concatenate([starts[1:], [ids.size]])
-        return np.stack([starts, stops], axis=1).astype(np.int64)
+        return find_runs(self.interval_id)
 
     @property
     def lengths(self) -> IntArray:
@@ -467,6 +510,12 @@ class Episode:
     def state8(self) -> FloatArray:
         """``(A, T, 8)`` stacked ``[position (3), quaternion (4), jaw (1)]``."""
         return np.stack([self.arms[a].state8() for a in ARMS])
+
+    def trajectory(self) -> Trajectory:
+        """The recorded states as the library's one two-arm type (:mod:`openh_kin.trajectory`)."""
+        from openh_kin.trajectory import Trajectory
+
+        return Trajectory.from_episode(self)
 
     def repair_counts(self) -> dict[str, int]:
         """``{kind: count}`` of the repairs made to this episode."""

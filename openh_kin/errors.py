@@ -9,8 +9,10 @@ line on stderr and exit status 1.
 from __future__ import annotations
 
 __all__ = [
+    "ArgumentError",
     "DatasetNotFoundError",
     "FormatError",
+    "MissingDependencyError",
     "OpenHError",
     "OutputExistsError",
     "RepairError",
@@ -23,6 +25,29 @@ __all__ = [
 
 class OpenHError(Exception):
     """Base class of every error openh-kin raises on purpose."""
+
+
+class ArgumentError(OpenHError, ValueError):
+    """An argument given by the caller (a function argument or a CLI option) is not usable.
+
+    File content that is wrong is a :class:`FormatError` instead; this class is for values the
+    caller passed, so the message names the argument, the value and the accepted range.
+    """
+
+
+class MissingDependencyError(OpenHError, ImportError):
+    """An optional dependency is not installed; the message names the extra that brings it.
+
+    Build it with :meth:`for_extra` so every message reads the same.
+    """
+
+    @classmethod
+    def for_extra(cls, package: str, extra: str, purpose: str) -> MissingDependencyError:
+        """``MissingDependencyError`` for ``package`` (installed by ``openh-kin[extra]``)."""
+        return cls(
+            f"{purpose} needs the optional package {package!r}, which is not installed; "
+            f"install it with: pip install 'openh-kin[{extra}]'"
+        )
 
 
 class DatasetNotFoundError(OpenHError, FileNotFoundError):

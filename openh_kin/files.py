@@ -13,14 +13,22 @@ import contextlib
 import hashlib
 import json
 import os
+import re
 import tempfile
 from collections.abc import Iterable, Iterator, Mapping
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, TypeVar
 
-from openh_kin.errors import FormatError, OutputExistsError
+import numpy as np
+
+from openh_kin.errors import ArgumentError, FormatError, OutputExistsError
+
+if TYPE_CHECKING:
+    from pydantic import BaseModel
 
 __all__ = [
+    "Schema",
     "atomic_path",
     "atomic_write_bytes",
     "atomic_write_text",
@@ -31,8 +39,11 @@ __all__ = [
     "hash_files",
     "package_version",
     "read_json",
+    "validate_model",
     "write_json",
 ]
+
+ModelT = TypeVar("ModelT", bound="BaseModel")
 
 
 def package_version() -> str:
@@ -40,6 +51,13 @@ def package_version() -> str:
     from openh_kin import __version__
 
     return __version__
+
+
+def current_umask() -> int:
+    """The process umask (read without changing it for longer than one call)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 def check_output(path: str | os.PathLike[str], force: bool) -> Path:
@@ -62,6 +80,9 @@ def atomic_path(path: str | os.PathLike[str], *, force: bool = False) -> Iterato
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
     os.close(fd)
     tmp_path = Path(tmp)
+    # mkstemp creates 0600; a file we publish gets the mode a plain open() would give (0666 less
+    # the umask), so a group-shared folder can read it.
+    os.chmod(tmp_path, 0o666 & ~current_umask())
     try:
         yield tmp_path
         os.replace(tmp_path, target)
@@ -170,3 +191,154 @@ def read_json(
                 f"{max_version}); upgrade openh-kin"
             )
     return obj
+
+
+_SCHEMA_ID = re.compile(r"^openh_kin\.[a-z0-9_]+(\.[a-z0-9_]+)*$")
+
+
+@dataclass(frozen=True)
+class Schema:
+    """The identity and version of one file format we write and read (JSON or HDF5).
+
+    One object per format, defined next to the code that owns the format, e.g.
+    ``SPLITS = Schema("openh_kin.splits", 2, oldest=1)``. Writers stamp ``id`` and ``version``
+    (with the provenance header); readers call :meth:`check` (or :meth:`read_json`), which
+    accepts every version from ``oldest`` to ``version`` and refuses newer files with an upgrade
+    hint and older ones with a regenerate hint.
+
+    Attributes:
+        id: ``"openh_kin.<name>"`` (lower case, dot-separated).
+        version: The version this code writes (and the newest it reads), >= 1.
+        oldest: The oldest version this code still reads, ``1 <= oldest <= version``.
+    """
+
+    id: str
+    version: int
+    oldest: int = 1
+
+    def __post_init__(self) -> None:
+        if not _SCHEMA_ID.match(self.id):
+            raise ArgumentError(f"schema id {self.id!r} must look like 'openh_kin.<name>'")
+        if not (1 <= self.oldest <= self.version):
+            raise ArgumentError(
+                f"schema {self.id}: need 1 <= oldest ({self.oldest}) <= version ({self.version})"
+            )
+
+    def header(
+        self,
+        parameters: Mapping[str, Any] | None = None,
+        inputs: Mapping[str, Any] | None = None,
+    ) -> dict[str, Any]:
+        """The provenance header: schema, version, package version, parameters, inputs."""
+        return {
+            "schema": self.id,
+            "schema_version": self.version,
+            "openh_kin_version": package_version(),
+            "parameters": dict(parameters or {}),
+            "inputs": dict(inputs or {}),
+        }
+
+    def check(self, found_id: object, found_version: object, *, where: str) -> int:
+        """Return ``found_version`` if this code reads it, else raise :class:`FormatError`.
+
+        Args:
+            found_id: The ``schema`` value found in the file.
+            found_version: The ``schema_version`` value found.
+            where: The file (and group) named in the message.
+        """
+        if isinstance(found_id, bytes):
+            found_id = found_id.decode("utf-8", "replace")
+        if found_id != self.id:
+            raise FormatError(
+                f"{where}: schema is {found_id!r}, expected {self.id!r}; this is not a file of "
+                "that kind (check the path)"
+            )
+        if isinstance(found_version, np.integer):
+            found_version = int(found_version)
+        if not isinstance(found_version, int) or isinstance(found_version, bool):
+            raise FormatError(f"{where}: schema_version {found_version!r} is not an integer")
+        ver: int = found_version
+        if ver > self.version:
+            raise FormatError(
+                f"{where}: {self.id} version {ver} was written by a newer openh-kin (this one "
+                f"reads versions {self.oldest}..{self.version}); upgrade openh-kin"
+            )
+        if ver < self.oldest:
+            raise FormatError(
+                f"{where}: {self.id} version {ver} is too old (this openh-kin reads versions "
+                f"{self.oldest}..{self.version}); regenerate the file with this openh-kin"
+            )
+        return ver
+
+    def write_json(
+        self,
+        path: str | os.PathLike[str],
+        payload: Mapping[str, Any],
+        *,
+        parameters: Mapping[str, Any] | None = None,
+        inputs: Mapping[str, Any] | None = None,
+        force: bool = False,
+    ) -> Path:
+        """Write ``payload`` under this schema's provenance header, atomically."""
+        return write_json(
+            path,
+            payload,
+            schema=self.id,
+            schema_version=self.version,
+            parameters=parameters,
+            inputs=inputs,
+            force=force,
+        )
+
+    def read_json(self, path: str | os.PathLike[str]) -> dict[str, Any]:
+        """Read a JSON file of this schema (any readable version); the whole object."""
+        obj = read_json(path)
+        self.check(obj.get("schema"), obj.get("schema_version"), where=str(path))
+        return obj
+
+    def h5_attrs(
+        self,
+        parameters: Mapping[str, Any] | None = None,
+        inputs: Mapping[str, Any] | None = None,
+    ) -> dict[str, str | int]:
+        """The header as HDF5 attributes (``parameters`` and ``inputs`` as JSON text)."""
+        h = self.header(parameters, inputs)
+        return {
+            "schema": h["schema"],
+            "schema_version": h["schema_version"],
+            "openh_kin_version": h["openh_kin_version"],
+            "parameters": dumps_json(h["parameters"]).strip(),
+            "inputs": dumps_json(h["inputs"]).strip(),
+        }
+
+    def check_h5(self, attrs: Mapping[str, Any], *, where: str) -> int:
+        """:meth:`check` on an HDF5 object's attributes (``h5py.File(...).attrs``)."""
+        if "schema" not in attrs:
+            raise FormatError(
+                f"{where}: no 'schema' attribute; expected an {self.id} file written by openh-kin"
+            )
+        return self.check(attrs.get("schema"), attrs.get("schema_version"), where=where)
+
+
+def validate_model(model: type[ModelT], obj: Any, *, where: str) -> ModelT:
+    """Validate ``obj`` against a pydantic model; a failure is one :class:`FormatError`.
+
+    The message names ``where`` (the file), each failing field by its dotted location, the value
+    found and pydantic's reason, e.g. ``splits.json: folds.0.train.3: value 'x': Input should be
+    a valid string``.
+    """
+    from pydantic import ValidationError
+
+    try:
+        return model.model_validate(obj)
+    except ValidationError as exc:
+        parts = []
+        for err in exc.errors()[:5]:
+            loc = ".".join(str(x) for x in err.get("loc", ())) or "(top level)"
+            value = err.get("input")
+            shown = repr(value)
+            if len(shown) > 60:
+                shown = shown[:57] + "..."
+            parts.append(f"{loc}: value {shown}: {err.get('msg', 'invalid')}")
+        more = f" (and {exc.error_count() - 5} more)" if exc.error_count() > 5 else ""
+        raise FormatError(f"{where}: " + "; ".join(parts) + more) from None

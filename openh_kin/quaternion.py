@@ -23,6 +23,7 @@ if TYPE_CHECKING:
     import torch
 
 __all__ = [
+    "ZERO_NORM_TOL",
     "align_hemisphere",
     "conjugate",
     "from_matrix",
@@ -40,6 +41,14 @@ __all__ = [
 ]
 
 ND = NDArray[np.floating[Any]]
+
+ZERO_NORM_TOL = 1e-6
+"""A quaternion whose norm is below this is a *zero quaternion*: no rotation was recorded.
+
+The one tolerance used everywhere (reader, metrics, reconstruction, predictions): a zero
+quaternion is an invalid state, never normalised into an arbitrary rotation. Unit quaternions
+stored as float32 or float16 are far above it.
+"""
 
 
 def _is_torch(x: object) -> bool:

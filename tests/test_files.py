@@ -88,3 +88,54 @@ def test_hashes(tmp_path: Path) -> None:
     assert h1 == h2 and h1.startswith("sha256:")
     (tmp_path / "b").write_bytes(b"z")
     assert hash_files([tmp_path / "a", tmp_path / "b"], root=tmp_path) != h1
+
+
+# -- Schema ------------------------------------------------------------------------------------
+def test_schema_round_trip_and_version_policy(tmp_path):
+    import h5py
+    from pydantic import BaseModel
+
+    from openh_kin.errors import ArgumentError, FormatError
+    from openh_kin.files import Schema, validate_model
+
+    s = Schema("openh_kin.test_thing", 2, oldest=1)
+    p = s.write_json(tmp_path / "a.json", {"x": 1}, parameters={"k": 3})
+    obj = s.read_json(p)
+    assert obj["x"] == 1 and obj["schema_version"] == 2 and obj["parameters"] == {"k": 3}
+    assert s.check("openh_kin.test_thing", 1, where="f") == 1
+    with pytest.raises(FormatError, match="newer openh-kin.*upgrade"):
+        s.check("openh_kin.test_thing", 3, where="f")
+    with pytest.raises(FormatError, match="too old"):
+        Schema("openh_kin.test_thing", 3, oldest=2).check("openh_kin.test_thing", 1, where="f")
+    with pytest.raises(FormatError, match="expected 'openh_kin.test_thing'"):
+        s.check("openh_kin.other", 1, where="f")
+    with pytest.raises(FormatError, match="not an integer"):
+        s.check("openh_kin.test_thing", "2", where="f")
+    with pytest.raises(ArgumentError):
+        Schema("Bad Id", 1)
+    with h5py.File(tmp_path / "a.h5", "w") as f:
+        f.attrs.update(s.h5_attrs(parameters={"a": 1}))
+    with h5py.File(tmp_path / "a.h5", "r") as f:
+        assert s.check_h5(f.attrs, where="a.h5") == 2
+
+    class M(BaseModel):
+        name: str
+        n: int
+
+    assert validate_model(M, {"name": "a", "n": 2}, where="f.json").n == 2
+    with pytest.raises(FormatError, match=r"f.json: n: value 'x'"):
+        validate_model(M, {"name": "a", "n": "x"}, where="f.json")
+
+
+def test_atomic_files_honour_the_umask(tmp_path):
+    import os
+    import stat
+
+    from openh_kin.files import atomic_write_text
+
+    old = os.umask(0o022)
+    try:
+        p = atomic_write_text(tmp_path / "x.txt", "hi")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(p.stat().st_mode) == 0o644
