@@ -52,6 +52,7 @@ if TYPE_CHECKING:
 __all__ = [
     "BALANCES",
     "COHORTS_SCHEMA",
+    "PAIRINGS",
     "POLICIES",
     "Cohort",
     "CohortTable",
@@ -87,6 +88,10 @@ POLICIES: tuple[str, ...] = ("kfold", "evaluate_only", "fixed")
 """``kfold``: grouped K-fold CV; ``evaluate_only``: every episode is test data for networks
 fitted on another cohort's split (``fit_on``); ``fixed``: one fixed train/val/test partition
 of groups with given counts."""
+
+PAIRINGS: tuple[str, ...] = ("estimate", "released")
+"""How a cohort pairs video frames with states: offsets estimated by ``openh-sync estimate``,
+or the released pairing kept (the paper: "CAO and Hamlyn keep released pairings")."""
 
 BALANCES: tuple[str, ...] = ("setting", "task", "none")
 """What the stratum of a leaf means and whether folds balance it (``none``: they do not)."""
@@ -174,6 +179,8 @@ class Cohort:
         default_stratum: Stratum of leaves derived from manifest keys (cohorts without leaves).
         paper: What the paper reports for the cohort (``episodes``, ``frames``, ``section``).
         source: Where the definition came from (``"builtin"`` or a file path).
+        pairing: ``"estimate"``: video-to-state offsets are estimated (``openh-sync``);
+            ``"released"``: the released pairing is kept (the paper's CAO and Hamlyn).
     """
 
     name: str
@@ -191,6 +198,7 @@ class Cohort:
     default_stratum: str | None = None
     paper: Mapping[str, Any] = field(default_factory=dict)
     source: str = "builtin"
+    pairing: str = "estimate"
 
     @property
     def block_size(self) -> int | None:
@@ -233,12 +241,15 @@ class Cohort:
             out["partition"] = dict(self.partition)
         if self.default_stratum is not None:
             out["default_stratum"] = self.default_stratum
+        if self.pairing != "estimate":
+            out["pairing"] = self.pairing
         return out
 
     def definition_hash(self) -> str:
         """``sha256:`` of the canonical JSON of :meth:`to_dict` (the manifest path excluded)."""
         d = self.to_dict()
         d.pop("episode_manifest")
+        d.pop("pairing", None)  # how videos are paired does not change which episodes split how
         return hash_bytes(dumps_json(d).encode("utf-8"))
 
     @classmethod
@@ -355,6 +366,9 @@ class Cohort:
         if not leaves and manifest is None and policy != "evaluate_only":
             raise FormatError(f"{where}: lists no leaves and no episode_manifest")
         paper = obj.get("paper", {})
+        pairing = obj.get("pairing", "estimate")
+        if pairing not in PAIRINGS:
+            raise FormatError(f"{where}: pairing {pairing!r} is not one of {list(PAIRINGS)}")
         return cls(
             name=name,
             leaves=tuple(leaves),
@@ -371,6 +385,7 @@ class Cohort:
             default_stratum=default_stratum,
             paper=dict(paper) if isinstance(paper, Mapping) else {},
             source=source,
+            pairing=pairing,
         )
 
 

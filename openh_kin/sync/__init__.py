@@ -8,12 +8,16 @@ retained. See ``docs/sync.md``.
 
 * :func:`apply_offsets` pairs video frames with states under an offset (the one function the
   dataset and the CLI both use); offsets follow docs/conventions.md.
+* :func:`estimate_offset` (one clip) and :func:`estimate_cohort` (the offsets file);
+  :func:`review_episode` and :func:`review_cohort` (the retained-interval manifest).
 * :func:`load_offsets` / :func:`load_retained` read the two files this stage writes.
 """
 
 from __future__ import annotations
 
 from openh_kin.sync.align import Aligned, apply_offsets, recording_clock, slerp
+from openh_kin.sync.cohort import estimate_cohort, review_cohort
+from openh_kin.sync.estimate import ClipEstimate, SyncParams, estimate_offset
 from openh_kin.sync.records import (
     OFFSETS_SCHEMA,
     RETAINED_SCHEMA,
@@ -27,20 +31,29 @@ from openh_kin.sync.records import (
     write_offsets,
     write_retained,
 )
+from openh_kin.sync.review import ReviewParams, ReviewResult, review_episode
 
 __all__ = [
     "OFFSETS_SCHEMA",
     "RETAINED_SCHEMA",
     "STATUSES",
     "Aligned",
+    "ClipEstimate",
     "DroppedRange",
     "OffsetRecord",
     "RetainedFile",
+    "ReviewParams",
+    "ReviewResult",
+    "SyncParams",
     "apply_offsets",
+    "estimate_cohort",
+    "estimate_offset",
     "load_offsets",
     "load_retained",
     "read_retained",
     "recording_clock",
+    "review_cohort",
+    "review_episode",
     "slerp",
     "write_offsets",
     "write_retained",

@@ -1,0 +1,375 @@
+"""Whole cohorts: the offsets file and the retained-interval manifest of a cohort.
+
+:func:`estimate_cohort` writes the offsets file, :func:`review_cohort` the retained-interval
+manifest, both with a process pool and a progress bar.
+
+One bad episode never stops a run: an episode the reader rejects, or whose estimation raises,
+gets status ``rejected`` with the error as its reason; the summary counts every status and
+reason. Cohorts whose registry entry keeps the released pairing (``pairing: "released"``: CAO,
+Hamlyn) get ``released`` with reason ``released_pairing_cohort`` unless ``all_cohorts``.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import Counter
+from collections.abc import Iterator, Mapping
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from openh_kin.errors import ArgumentError
+from openh_kin.files import dumps_json, hash_bytes, hash_file
+from openh_kin.sync.estimate import ClipEstimate, SyncParams, estimate_offset
+from openh_kin.sync.records import (
+    DroppedRange,
+    OffsetRecord,
+    load_offsets,
+    write_retained,
+)
+from openh_kin.sync.review import ReviewParams, review_episode
+
+__all__ = ["cohort_episodes", "estimate_cohort", "review_cohort", "store_digest"]
+
+_HASH_LIMIT = 1 << 29
+"""Stores larger than this (512 MiB) are identified by their header and keys, not their bytes."""
+
+
+@dataclass(frozen=True)
+class _Leaf:
+    path: str
+    root: str
+    cohort: str
+    indices: tuple[int, ...]
+
+
+def cohort_episodes(root: str | os.PathLike[str], cohort: str) -> tuple[Any, list[_Leaf], int]:
+    """The cohort, its leaves with the episodes to process, and the episode count.
+
+    A cohort ``episode_manifest`` narrows the episodes to its keys.
+    """
+    from openh_kin.cohorts import load_manifest, resolve_cohort, resolve_leaves
+    from openh_kin.io.lerobot import LeafReader
+
+    c = resolve_cohort(cohort)
+    man = load_manifest(c.episode_manifest) if c.episode_manifest else None
+    base = Path(root).expanduser()
+    wanted = set(man.keys) if man is not None else None
+    leaves, total = [], 0
+    for _, path in resolve_leaves(base, c, man):
+        reader = LeafReader(path, root=base, cohort=c.name)
+        idx = [
+            m.episode_index
+            for m in reader.episodes
+            if wanted is None or reader.episode_key(m.episode_index) in wanted
+        ]
+        idx.extend(i for i in reader.rejected if i not in idx)
+        leaves.append(_Leaf(str(path), str(base), c.name, tuple(sorted(idx))))
+        total += len(idx)
+    return c, leaves, total
+
+
+def store_digest(path: str | os.PathLike[str]) -> str:
+    """``sha256:`` of a landmark store (its bytes, or its header and keys when very large)."""
+    p = Path(path)
+    if p.stat().st_size <= _HASH_LIMIT:
+        return hash_file(p)
+    from openh_kin.io.stores import LandmarkStore
+
+    with LandmarkStore(p) as st:
+        return hash_bytes(dumps_json({"attrs": st.attrs, "keys": st.keys()}).encode("utf-8"))
+
+
+def _limit_threads() -> None:
+    """One BLAS thread per process: the solves are small, and threads only contend."""
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1)
+
+
+def _chunks(leaves: list[_Leaf], size: int) -> Iterator[_Leaf]:
+    for lf in leaves:
+        for i in range(0, len(lf.indices), size):
+            yield _Leaf(lf.path, lf.root, lf.cohort, lf.indices[i : i + size])
+
+
+def _rejected(reason: str) -> OffsetRecord:
+    return OffsetRecord(0, 0.0, 0.0, "rejected", reason, None, None, 0)
+
+
+def _estimate_chunk(
+    job: _Leaf, store_path: str, params: SyncParams
+) -> list[tuple[str, dict[str, Any]]]:
+    from openh_kin.io.lerobot import LeafReader
+    from openh_kin.io.stores import LandmarkStore
+
+    out: list[tuple[str, dict[str, Any]]] = []
+    reader = LeafReader(job.path, root=job.root, cohort=job.cohort)
+    with LandmarkStore(store_path) as store:
+        for i in job.indices:
+            key = reader.episode_key(i)
+            if i in reader.rejected:
+                out.append(
+                    (key, _rejected(f"reader rejected the episode: {reader.rejected[i]}").to_dict())
+                )
+                continue
+            try:
+                ep = reader.read_episode(i)
+                lm = store.episode(key) if key in store else None
+                ce: ClipEstimate = estimate_offset(ep, lm, params)
+                out.append((key, {**ce.record.to_dict(), **ce.extra(), "fps": ep.fps}))
+            except Exception as exc:  # one bad episode never stops the run
+                msg = str(exc).splitlines()[0] if str(exc) else ""
+                out.append((key, _rejected(f"{type(exc).__name__}: {msg}").to_dict()))
+    return out
+
+
+def _summary(entries: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+    status = Counter(e["status"] for e in entries.values())
+    reason = Counter(f"{e['status']}:{e['reason']}" for e in entries.values())
+    hist = Counter(int(e["offset_frames"]) for e in entries.values() if e["status"] == "estimated")
+    return {
+        "episodes": len(entries),
+        "by_status": dict(sorted(status.items())),
+        "by_reason": dict(sorted(reason.items())),
+        "offset_histogram": {str(k): v for k, v in sorted(hist.items())},
+    }
+
+
+def _run(
+    fn: Any,
+    jobs_list: list[_Leaf],
+    extra_args: tuple[Any, ...],
+    jobs: int,
+    total: int,
+    progress: bool,
+    desc: str,
+) -> dict[str, Any]:
+    from tqdm import tqdm
+
+    results: dict[str, Any] = {}
+    with tqdm(total=total, disable=not progress, desc=desc, unit="episode") as bar:
+        if jobs <= 1:
+            _limit_threads()
+            for job in jobs_list:
+                for key, val in fn(job, *extra_args):
+                    results[key] = val
+                bar.update(len(job.indices))
+        else:
+            with ProcessPoolExecutor(max_workers=jobs, initializer=_limit_threads) as pool:
+                futures = [(pool.submit(fn, job, *extra_args), job) for job in jobs_list]
+                for fut, job in futures:
+                    for key, val in fut.result():
+                        results[key] = val
+                    bar.update(len(job.indices))
+    return results
+
+
+def estimate_cohort(
+    root: str | os.PathLike[str],
+    cohort: str,
+    landmarks: str | os.PathLike[str] | Any,
+    out: str | os.PathLike[str],
+    *,
+    jobs: int = 1,
+    all_cohorts: bool = False,
+    force: bool = False,
+    progress: bool = True,
+    **params: Any,
+) -> Path:
+    """Estimate the offset of every episode of a cohort and write the offsets file.
+
+    Args:
+        root: The Open-H root.
+        cohort: Cohort name or cohort JSON file (:func:`openh_kin.cohorts.resolve_cohort`).
+        landmarks: The landmark store (path or :class:`~openh_kin.io.stores.LandmarkStore`).
+        out: The offsets file to write (schema ``openh_kin.sync.offsets``).
+        jobs: Worker processes (1: this process).
+        all_cohorts: Estimate also for cohorts that keep the released pairing.
+        force: Replace an existing ``out``.
+        progress: Show a progress bar.
+        **params: :class:`~openh_kin.sync.estimate.SyncParams` fields.
+
+    Returns:
+        ``out``.
+
+    Raises:
+        OutputExistsError: ``out`` exists and ``force`` is false (checked before any work).
+        ArgumentError: ``jobs < 1`` or an unknown parameter.
+    """
+    from openh_kin.files import check_output
+
+    if jobs < 1:
+        raise ArgumentError(f"jobs={jobs} must be >= 1")
+    check_output(out, force)
+    p = SyncParams.from_kwargs(**params)
+    store_path = str(getattr(landmarks, "path", landmarks))
+    c, leaves, total = cohort_episodes(root, cohort)
+    if c.pairing == "released" and not all_cohorts:
+        results: dict[str, Any] = {}
+        from openh_kin.io.lerobot import LeafReader
+
+        for lf in leaves:
+            reader = LeafReader(lf.path, root=lf.root, cohort=lf.cohort)
+            for i in lf.indices:
+                rec = OffsetRecord(
+                    0, 0.0, 0.0, "released", "released_pairing_cohort", None, None, 0
+                )
+                results[reader.episode_key(i)] = rec.to_dict()
+    else:
+        size = max(1, min(16, total // max(4 * jobs, 1) or 1))
+        results = _run(
+            _estimate_chunk,
+            list(_chunks(leaves, size)),
+            (store_path, p),
+            jobs,
+            total,
+            progress,
+            f"openh-sync estimate {c.name}",
+        )
+    summary = _summary(results)
+    parameters = {"cohort": c.name, "all_cohorts": all_cohorts, "pairing": c.pairing, **p.to_dict()}
+    inputs = {"landmarks": store_digest(store_path), "cohort_definition": c.definition_hash()}
+    return _write_entries(out, results, parameters, inputs, summary, force)
+
+
+def _write_entries(
+    out: str | os.PathLike[str],
+    entries: Mapping[str, Mapping[str, Any]],
+    parameters: Mapping[str, Any],
+    inputs: Mapping[str, Any],
+    summary: Mapping[str, Any],
+    force: bool,
+) -> Path:
+    from openh_kin.sync.records import OFFSETS_SCHEMA
+
+    payload = {"summary": dict(summary), "episodes": {k: dict(entries[k]) for k in sorted(entries)}}
+    return OFFSETS_SCHEMA.write_json(
+        out, payload, parameters=parameters, inputs=inputs, force=force
+    )
+
+
+def _review_chunk(
+    job: _Leaf,
+    store_path: str,
+    offsets: Mapping[str, tuple[str, float]],
+    params: ReviewParams,
+    sync_params: SyncParams,
+) -> list[tuple[str, Any]]:
+    from openh_kin.io.lerobot import LeafReader
+    from openh_kin.io.stores import LandmarkStore
+
+    out: list[tuple[str, Any]] = []
+    reader = LeafReader(job.path, root=job.root, cohort=job.cohort)
+    with LandmarkStore(store_path) as store:
+        for i in job.indices:
+            key = reader.episode_key(i)
+            status, offset = offsets.get(key, ("missing", 0.0))
+            try:
+                ep = reader.read_episode(i)
+            except Exception as exc:
+                out.append((key, ((), (DroppedRange(0, 0, f"unreadable: {exc}"),), 0, offset)))
+                continue
+            if status in ("rejected", "missing"):
+                reason = "offset_rejected" if status == "rejected" else "no_offset"
+                out.append(
+                    (key, ((), (DroppedRange(0, ep.n_frames, reason),), ep.n_frames, offset))
+                )
+                continue
+            try:
+                lm = store.episode(key) if key in store else None
+                res = review_episode(ep, lm, offset, params, sync_params)
+                out.append((key, (res.retained, res.dropped, ep.n_frames, offset)))
+            except Exception as exc:  # one bad episode never stops the run
+                msg = str(exc).splitlines()[0] if str(exc) else ""
+                drop = DroppedRange(0, ep.n_frames, f"review_failed: {type(exc).__name__}: {msg}")
+                out.append((key, ((), (drop,), ep.n_frames, offset)))
+    return out
+
+
+def review_cohort(
+    root: str | os.PathLike[str],
+    cohort: str,
+    landmarks: str | os.PathLike[str] | Any,
+    offsets: str | os.PathLike[str],
+    out: str | os.PathLike[str],
+    *,
+    force: bool = False,
+    progress: bool = True,
+    jobs: int = 1,
+    **thresholds: Any,
+) -> Path:
+    """Review every episode of a cohort at its offset and write the retained-interval manifest.
+
+    Args:
+        root: The Open-H root.
+        cohort: Cohort name or file.
+        landmarks: The landmark store (path or store).
+        offsets: The offsets file (``openh-sync estimate``); episodes missing from it are
+            dropped with reason ``no_offset``, rejected ones with ``offset_rejected``.
+        out: The manifest to write (schema ``openh_kin.sync.retained``).
+        force: Replace an existing ``out``.
+        progress: Show a progress bar.
+        jobs: Worker processes.
+        **thresholds: :class:`~openh_kin.sync.review.ReviewParams` fields.
+
+    Returns:
+        ``out``.
+    """
+    from openh_kin.files import check_output
+
+    if jobs < 1:
+        raise ArgumentError(f"jobs={jobs} must be >= 1")
+    check_output(out, force)
+    known = set(ReviewParams.__dataclass_fields__)
+    bad = sorted(set(thresholds) - known)
+    if bad:
+        raise ArgumentError(f"unknown review thresholds {bad}; known: {sorted(known)}")
+    rp = ReviewParams(**thresholds)
+    recs = load_offsets(offsets)
+    from openh_kin.files import read_json
+
+    header = read_json(offsets)
+    sp_fields = set(SyncParams.__dataclass_fields__)
+    sp = SyncParams.from_kwargs(
+        **{k: v for k, v in header.get("parameters", {}).items() if k in sp_fields}
+    )
+    offs = {k: (r.status, r.applied_offset) for k, r in recs.items()}
+    store_path = str(getattr(landmarks, "path", landmarks))
+    c, leaves, total = cohort_episodes(root, cohort)
+    results = _run(
+        _review_chunk,
+        list(_chunks(leaves, 8)),
+        (store_path, offs, rp, sp),
+        jobs,
+        total,
+        progress,
+        f"openh-sync review {c.name}",
+    )
+    retained = {k: v[0] for k, v in results.items()}
+    dropped = {k: v[1] for k, v in results.items()}
+    offsets_used = {k: float(v[3]) for k, v in results.items()}
+    frames = sum(int(v[2]) for v in results.values())
+    kept = sum(b - a for v in retained.values() for a, b in v)
+    by_reason: Counter[str] = Counter()
+    for v in dropped.values():
+        for d in v:
+            by_reason[d.reason.split(":")[0]] += d.stop - d.start
+    summary = {
+        "episodes": len(results),
+        "episodes_retained": sum(1 for v in retained.values() if v),
+        "frames": frames,
+        "frames_retained": kept,
+        "frames_dropped_by_reason": dict(sorted(by_reason.items())),
+    }
+    return write_retained(
+        out,
+        retained,
+        dropped=dropped,
+        offsets=offsets_used,
+        parameters={"cohort": c.name, **rp.to_dict()},
+        inputs={"offsets": hash_file(offsets), "landmarks": store_digest(store_path)},
+        summary=summary,
+        force=force,
+    )

@@ -1,0 +1,744 @@
+"""One offset per clip from detected landmarks and recorded kinematics.
+
+For a candidate offset ``k`` (whole frames) landmark frame ``t`` is paired with the state recorded
+at clock ``clock[t] + k`` (:func:`~openh_kin.sync.align.recording_clock`: the repaired recording
+clock, so no pairing crosses a recording gap, in either gap encoding). All candidates of one
+curve are scored on the **same** frames: those whose partner exists and is valid for every
+candidate of the curve. Each arm's landmark image coordinates are regressed on that arm's
+kinematic features by ridge regression, scored by blocked K-fold CV in time with the penalty of
+each outer fold chosen by an inner blocked CV (:mod:`openh_kin.sync.ridge`); the curve is the
+held-out mean squared error over both arms.
+
+**Search.** A coarse curve spans ``-max_offset_s .. +max_offset_s``; its argmin ``k1`` is refined
+on a second curve over ``k1 - refine_frames .. k1 + refine_frames``, whose common frame set is
+larger (fewer frames lose a partner at the ends and next to gaps), and the offset is the argmin of
+the refined curve, moved to sub-frame by the vertex of the parabola through it and its two
+neighbours. Inner CV chooses the penalties at the working offset (first 0, then the coarse
+argmin) so that all candidates of a curve are compared at equal penalties.
+
+**Features** (:data:`ARM_FEATURE_SETS`; default ``"axis"``): per arm the tool-tip position, the
+tool axis (third rotation-matrix column) and the jaw angle, standardised over the episode's valid
+rows; ``"pose"`` uses all nine rotation-matrix entries and ``"pose_quadratic"`` adds the six
+quadratic products of the position (a second-order expansion of the perspective division).
+A landmark of the instrument is ``R_cb (p + R d) + t_cb`` in the camera frame for a body offset
+``d``: affine in the position and rotation entries **whatever** the base frame, and products of
+affine functions of ``p`` stay in the span of ``{1, p, p ⊗ p}``; so every set spans the same
+space in the camera frame and in any rigid base frame, and nothing assumes states in the camera
+frame (real JHU states are in the PSM base frame; synthetic Hamlyn states in a rotated,
+translated base). With ``cross_arm=True`` each landmark is regressed on both arms' features
+(robust to swapped arm labels, less efficient). The richer sets fit better in sample but
+extrapolate worse to held-out blocks; docs/sync.md and docs/benchmarks.md give the measurements
+behind the default.
+
+**Confidence test** (the first that applies decides; every record keeps its reason and curve):
+
+* ``not_in_store`` / ``no_landmarks``: no landmark frame;
+* ``constant_kinematics``: the recorded states do not vary;
+* ``no_pairable_frames``: no landmark frame has a valid partner for every candidate (all in or
+  next to gaps, or beyond the ends); ``too_few_frames``: fewer than ``min_frames``;
+* ``poor_fit``: even the best candidate leaves more than ``max_unexplained`` of the landmark
+  variance unexplained;
+* ``flat_curve``: the coarse curve's depth ``(median - min) / median`` is below ``flat_depth``;
+* ``boundary_minimum``: the argmin is within ``boundary_margin`` frames of the search edge;
+* ``ambiguous_minimum``: another minimum of the coarse curve, separated from the best by a rise
+  of at least ``ambiguity`` of the curve depth, is within ``ambiguity`` of the depth of the best;
+* ``unstable_minimum``: the refined argmin lies on the edge of its window;
+* otherwise ``estimated`` with reason ``confident``.
+
+When gaps or a short clip leave fewer than ``min_frames`` pairable frames over the whole range,
+the coarse range is narrowed (never below ``min_range_s``) to the widest that leaves enough; the
+range used is recorded, and a true offset beyond it shows as a boundary minimum.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from openh_kin import quaternion as quat
+from openh_kin.episode import ARMS, Episode
+from openh_kin.errors import ArgumentError, SyncError
+from openh_kin.sync.align import clock_lookup, recording_clock
+from openh_kin.sync.records import OffsetRecord
+from openh_kin.sync.ridge import cv_curve, heldout_predictions, merge_masks
+
+__all__ = [
+    "ARM_FEATURE_SETS",
+    "ClipEstimate",
+    "Curve",
+    "SyncParams",
+    "arm_features",
+    "estimate_offset",
+    "landmark_targets",
+    "predictions_at",
+    "subframe_vertex",
+]
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
+
+ARM_FEATURE_SETS: dict[str, tuple[str, ...]] = {
+    "axis": ("px", "py", "pz", "ax", "ay", "az", "jaw"),
+    "pose": ("px", "py", "pz", *(f"r{i}{j}" for i in range(3) for j in range(3)), "jaw"),
+    "pose_quadratic": (
+        "px",
+        "py",
+        "pz",
+        *(f"r{i}{j}" for i in range(3) for j in range(3)),
+        "jaw",
+        "px_px",
+        "px_py",
+        "px_pz",
+        "py_py",
+        "py_pz",
+        "pz_pz",
+    ),
+}
+"""Kinematic features of one arm, by set name: position ``p*`` (m), the tool axis ``a*`` (third
+column of the rotation matrix: the direction of the shaft and closed jaws), rotation-matrix
+entries ``r_ij``, jaw (rad), quadratic products of the position (m²)."""
+
+N_LANDMARKS = 6
+"""Landmarks per arm (``openh_kin.perception.LANDMARK_NAMES``)."""
+
+
+@dataclass(frozen=True)
+class SyncParams:
+    """Parameters of offset estimation (defaults documented in ``docs/sync.md``).
+
+    Attributes:
+        max_offset_s: The coarse curve spans ``-max_offset_s .. +max_offset_s`` (whole frames).
+        min_range_s: The coarse range is never narrowed below this.
+        refine_frames: Half-width of the refined curve around the coarse argmin (frames).
+        refine_margin_frames: The refined curve scores the frames that have a partner for every
+            offset within this many frames of the coarse argmin (>= ``refine_frames``; a
+            margin keeps out the frames nearest the clip's ends, whose held-out blocks
+            extrapolate the most).
+        features: Feature set per arm (:data:`ARM_FEATURE_SETS`).
+        cross_arm: Regress each landmark on both arms' features.
+        criterion: ``"log"``: the curve is the geometric mean over landmark coordinates of
+            their held-out mean squared errors (each coordinate weighs by how well it can be
+            predicted at all); ``"mse"``: the pooled mean squared error.
+        block_s: Target duration of one CV block (s); the number of blocks is
+            ``frames / (block_s * fps)`` clipped to ``[min_folds, max_folds]``.
+        min_folds: Fewest blocks (>= 4).
+        max_folds: Most blocks.
+        score_ends: Also score the first and last block (they are held out and predicted by
+            extrapolation); by default they are training data only.
+        inner_folds: Inner folds per outer fold (contiguous groups of the other blocks).
+        penalties: Ridge penalties tried by the inner CV (per frame, standardised features).
+        penalty_per_candidate: Choose the penalties by inner CV at every candidate (slower);
+            by default they are chosen at the working offset and shared by the curve.
+        reselect_coarse: Recompute the coarse curve with the penalties chosen at its argmin
+            (first they are chosen at offset 0).
+        merge_availability: Landmarks whose availability patterns share at least this fraction
+            of frames share one Gram (1: only identical patterns).
+        min_frames: Fewer scored frames than this: ``too_few_frames``.
+        min_frame_share: The coarse range is narrowed (down to ``min_range_s``) until at least
+            this share of the frames with landmarks is scored.
+        min_target_frames: A landmark coordinate available on fewer scored frames is not used.
+        max_unexplained: ``poor_fit`` above this share of unexplained landmark variance.
+        significance: Jackknife z-score (over CV blocks) above which a candidate is clearly
+            worse than the best.
+        flat_share: ``flat_curve`` when fewer than this share of the candidates is clearly worse
+            than the best.
+        boundary_margin: ``boundary_minimum`` within this many frames of the edge.
+        ambiguity_exclusion: Minima within this many frames of the best are the same minimum.
+    """
+
+    max_offset_s: float = 1.0
+    min_range_s: float = 0.4
+    refine_frames: int = 5
+    refine_margin_frames: int = 10
+    features: str = "axis"
+    cross_arm: bool = False
+    criterion: str = "log"
+    block_s: float = 0.2
+    min_folds: int = 5
+    max_folds: int = 20
+    score_ends: bool = False
+    inner_folds: int = 4
+    penalties: tuple[float, ...] = (1e-4, 1e-3, 1e-2, 1e-1)
+    penalty_per_candidate: bool = False
+    reselect_coarse: bool = True
+    merge_availability: float = 0.9
+    min_frames: int = 40
+    min_frame_share: float = 0.6
+    min_target_frames: int = 10
+    max_unexplained: float = 0.8
+    significance: float = 2.0
+    flat_share: float = 0.5
+    boundary_margin: int = 1
+    ambiguity_exclusion: int = 3
+
+    def __post_init__(self) -> None:
+        checks = [
+            (self.max_offset_s > 0, "max_offset_s", "> 0"),
+            (0 < self.min_range_s <= self.max_offset_s, "min_range_s", "in (0, max_offset_s]"),
+            (self.refine_frames >= 1, "refine_frames", ">= 1"),
+            (
+                self.refine_margin_frames >= self.refine_frames,
+                "refine_margin_frames",
+                ">= refine_frames",
+            ),
+            (self.features in ARM_FEATURE_SETS, "features", f"one of {sorted(ARM_FEATURE_SETS)}"),
+            (self.criterion in ("log", "mse"), "criterion", "'log' or 'mse'"),
+            (self.block_s > 0, "block_s", "> 0"),
+            (self.min_folds >= 4, "min_folds", ">= 4"),
+            (self.max_folds >= self.min_folds, "max_folds", ">= min_folds"),
+            (self.inner_folds >= 2, "inner_folds", ">= 2"),
+            (
+                len(self.penalties) >= 1 and all(p > 0 for p in self.penalties),
+                "penalties",
+                "non-empty and positive",
+            ),
+            (0 < self.merge_availability <= 1, "merge_availability", "in (0, 1]"),
+            (self.min_frames >= 2 * self.min_folds, "min_frames", ">= 2 * min_folds"),
+            (0 <= self.min_frame_share <= 1, "min_frame_share", "in [0, 1]"),
+            (self.min_target_frames >= 1, "min_target_frames", ">= 1"),
+            (0 < self.max_unexplained <= 1, "max_unexplained", "in (0, 1]"),
+            (self.significance >= 0, "significance", ">= 0"),
+            (0 <= self.flat_share <= 1, "flat_share", "in [0, 1]"),
+            (self.boundary_margin >= 0, "boundary_margin", ">= 0"),
+            (self.ambiguity_exclusion >= 1, "ambiguity_exclusion", ">= 1"),
+        ]
+        for ok, name, rule in checks:
+            if not ok:
+                raise ArgumentError(f"sync parameter {name}={getattr(self, name)!r} must be {rule}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready parameters."""
+        d = asdict(self)
+        d["penalties"] = list(self.penalties)
+        return d
+
+    @classmethod
+    def from_kwargs(cls, **kwargs: Any) -> SyncParams:
+        """Build from keyword arguments, naming any unknown one."""
+        known = set(cls.__dataclass_fields__)
+        bad = sorted(set(kwargs) - known)
+        if bad:
+            raise ArgumentError(f"unknown sync parameters {bad}; known: {sorted(known)}")
+        if "penalties" in kwargs:
+            kwargs["penalties"] = tuple(float(x) for x in kwargs["penalties"])
+        return cls(**kwargs)
+
+
+def arm_features(
+    position_m: FloatArray, quat_xyzw: FloatArray, jaw_rad: FloatArray, features: str = "axis"
+) -> list[FloatArray]:
+    """Per arm ``(T, F)`` features of ``(A, T, 3)``, ``(A, T, 4)``, ``(A, T)`` states.
+
+    Columns as named by ``ARM_FEATURE_SETS[features]``.
+    """
+    out = []
+    for a in range(len(ARMS)):
+        p = np.asarray(position_m[a], dtype=np.float64)
+        r = np.asarray(quat.to_matrix(np.asarray(quat_xyzw[a], dtype=np.float64)))
+        jaw = np.asarray(jaw_rad[a], dtype=np.float64)[:, None]
+        if features == "axis":
+            cols = [p, r[:, :, 2], jaw]
+        else:
+            cols = [p, r.reshape(-1, 9), jaw]
+            if features == "pose_quadratic":
+                cols.append(np.stack([p[:, i] * p[:, j] for i in range(3) for j in range(i, 3)], 1))
+        out.append(np.concatenate(cols, axis=1))
+    return out
+
+
+def _row_ok(episode: Episode) -> BoolArray:
+    ok = np.asarray(episode.valid.all(axis=0))
+    for arm in ARMS:
+        st = episode.arms[arm]
+        ok &= np.all(np.isfinite(st.position_m), axis=1)
+        ok &= np.all(np.isfinite(st.quat_xyzw), axis=1) & np.isfinite(st.jaw_rad)
+        ok &= np.linalg.norm(st.quat_xyzw, axis=1) > quat.ZERO_NORM_TOL
+    return ok
+
+
+def _standardise(f: FloatArray, ok: BoolArray) -> FloatArray | None:
+    """``(T, 1 + F)`` design: intercept, then features standardised over ``ok`` rows.
+
+    Constant features are zeroed; ``None`` when nothing varies.
+    """
+    if ok.sum() < 2:
+        return None
+    mean = f[ok].mean(axis=0)
+    sd = f[ok].std(axis=0)
+    varies = sd > 1e-9
+    if not np.any(varies):
+        return None
+    z = (f - mean) / np.where(varies, sd, 1.0)
+    z[:, ~varies] = 0.0
+    return np.concatenate([np.ones((f.shape[0], 1)), z], axis=1)
+
+
+def landmark_targets(landmarks: Mapping[str, NDArray[Any]]) -> tuple[FloatArray, BoolArray]:
+    """``(T, 24)`` landmark coordinates and availability from a store episode.
+
+    Column ``(arm * 6 + landmark) * 2 + coord``; a coordinate is available where the store says
+    so and the value is finite.
+    """
+    lm = np.asarray(landmarks["landmarks"], dtype=np.float64)
+    av = np.asarray(landmarks["available"], dtype=bool)
+    t = lm.shape[0]
+    y = lm.reshape(t, -1)
+    m = np.repeat(av.reshape(t, -1), 2, axis=1) & np.isfinite(y)
+    return np.where(m, y, 0.0), m
+
+
+def subframe_vertex(e_minus: float, e0: float, e_plus: float) -> float:
+    """Vertex of the parabola through ``(-1, e_minus), (0, e0), (1, e_plus)``, in ``[-0.5, 0.5]``.
+
+    0 when the three points are not convex (no interior minimum).
+    """
+    den = e_minus - 2.0 * e0 + e_plus
+    if not (math.isfinite(den) and den > 0):
+        return 0.0
+    return float(np.clip(0.5 * (e_minus - e_plus) / den, -0.5, 0.5))
+
+
+@dataclass(frozen=True, eq=False)
+class Curve:
+    """One score curve and the per-block errors it is made of.
+
+    Attributes:
+        offsets: ``(K,)`` candidate offsets (frames).
+        error: ``(K,)`` held-out error (normalised image units squared; see
+            ``SyncParams.criterion``).
+        frames: ``(N,)`` video-frame rows scored (the same for every candidate).
+        folds: CV blocks used.
+        block_sse: ``(K, D, B)`` held-out squared errors per candidate, coordinate and block.
+        block_count: ``(D, B)`` held-out values per coordinate and block.
+        target_ss: ``(D,)`` sum of squared deviations of each coordinate from its mean over the
+            scored frames.
+        criterion: ``"log"`` or ``"mse"``.
+    """
+
+    offsets: IntArray
+    error: FloatArray
+    frames: IntArray
+    folds: int
+    block_sse: FloatArray
+    block_count: IntArray
+    target_ss: FloatArray
+    criterion: str
+
+    @property
+    def argmin(self) -> int:
+        """Index of the smallest error."""
+        return int(np.argmin(self.error))
+
+    @property
+    def unexplained(self) -> FloatArray:
+        """``(K,)`` pooled held-out squared error over the pooled landmark variance.
+
+        All coordinates together, so dominated by the ones that move.
+        """
+        used = self.block_count.sum(axis=1) > 0
+        var = float(self.target_ss[used].sum())
+        return np.asarray(self.block_sse[:, used].sum(axis=(1, 2)) / max(var, 1e-300))
+
+    def z_scores(self) -> FloatArray:
+        """``(K,)`` how clearly each candidate is worse than the best.
+
+        The difference of its log score from the best's, over the jackknife (leave one block
+        out) standard error of that difference; 0 at the best, ``inf`` where the difference has
+        no spread.
+        """
+        return _jackknife_z(self.block_sse, self.block_count, self.argmin, self.criterion)
+
+
+def _score(sse: FloatArray, cnt: FloatArray, criterion: str) -> FloatArray:
+    """Curve values from per-coordinate SSE ``(..., D)`` and counts ``(..., D)`` (> 0)."""
+    if criterion == "log":
+        return np.asarray(np.exp(np.mean(np.log(sse / cnt + 1e-30), axis=-1)))
+    return np.asarray(sse.sum(axis=-1) / cnt.sum(axis=-1))
+
+
+def _jackknife_z(b_sse: FloatArray, b_cnt: IntArray, best: int, criterion: str) -> FloatArray:
+    used = b_cnt.sum(axis=1) > 0
+    bs = b_sse[:, used]  # (K, D, B)
+    bc = b_cnt[used].astype(np.float64)  # (D, B)
+    blocks = np.flatnonzero(bc.sum(axis=0) > 0)
+    s_all = bs.sum(axis=2)
+    c_all = bc.sum(axis=1)
+
+    def logscore(sse: FloatArray, cnt: FloatArray) -> FloatArray:
+        # compare on the log scale for both criteria (relative differences)
+        return np.log(_score(sse, np.broadcast_to(cnt, sse.shape), criterion))
+
+    full = logscore(s_all, c_all)
+    diff = full - full[best]
+    jack = []
+    for b in blocks:
+        c = np.maximum(c_all - bc[:, b], 1.0)
+        v = logscore(np.maximum(s_all - bs[:, :, b], 1e-300), c)
+        jack.append(v - v[best])
+    if len(jack) < 2:
+        return np.full(diff.shape, np.inf)
+    j = np.asarray(jack)  # (B', K)
+    nb = j.shape[0]
+    se = np.sqrt((nb - 1) / nb * np.sum((j - j.mean(axis=0)) ** 2, axis=0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = np.where(se > 0, diff / se, np.where(diff > 0, np.inf, 0.0))
+    z[best] = 0.0
+    return np.asarray(z)
+
+
+@dataclass(frozen=True, eq=False)
+class ClipEstimate:
+    """The estimate of one clip with what produced it (for plots and the review).
+
+    Attributes:
+        record: The offsets-file entry.
+        coarse: The coarse curve (``None`` when not scored).
+        refined: The refined curve (``None`` when not reached).
+        best_offset_frames: Argmin of the final curve, also when not accepted (``None`` when not
+            scored).
+        search_range_frames: Half-width of the coarse range used (frames; 0 when not scored).
+    """
+
+    record: OffsetRecord
+    coarse: Curve | None = None
+    refined: Curve | None = None
+    best_offset_frames: int | None = None
+    search_range_frames: int = 0
+
+    def extra(self) -> dict[str, Any]:
+        """Fields the offsets file stores next to the record (diagnostics)."""
+        out: dict[str, Any] = {"search_range_frames": self.search_range_frames}
+        if self.best_offset_frames is not None:
+            out["best_offset_frames"] = self.best_offset_frames
+        if self.refined is not None:
+            out["refined_curve"] = {
+                "offsets": [float(x) for x in self.refined.offsets],
+                "cv_error": [float(x) for x in self.refined.error],
+                "frames_used": int(self.refined.frames.size),
+            }
+        return out
+
+
+def _released(reason: str, frames: int = 0, curve: Curve | None = None) -> OffsetRecord:
+    at_zero = None
+    if curve is not None and np.any(curve.offsets == 0):
+        at_zero = float(curve.error[int(np.flatnonzero(curve.offsets == 0)[0])])
+    return OffsetRecord(
+        offset_frames=0,
+        offset_subframe=0.0,
+        offset_s=0.0,
+        status="released",
+        reason=reason,
+        cv_error_at_offset=at_zero,
+        cv_error_at_zero=at_zero,
+        frames_used=frames,
+        curve_offsets=() if curve is None else tuple(float(c) for c in curve.offsets),
+        curve_cv_error=() if curve is None else tuple(float(e) for e in curve.error),
+    )
+
+
+def _minima_prominence(e: FloatArray) -> list[tuple[int, float]]:
+    """Local minima of ``e`` ``(K,)`` (strict on at least one side) with their prominence.
+
+    The prominence is the rise from the minimum to the lower of the highest points on either
+    side before the curve drops below it (the curve's end counts as infinitely high).
+    """
+    out = []
+    k = e.size
+    for j in range(k):
+        left = e[j - 1] if j > 0 else np.inf
+        right = e[j + 1] if j < k - 1 else np.inf
+        if not (e[j] <= left and e[j] <= right and (e[j] < left or e[j] < right)):
+            continue
+        peaks = []
+        for step in (-1, 1):
+            hi, i = -np.inf, j + step
+            while 0 <= i < k and e[i] >= e[j]:
+                hi = max(hi, float(e[i]))
+                i += step
+            peaks.append(np.inf if not 0 <= i < k else hi)
+        out.append((j, float(min(peaks) - e[j])))
+    return out
+
+
+def _decide(curve: Curve, params: SyncParams) -> str:
+    """The confidence test on the coarse curve (see the module docstring)."""
+    e = curve.error
+    i = curve.argmin
+    if float(curve.unexplained[i]) > params.max_unexplained:
+        return "poor_fit"
+    z = curve.z_scores()
+    others = np.arange(e.size) != i
+    if np.mean(z[others] >= params.significance) < params.flat_share:
+        return "flat_curve"
+    r = int(np.max(np.abs(curve.offsets)))
+    if abs(int(curve.offsets[i])) >= r - params.boundary_margin:
+        return "boundary_minimum"
+    far = np.abs(curve.offsets - curve.offsets[i]) > params.ambiguity_exclusion
+    for j, _ in _minima_prominence(e):
+        if far[j] and z[j] < params.significance:
+            return "ambiguous_minimum"
+    return "confident"
+
+
+@dataclass(frozen=True, eq=False)
+class _Problem:
+    """What every curve of one clip shares."""
+
+    designs: list[FloatArray]  # per arm (T, 1 + F), or one (cross_arm)
+    target_cols: list[IntArray]  # columns of the 24 targets each design predicts
+    y: FloatArray  # (T, 24)
+    m: BoolArray  # (T, 24)
+    clock: IntArray
+    ok: BoolArray
+    has_lm: BoolArray
+    fps: float
+
+
+def _pairable(pr: _Problem, cand: IntArray) -> BoolArray:
+    run: BoolArray = pr.has_lm.copy()
+    for k in cand:
+        rows = clock_lookup(pr.clock, pr.clock + int(k))
+        run &= (rows >= 0) & pr.ok[np.maximum(rows, 0)]
+    return run
+
+
+def _curve(
+    pr: _Problem, cand: IntArray, frames: IntArray, params: SyncParams, select_at: int
+) -> Curve | None:
+    """The CV curve over ``cand`` on ``frames``; ``None`` when fewer than ``min_frames`` remain."""
+    y, m = pr.y[frames], pr.m[frames].copy()
+    m &= (m.sum(axis=0) >= params.min_target_frames)[None, :]
+    keep = m.any(axis=1)
+    frames, y, m = frames[keep], y[keep], m[keep]
+    if frames.size < params.min_frames:
+        return None
+    folds = int(
+        np.clip(round(frames.size / (params.block_s * pr.fps)), params.min_folds, params.max_folds)
+    )
+    rows_k = clock_lookup(pr.clock, pr.clock[frames][None, :] + cand[:, None])
+    d_all = pr.y.shape[1]
+    b_sse = np.zeros((cand.size, d_all, folds))
+    b_cnt = np.zeros((d_all, folds), dtype=np.int64)
+    t_ss = np.zeros(d_all)
+    for x_rows, cols in zip(pr.designs, pr.target_cols, strict=True):
+        ma = merge_masks(m[:, cols], params.merge_availability)
+        if not ma.any():
+            continue
+        ya = y[:, cols]
+        ybar = np.where(ma, ya, 0.0).sum(axis=0) / np.maximum(ma.sum(axis=0), 1)
+        yc = np.where(ma, ya - ybar, 0.0)
+        res = cv_curve(
+            x_rows[rows_k],
+            yc,
+            ma,
+            folds=folds,
+            penalties=params.penalties,
+            inner=params.inner_folds,
+            select_at=None if params.penalty_per_candidate else select_at,
+            score_ends=params.score_ends,
+        )
+        b_sse[:, cols] = res.block_sse
+        b_cnt[cols] = res.block_count
+        t_ss[cols] = np.sum(yc**2, axis=0)
+    used = b_cnt.sum(axis=1) > 0
+    if not used.any():
+        return None
+    err = _score(b_sse[:, used].sum(axis=2), b_cnt[used].sum(axis=1)[None, :], params.criterion)
+    return Curve(cand, err, frames, folds, b_sse, b_cnt, t_ss, params.criterion)
+
+
+def _problem(
+    episode: Episode, landmarks: Mapping[str, NDArray[Any]], params: SyncParams
+) -> _Problem | str:
+    y, m = landmark_targets(landmarks)
+    t = episode.n_frames
+    if y.shape[0] != t:
+        raise SyncError(
+            f"{episode.key}: the landmark store has {y.shape[0]} frames, the episode {t}; "
+            "the store was made from another copy of the leaf (re-run the landmarks)"
+        )
+    has_lm: BoolArray = np.asarray(m.any(axis=1), dtype=bool)
+    if not has_lm.any():
+        return "no_landmarks"
+    ok = _row_ok(episode)
+    feats = arm_features(episode.position_m, episode.quat_xyzw, episode.jaw_rad, params.features)
+    per_arm = 2 * N_LANDMARKS
+    if params.cross_arm:
+        x = _standardise(np.concatenate(feats, axis=1), ok)
+        if x is None:
+            return "constant_kinematics"
+        designs, cols = [x], [np.arange(2 * per_arm, dtype=np.int64)]
+    else:
+        designs, cols = [], []
+        for a, f in enumerate(feats):
+            x = _standardise(f, ok)
+            if x is not None:
+                designs.append(x)
+                cols.append(np.arange(a * per_arm, (a + 1) * per_arm, dtype=np.int64))
+        if not designs:
+            return "constant_kinematics"
+    return _Problem(designs, cols, y, m, recording_clock(episode), ok, has_lm, float(episode.fps))
+
+
+def estimate_offset(
+    episode: Episode,
+    landmarks: Mapping[str, NDArray[Any]] | None,
+    params: SyncParams | None = None,
+) -> ClipEstimate:
+    """Estimate the video-to-state offset of one clip.
+
+    Args:
+        episode: The recorded states (rows = video frames as released).
+        landmarks: The clip's landmark-store arrays (at least ``landmarks`` ``(T, 2, 6, 2)`` and
+            ``available`` ``(T, 2, 6)``), or ``None`` when the store has no such episode.
+        params: :class:`SyncParams` (defaults when ``None``).
+
+    Returns:
+        :class:`ClipEstimate` whose ``record`` is ``estimated`` or ``released`` with the reason
+        (see the module docstring).
+
+    Raises:
+        SyncError: The landmark arrays do not have the episode's frame count.
+    """
+    p = params or SyncParams()
+    if landmarks is None:
+        return ClipEstimate(_released("not_in_store"))
+    pr = _problem(episode, landmarks, p)
+    if isinstance(pr, str):
+        return ClipEstimate(_released(pr))
+    fps = pr.fps
+    k_max = max(1, math.floor(p.max_offset_s * fps + 1e-9))
+    k_min = max(1, min(k_max, math.ceil(p.min_range_s * fps - 1e-9)))
+    # widest range whose common frame set is large enough (min_frames, and a share of the
+    # frames with landmarks); failing that, the widest with min_frames
+    counts = {r: int(_pairable(pr, np.arange(-r, r + 1)).sum()) for r in range(k_min, k_max + 1)}
+    want = max(p.min_frames, p.min_frame_share * int(pr.has_lm.sum()))
+    r_use = next((r for r in range(k_max, k_min - 1, -1) if counts[r] >= want), None)
+    if r_use is None:
+        r_use = next((r for r in range(k_max, k_min - 1, -1) if counts[r] >= p.min_frames), None)
+    if r_use is None:
+        n_min = counts[k_min]
+        return ClipEstimate(
+            _released("no_pairable_frames" if n_min == 0 else "too_few_frames", n_min),
+            search_range_frames=k_min,
+        )
+    cand = np.arange(-r_use, r_use + 1, dtype=np.int64)
+    frames = np.flatnonzero(_pairable(pr, cand)).astype(np.int64)
+    coarse = _curve(pr, cand, frames, p, select_at=r_use)  # penalties chosen at offset 0
+    if coarse is None:
+        return ClipEstimate(
+            _released("too_few_frames", int(frames.size)), search_range_frames=r_use
+        )
+    if p.reselect_coarse and coarse.argmin != r_use:  # re-choose penalties at the argmin
+        again = _curve(pr, cand, frames, p, select_at=coarse.argmin)
+        coarse = again if again is not None else coarse
+    reason = _decide(coarse, p)
+    best = int(coarse.offsets[coarse.argmin])
+    base = ClipEstimate(
+        _released(reason, int(coarse.frames.size), coarse),
+        coarse=coarse,
+        best_offset_frames=best,
+        search_range_frames=r_use,
+    )
+    if reason != "confident":
+        return base
+    lo, hi = max(-k_max, best - p.refine_frames), min(k_max, best + p.refine_frames)
+    cand2 = np.arange(lo, hi + 1, dtype=np.int64)
+    pad = p.refine_margin_frames
+    frames2 = np.flatnonzero(
+        _pairable(pr, np.arange(max(-k_max, best - pad), min(k_max, best + pad) + 1))
+    ).astype(np.int64)
+    refined = _curve(pr, cand2, frames2, p, select_at=int(best - lo))
+    if refined is None:  # cannot happen (a superset of the coarse frames), kept for safety
+        refined = coarse
+    i = refined.argmin
+    k_best = int(refined.offsets[i])
+    edge = (i == 0 and lo > -k_max) or (i == refined.error.size - 1 and hi < k_max)
+    if edge:
+        return ClipEstimate(
+            _released("unstable_minimum", int(coarse.frames.size), coarse),
+            coarse=coarse,
+            refined=refined,
+            best_offset_frames=k_best,
+            search_range_frames=r_use,
+        )
+    delta = 0.0
+    if 0 < i < refined.error.size - 1:
+        e = refined.error
+        delta = subframe_vertex(float(e[i - 1]), float(e[i]), float(e[i + 1]))
+    zero = np.flatnonzero(coarse.offsets == 0)
+    rec = OffsetRecord(
+        offset_frames=k_best,
+        offset_subframe=k_best + delta,
+        offset_s=(k_best + delta) / fps,
+        status="estimated",
+        reason="confident",
+        cv_error_at_offset=float(coarse.error[int(np.flatnonzero(coarse.offsets == k_best)[0])]),
+        cv_error_at_zero=float(coarse.error[int(zero[0])]) if zero.size else None,
+        frames_used=int(coarse.frames.size),
+        curve_offsets=tuple(float(c) for c in coarse.offsets),
+        curve_cv_error=tuple(float(e) for e in coarse.error),
+    )
+    return ClipEstimate(rec, coarse, refined, k_best, r_use)
+
+
+def predictions_at(
+    episode: Episode,
+    landmarks: Mapping[str, NDArray[Any]],
+    offset_frames: float,
+    params: SyncParams | None = None,
+) -> tuple[IntArray, FloatArray, FloatArray, BoolArray]:
+    """Held-out landmark predictions of the states paired at ``offset_frames`` (any real value).
+
+    States are paired with :func:`~openh_kin.sync.apply_offsets` (interpolated for a fractional
+    offset); each arm's landmarks are predicted by the ridge model fitted without the frame's
+    CV block (nested penalty choice, as in the estimate).
+
+    Returns:
+        ``(rows (N,), predicted (N, 24), observed (N, 24) NaN where unavailable, mask (N, 24))``
+        over the video frames that have a valid partner state.
+    """
+    from openh_kin.sync.align import apply_offsets
+
+    p = params or SyncParams()
+    al = apply_offsets(episode, offset_frames)
+    y_all, m_all = landmark_targets(landmarks)
+    rows = al.rows
+    ok = _row_ok(al.episode)
+    rows = rows[ok]
+    ep = al.episode
+    feats = arm_features(ep.position_m, ep.quat_xyzw, ep.jaw_rad, p.features)
+    feats = [f[ok] for f in feats]
+    y, m = y_all[rows], m_all[rows]
+    pred = np.full(y.shape, np.nan)
+    n = rows.size
+    folds = int(np.clip(round(n / (p.block_s * episode.fps)), p.min_folds, p.max_folds))
+    per_arm = 2 * N_LANDMARKS
+    parts: list[tuple[FloatArray | None, IntArray]]
+    if p.cross_arm:
+        both = np.concatenate(feats, axis=1)
+        parts = [(_standardise(both, np.ones(n, dtype=bool)), np.arange(2 * per_arm))]
+    else:
+        parts = [
+            (_standardise(f, np.ones(n, dtype=bool)), np.arange(a * per_arm, (a + 1) * per_arm))
+            for a, f in enumerate(feats)
+        ]
+    if n >= 2 * folds:
+        for x, cols in parts:
+            if x is None:
+                continue
+            mc = m[:, cols]
+            ybar = np.where(mc, y[:, cols], 0.0).sum(axis=0) / np.maximum(mc.sum(axis=0), 1)
+            yc = np.where(mc, y[:, cols] - ybar, 0.0)
+            pc = heldout_predictions(
+                x, yc, mc, folds=folds, penalties=p.penalties, inner=p.inner_folds
+            )
+            pred[:, cols] = pc + ybar
+    return rows, pred, np.where(m, y, np.nan), m
