@@ -14,6 +14,7 @@ __all__ = [
     "FormatError",
     "MissingDependencyError",
     "OpenHError",
+    "OutputError",
     "OutputExistsError",
     "RepairError",
     "SolverError",
@@ -80,3 +81,7 @@ class SolverError(OpenHError, ValueError):
 
 class OutputExistsError(OpenHError, FileExistsError):
     """An output file already exists and ``force`` was not given."""
+
+
+class OutputError(OpenHError, OSError):
+    """An output cannot be written: a read-only folder, a directory in the way, a full disk."""

@@ -22,7 +22,13 @@ from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 
-from openh_kin.errors import ArgumentError, FormatError, OutputExistsError
+from openh_kin.errors import (
+    ArgumentError,
+    FormatError,
+    OpenHError,
+    OutputError,
+    OutputExistsError,
+)
 
 if TYPE_CHECKING:
     from pydantic import BaseModel
@@ -62,10 +68,19 @@ def current_umask() -> int:
 
 def check_output(path: str | os.PathLike[str], force: bool) -> Path:
     """Raise :class:`OutputExistsError` when ``path`` exists and ``force`` is false."""
-    p = Path(path)
+    p = Path(path).expanduser()
     if p.exists() and not force:
         raise OutputExistsError(f"{p} already exists; pass --force (force=True) to overwrite it")
     return p
+
+
+def _stale_temps(target: Path) -> list[Path]:
+    return sorted(target.parent.glob(f".{glob_escape(target.name)}.*.tmp"))
+
+
+def glob_escape(name: str) -> str:
+    """``name`` with glob metacharacters escaped (``[``, ``*``, ``?``)."""
+    return re.sub(r"([\[\]*?])", r"[\1]", name)
 
 
 @contextlib.contextmanager
@@ -73,11 +88,28 @@ def atomic_path(path: str | os.PathLike[str], *, force: bool = False) -> Iterato
     """Yield a temporary path next to ``path``; on success rename it onto ``path``.
 
     Use for writers that need a file name (h5py, pyarrow, PyAV). On an exception the temporary
-    file is removed and ``path`` is untouched.
+    file is removed and ``path`` is untouched. Temporary files that a killed earlier write of
+    the same ``path`` left behind (``.<name>.*.tmp``) are removed first. The file gets the mode
+    a plain ``open()`` would give (``0666`` less the umask).
+
+    Raises:
+        OutputExistsError: ``path`` exists and ``force`` is false.
+        OutputError: ``path`` is a directory, or its folder cannot be created or written
+            (read-only, permissions, a file in the way, disk full).
     """
     target = check_output(path, force)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    if target.is_dir():
+        raise OutputError(f"{target} is a directory; give the path of a file to write")
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        for stale in _stale_temps(target):
+            with contextlib.suppress(OSError):
+                stale.unlink()
+        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    except OSError as exc:
+        raise OutputError(
+            f"cannot write {target}: {exc.strerror or exc} (choose a writable folder)"
+        ) from None
     os.close(fd)
     tmp_path = Path(tmp)
     # mkstemp creates 0600; a file we publish gets the mode a plain open() would give (0666 less
@@ -86,9 +118,13 @@ def atomic_path(path: str | os.PathLike[str], *, force: bool = False) -> Iterato
     try:
         yield tmp_path
         os.replace(tmp_path, target)
-    except BaseException:
+    except BaseException as exc:
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()
+        if isinstance(exc, OSError) and not isinstance(exc, OpenHError):
+            raise OutputError(
+                f"cannot write {target}: {exc.strerror or exc} (check the folder and free space)"
+            ) from exc
         raise
 
 

@@ -139,3 +139,36 @@ def test_atomic_files_honour_the_umask(tmp_path):
     finally:
         os.umask(old)
     assert stat.S_IMODE(p.stat().st_mode) == 0o644
+
+
+def test_atomic_path_errors_are_one_line(tmp_path):
+    import os
+
+    from openh_kin.errors import OutputError
+    from openh_kin.files import atomic_write_text
+
+    (tmp_path / "d").mkdir()
+    with pytest.raises(OutputError, match="is a directory"):
+        atomic_write_text(tmp_path / "d", "x", force=True)
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    with pytest.raises(OutputError, match="cannot write"):
+        atomic_write_text(blocker / "sub" / "out.txt", "x")
+    if os.geteuid() != 0:  # root ignores permissions
+        ro = tmp_path / "ro"
+        ro.mkdir()
+        ro.chmod(0o555)
+        with pytest.raises(OutputError, match="cannot write"):
+            atomic_write_text(ro / "out.txt", "x")
+
+
+def test_stale_temporaries_of_a_killed_write_are_removed(tmp_path):
+    from openh_kin.files import atomic_write_text
+
+    stale = tmp_path / ".out[1].json.abc123.tmp"
+    stale.write_text("half")
+    other = tmp_path / ".other.json.abc.tmp"
+    other.write_text("keep")
+    atomic_write_text(tmp_path / "out[1].json", "{}")
+    assert not stale.exists() and other.exists()
+    assert (tmp_path / "out[1].json").read_text() == "{}"
