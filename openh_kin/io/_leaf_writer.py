@@ -876,9 +876,9 @@ class LeafWriter:
         }
 
     def _rate(self) -> Fraction:
-        from openh_kin.io.video import _fps_fraction
+        from openh_kin.io.video.codecs import exact_rate
 
-        return _fps_fraction(self.fps, f"LeafWriter({self.path})")
+        return exact_rate(self.fps, f"LeafWriter({self.path})")
 
     def _join_v3_videos(self) -> None:
         """Join each camera's episode videos into its v3.0 file (stream copy) and check it."""
