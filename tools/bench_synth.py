@@ -75,7 +75,7 @@ def _image_stats_bench(hw: tuple[int, int], n_frames: int, repeat: int = 5) -> t
     """Seconds per episode: ImageStats vs a numpy reference on the same sampled pixels."""
     import numpy as np
 
-    from openh_kin.io._leaf_writer import (
+    from openh_kin.io.leaf_stats import (
         QUANTILE_KEYS,
         QUANTILES,
         ImageStats,
@@ -195,7 +195,7 @@ def _end_to_end(
     resolution: tuple[int, int],
     version: str = "v2.1",
 ) -> dict[str, Any]:
-    from openh_kin.io import _leaf_writer
+    from openh_kin.io import leaf_writer as _leaf_writer
     from openh_kin.synth import generate, ground_truth, make_cohort
 
     out.mkdir(parents=True, exist_ok=True)

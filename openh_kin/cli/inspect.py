@@ -3,9 +3,11 @@
 For each leaf (a folder with ``meta/info.json``) it prints the format version, episodes, frames,
 fps, duration, cameras and codecs, the arm fields found and their quaternion order, recording
 gaps, repairs by kind, rejected and flagged episodes; ``--json`` prints the same as JSON
-(:meth:`openh_kin.io.lerobot.LeafReader.summary` per leaf). A leaf that raises an
+(:func:`openh_kin.io.inspect.summarize_leaf` per leaf). A leaf that raises an
 :class:`openh_kin.errors.OpenHError` while being read is reported as ``{"leaf", "path", "error"}``
 (text: ``LEAF  unreadable: reason``) and the others are still read; the exit status is then 1.
+The report itself is library code (:mod:`openh_kin.io.inspect`); this module parses arguments
+and prints.
 """
 
 from __future__ import annotations
@@ -13,14 +15,16 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from openh_kin.cli._common import Formatter, progress
 from openh_kin.episode import DEFAULT_GAP_FACTOR
 
 __all__ = ["format_summary", "inspect_path", "register", "run"]
+
+T = TypeVar("T")
 
 EPILOG = """\
 examples:
@@ -101,180 +105,35 @@ def inspect_path(
     arm_map: str | Path | None = None,
     show_progress: bool = True,
 ) -> list[dict[str, Any]]:
-    """Summaries (:meth:`LeafReader.summary`) of every leaf under ``path``, sorted by path.
+    """:func:`openh_kin.io.inspect.inspect_path` with the CLI's progress bars (tqdm on stderr).
 
-    A leaf whose reading raises an :class:`~openh_kin.errors.OpenHError` (other than the
-    :class:`~openh_kin.errors.RepairError` of ``strict``) gives ``{"leaf": name, "path": str,
-    "error": message}`` in its place; the other leaves are still read.
-
-    Raises:
-        DatasetNotFoundError: ``path`` does not exist or holds no leaf.
-        RepairError: ``strict`` and a leaf needs a repair (the message names the leaf).
+    Same arguments and result; ``show_progress=False`` hides the bars.
     """
-    from openh_kin.errors import DatasetNotFoundError, OpenHError, RepairError
-    from openh_kin.io.lerobot import LeafReader, find_leaves
+    from openh_kin.io import inspect as report
 
-    root = Path(path).expanduser()
-    leaves = find_leaves(root)
-    if not leaves:
-        raise DatasetNotFoundError(
-            f"{root} holds no LeRobot leaf: a leaf is a folder with meta/info.json (for Open-H, "
-            "e.g. Surgical/jhu/lcsr/arcade/cholecystectomy); check the path"
-        )
-    out: list[dict[str, Any]] = []
-    for leaf in progress(leaves, total=len(leaves), desc="leaves", enabled=show_progress):
-        try:
-            with LeafReader(
-                leaf,
-                strict=strict,
-                gap_factor=gap_factor,
-                root=root,
-                quat_order=quat_order,
-                arm_map=arm_map,
-            ) as reader:
-                out.append(
-                    reader.summary(
-                        check_videos=check_videos,
-                        read_data=read_data,
-                        progress=_bar(reader.leaf, len(reader.episodes), show_progress),
-                    )
-                )
-        except RepairError as exc:
-            if strict:
-                name = _leaf_label(leaf, root)
-                raise RepairError(f"leaf {name}: {exc}") from exc
-            out.append(_unreadable(leaf, root, exc))
-        except OpenHError as exc:
-            out.append(_unreadable(leaf, root, exc))
-    return out
+    def bar(items: Iterable[T], *, total: int, desc: str) -> Iterable[T]:
+        return progress(items, total=total, desc=desc, enabled=show_progress)
 
-
-def _leaf_label(leaf: Path, root: Path) -> str:
-    try:
-        rel = leaf.resolve().relative_to(root.resolve())
-    except ValueError:
-        rel = None
-    return rel.as_posix() if rel is not None and rel.parts else leaf.resolve().name
-
-
-def _unreadable(leaf: Path, root: Path, exc: Exception) -> dict[str, Any]:
-    return {"leaf": _leaf_label(leaf, root), "path": str(leaf), "error": str(exc)}
-
-
-def _bar(desc: str, total: int, enabled: bool) -> Callable[[Iterable[Any]], Iterable[Any]]:
-    def wrap(items: Iterable[Any]) -> Iterable[Any]:
-        return progress(items, total=total, desc=desc, enabled=enabled)
-
-    return wrap
-
-
-def _duration(seconds: float) -> str:
-    s = round(seconds)
-    h, rem = divmod(s, 3600)
-    m, sec = divmod(rem, 60)
-    return f"{h}h{m:02d}m{sec:02d}s" if h else f"{m}m{sec:02d}s"
-
-
-def _index_runs(indices: Iterable[int], limit: int = 8) -> str:
-    runs: list[list[int]] = []
-    for i in sorted(indices):
-        if runs and i == runs[-1][1] + 1:
-            runs[-1][1] = i
-        else:
-            runs.append([i, i])
-    text = ", ".join(f"{a}-{b}" if b > a else f"{a}" for a, b in runs[:limit])
-    return text + (", ..." if len(runs) > limit else "")
+    return report.inspect_path(
+        path,
+        check_videos=check_videos,
+        strict=strict,
+        read_data=read_data,
+        gap_factor=gap_factor,
+        quat_order=quat_order,
+        arm_map=arm_map,
+        progress=bar,
+    )
 
 
 def format_summary(s: Mapping[str, Any]) -> str:
-    """The text block ``openh-kin inspect`` prints for one leaf summary.
+    """The text block ``openh-kin inspect`` prints for one leaf report.
 
-    An unreadable leaf (``{"leaf", "path", "error"}``) prints as ``LEAF  unreadable: reason``.
+    See :func:`openh_kin.io.inspect.format_summary`.
     """
-    if "error" in s:
-        return f"{s['leaf']}  unreadable: {s['error']}"
-    lines = [f"{s['leaf']}  [LeRobot {s['format_version']}, robot {s['robot_type']}]  {s['path']}"]
-    fps = s["fps"]
-    fps_text = f"{int(fps)}" if float(fps).is_integer() else f"{fps:g}"
-    lines.append(
-        f"  episodes  {s['episodes']} (declared {s['declared_episodes']}; table "
-        f"{s['episode_table']}), {s['frames']} frames, {fps_text} fps, "
-        f"{_duration(s['duration_s'])}"
-    )
-    cams = s["cameras"]
-    if cams:
-        for i, (key, c) in enumerate(cams.items()):
-            head = "  cameras   " if i == 0 else "            "
-            lines.append(
-                f"{head}{key}: {c['codec'] or '?'} {c['width']}x{c['height']} "
-                f"{c['pix_fmt'] or ''}, {c['files_present']}/{s['episodes']} episodes with a file"
-            )
-    else:
-        lines.append("  cameras   none")
-    arms = s["arms"]
-    if "error" in arms:
-        lines.append(f"  arms      NOT FOUND: {arms['error']}")
-    else:
-        for i, (arm, text) in enumerate(arms["fields"].items()):
-            head = (
-                f"  arms      ({arms['source']}) " if i == 0 else " " * (13 + len(arms["source"]))
-            )
-            lines.append(f"{head}{arm}: {text}")
-    if s["gaps"] is None:
-        lines.append("  gaps      not read (--metadata-only)")
-    else:
-        g = s["gaps"]
-        lines.append(f"  gaps      {g['total']} gaps in {g['episodes_with_gaps']} episodes")
-    reps = s["repairs"]  # counts are in each kind's own unit (rows, columns, quaternions)
-    if reps:
-        per_ep = s.get("repaired_episodes", {})
-        parts = [
-            f"{k}: {v}" + (f" in {per_ep[k]} episodes" if k in per_ep else " (leaf)")
-            for k, v in sorted(reps.items())
-        ]
-        lines.append("  repairs   " + "; ".join(parts))
-    else:
-        lines.append("  repairs   none")
-    for r in s["leaf_repairs"]:
-        lines.append(f"    leaf    {r['kind']}: {r['detail']}")
-    for note in s["notes"]:
-        lines.append(f"  note      {note}")
-    rej = s["rejected"]
-    lines.append(f"  rejected  {len(rej)}" + (":" if rej else ""))
-    for idx, reason in list(rej.items())[:10]:
-        lines.append(f"    episode {idx}: {reason}")
-    if len(rej) > 10:
-        lines.append(f"    ... and {len(rej) - 10} more (see --json)")
-    flagged = s["flagged"]
-    by_flag: dict[str, list[int]] = {}
-    for idx, flags in flagged.items():
-        for f in flags:
-            by_flag.setdefault(f, []).append(int(idx))
-    lines.append(f"  flagged   {len(flagged)}" + (":" if flagged else ""))
-    for f, idxs in sorted(by_flag.items()):
-        lines.append(f"    {f}: {len(idxs)} episodes ({_index_runs(idxs)})")
-    if "video_mismatches" in s:
-        vm = s["video_mismatches"]
-        if not cams:
-            lines.append("  videos    no camera to check")
-        elif not vm:
-            checked, missing = s.get("videos_checked", 0), s.get("videos_missing", 0)
-            if checked == 0:
-                lines.append(f"  videos    no video file to check ({missing} without a file)")
-            else:
-                lines.append(
-                    f"  videos    every video present matches its parquet rows ({checked} "
-                    f"checked, {missing} without a file)"
-                )
-        else:
-            n = sum(len(v) for v in vm.values())
-            lines.append(f"  videos    {n} frame-count mismatches in {len(vm)} episodes:")
-            for idx, cams_bad in list(vm.items())[:10]:
-                for cam, d in cams_bad.items():
-                    lines.append(
-                        f"    episode {idx} {cam}: {d['video_frames']} frames, {d['rows']} rows"
-                    )
-    return "\n".join(lines)
+    from openh_kin.io.inspect import format_summary as render
+
+    return render(s)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -12,7 +12,7 @@ Conventions:
 * Paths come from the ``data_path``/``video_path`` templates of ``info.json`` with
   ``episode_chunk = episode_index // chunks_size`` (the JHU SMARTS ``case-000`` folders work the
   same way).
-* Arms are located by feature names (see :mod:`openh_kin.io._arm_map`); Hamlyn's
+* Arms are located by feature names (see :mod:`openh_kin.io.arm_locate`); Hamlyn's
   ``left_arm_cartesian`` is PSM2 and ``right_arm_cartesian`` is PSM1.
 * Every defect worked around is a :class:`~openh_kin.episode.Repair` (kinds listed in
   ``docs/formats.md``), on the episode (``Episode.repairs``) or on the leaf
@@ -24,17 +24,16 @@ Conventions:
 from __future__ import annotations
 
 import json
+import math
 import os
-from collections import OrderedDict
+import warnings
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 from numpy.typing import NDArray
 
 from openh_kin.episode import (
@@ -42,27 +41,28 @@ from openh_kin.episode import (
     DEFAULT_GAP_FACTOR,
     ArmStates,
     Episode,
-    Intervals,
     Repair,
-    repair_timestamps,
+    episode_key,
 )
-from openh_kin.errors import DatasetNotFoundError, FormatError, RepairError
-
-from ._arm_map import ArmMap, ArmSource, FieldRef, locate_arms
-from ._columns import to_numpy
-from ._leaf_meta import (
-    DEFAULT_FEATURES,
-    EpisodeMeta,
-    FeatureSpec,
-    LeafInfo,
-    VideoRef,
-    flatten_names,
-    load_episode_table,
-    load_tasks,
-    parse_splits,
-    read_info,
+from openh_kin.errors import ArgumentError, DatasetNotFoundError, FormatError, RepairError
+from openh_kin.io.arm_locate import locate_arms
+from openh_kin.io.arm_map import ArmMap, ArmSource, FieldRef
+from openh_kin.io.episode_rows import EpisodeClock, RowDecoder, first_str
+from openh_kin.io.episode_table import EpisodeMeta, VideoRef, load_episode_table, load_tasks
+from openh_kin.io.leaf_layout import TASK_COLUMN, TOOL_COLUMNS
+from openh_kin.io.leaf_meta import FeatureSpec, LeafInfo, find_leaves, flatten_names, read_info
+from openh_kin.io.leaf_splits import parse_splits
+from openh_kin.io.leaf_stats import ImageStats
+from openh_kin.io.leaf_videos import EncodedVideo, VideoSpec
+from openh_kin.io.leaf_writer import LeafWriter
+from openh_kin.io.parquet_rows import (
+    ColumnsAbsentError,
+    EpisodeRejectedError,
+    ParquetFiles,
+    read_episode_rows,
+    where_of,
 )
-from ._leaf_writer import EncodedVideo, ImageStats, LeafWriter, VideoSpec
+from openh_kin.quaternion import ZERO_NORM_TOL
 
 if TYPE_CHECKING:
     from openh_kin.io.video import VideoReader
@@ -71,7 +71,9 @@ __all__ = [
     "ArmMap",
     "ArmSource",
     "EncodedVideo",
+    "EpisodeClock",
     "EpisodeMeta",
+    "EpisodeRejectedError",
     "FeatureSpec",
     "FieldRef",
     "ImageStats",
@@ -86,98 +88,9 @@ __all__ = [
 
 QUAT_NORM_TOL = 1e-3
 """A quaternion whose norm differs from 1 by more than this is renormalised (and counted)."""
-QUAT_ZERO_EPS = 1e-6
-"""A quaternion with a norm below this is unusable: its frame is marked invalid."""
-TOOL_COLUMNS = {"psm1": "observation.meta.tool.psm1", "psm2": "observation.meta.tool.psm2"}
-TASK_COLUMN = "instruction.text"
+QUAT_ZERO_EPS = ZERO_NORM_TOL
+"""Kept for old imports; the one zero-quaternion tolerance is ``quaternion.ZERO_NORM_TOL``."""
 PREFERRED_CAMERAS = ("observation.images.endoscope.left", "observation.images.color")
-
-
-def find_leaves(path: str | os.PathLike[str]) -> list[Path]:
-    """Every folder under ``path`` (``path`` included) with ``meta/info.json``, sorted.
-
-    A leaf's own sub-folders are not searched.
-
-    Raises:
-        DatasetNotFoundError: ``path`` does not exist.
-    """
-    root = Path(path).expanduser()
-    if not root.exists():
-        raise DatasetNotFoundError(f"{root} does not exist")
-    if (root / "meta" / "info.json").is_file():
-        return [root]
-    out: list[Path] = []
-    for dirpath, dirs, _files in os.walk(root):
-        d = Path(dirpath)
-        if (d / "meta" / "info.json").is_file():
-            out.append(d)
-            dirs[:] = []
-            continue
-        dirs[:] = sorted(x for x in dirs if not x.startswith("."))
-    return sorted(out)
-
-
-class _Rejected(FormatError):
-    """An episode that cannot be read at all (recorded in ``LeafReader.rejected``)."""
-
-
-class _ColumnsAbsent(_Rejected):
-    """Columns asked for are not in the episode's data file."""
-
-
-@dataclass
-class _FileEntry:
-    pf: pq.ParquetFile
-    rg_starts: NDArray[np.int64]
-    names: frozenset[str]
-
-    @property
-    def num_rows(self) -> int:
-        return int(self.rg_starts[-1])
-
-
-class _FileCache:
-    """A small LRU of open parquet files and their row-group offsets (memory stays flat).
-
-    Entries are dropped (not closed) in a forked child, so DataLoader workers open their own
-    files; pickling a reader (spawned workers) carries no open file.
-    """
-
-    def __init__(self, maxsize: int = 8) -> None:
-        self.maxsize = maxsize
-        self._entries: OrderedDict[str, _FileEntry] = OrderedDict()
-        self._pid = os.getpid()
-
-    def __getstate__(self) -> dict[str, Any]:
-        return {"maxsize": self.maxsize}
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__init__(state["maxsize"])  # type: ignore[misc]
-
-    def get(self, path: Path) -> _FileEntry:
-        if self._pid != os.getpid():
-            self._entries = OrderedDict()
-            self._pid = os.getpid()
-        key = os.fspath(path)  # str keys: no hash state cached on the table's Path objects
-        entry = self._entries.get(key)
-        if entry is not None:
-            self._entries.move_to_end(key)
-            return entry
-        pf = pq.ParquetFile(path, memory_map=True)
-        md = pf.metadata
-        sizes = [md.row_group(i).num_rows for i in range(md.num_row_groups)]
-        starts = np.concatenate([[0], np.cumsum(sizes, dtype=np.int64)]).astype(np.int64)
-        entry = _FileEntry(pf, starts, frozenset(pf.schema_arrow.names))
-        self._entries[key] = entry
-        while len(self._entries) > self.maxsize:
-            _, old = self._entries.popitem(last=False)
-            old.pf.close()
-        return entry
-
-    def clear(self) -> None:
-        for e in self._entries.values():
-            e.pf.close()
-        self._entries.clear()
 
 
 class LeafReader:
@@ -197,6 +110,8 @@ class LeafReader:
         quat_norm_tol: Renormalise quaternions whose norm is off 1 by more than this.
 
     Raises:
+        ArgumentError: ``gap_factor`` is not a finite number > 1, ``quat_norm_tol`` not a
+            finite number >= 0, or ``quat_order`` not ``"xyzw"``/``"wxyz"``.
         DatasetNotFoundError: ``path`` has no ``meta/info.json``.
         FormatError: invalid ``info.json`` or episode table, or an invalid ``arm_map``.
         RepairError: ``strict=True`` and the leaf needed a leaf-level repair.
@@ -227,8 +142,22 @@ class LeafReader:
         quat_order: str | None = None,
         quat_norm_tol: float = QUAT_NORM_TOL,
     ) -> None:
-        if gap_factor <= 1.0:
-            raise ValueError(f"gap_factor={gap_factor} must be > 1 (a factor of 1/fps)")
+        if (
+            isinstance(gap_factor, bool)
+            or not isinstance(gap_factor, (int, float, np.number))
+            or not math.isfinite(gap_factor)
+            or gap_factor <= 1.0
+        ):
+            raise ArgumentError(
+                f"gap_factor={gap_factor!r} must be a finite number > 1 (a factor of 1/fps)"
+            )
+        if (
+            isinstance(quat_norm_tol, bool)
+            or not isinstance(quat_norm_tol, (int, float, np.number))
+            or not math.isfinite(quat_norm_tol)
+            or quat_norm_tol < 0
+        ):
+            raise ArgumentError(f"quat_norm_tol={quat_norm_tol!r} must be a finite number >= 0")
         self.path = Path(path).expanduser()
         self.strict = strict
         self.gap_factor = float(gap_factor)
@@ -281,7 +210,7 @@ class LeafReader:
             except FormatError as exc:
                 self._arm_map_error = exc
         self._arm_map_dict: Mapping[str, Any] = self._arm_map.to_dict() if self._arm_map else {}
-        self._files = _FileCache()
+        self._files = ParquetFiles()
         for m in self.episodes:  # build the paths' lazily cached strings now, not while iterating
             os.fspath(m.data_file)
 
@@ -297,8 +226,8 @@ class LeafReader:
         return self.path.resolve().name
 
     def episode_key(self, episode_index: int) -> str:
-        """``f"{leaf}/episode_{episode_index:06d}"``."""
-        return f"{self.leaf}/episode_{episode_index:06d}"
+        """``f"{leaf}/episode_{episode_index:06d}"`` (:func:`openh_kin.episode.episode_key`)."""
+        return episode_key(self.leaf, episode_index)
 
     def __repr__(self) -> str:
         return (
@@ -331,6 +260,11 @@ class LeafReader:
         if self._arm_map is None:
             raise self._arm_map_error or FormatError(f"{self.leaf}: arms could not be located")
         return self._arm_map
+
+    @property
+    def arm_map_error(self) -> FormatError | None:
+        """Why the arms could not be located, or ``None`` when :attr:`arm_map` works."""
+        return None if self._arm_map is not None else self._arm_map_error
 
     @property
     def rejected(self) -> Mapping[int, str]:
@@ -371,75 +305,24 @@ class LeafReader:
         self.close()
 
     # -- raw rows ---------------------------------------------------------------------------
-    def _strict_check(self, repair: Repair, where: str) -> None:
-        if self.strict:
-            detail = repair.detail if where in repair.detail else f"{where}: {repair.detail}"
-            raise RepairError(
-                f"{repair.kind}: {detail} (strict=True turns repairs into errors; "
-                "without it the reader repairs this and records it)"
-            )
+    @property
+    def _rows(self) -> RowDecoder:
+        """The row decoder with this reader's current settings."""
+        return RowDecoder(
+            info=self.info,
+            strict=self.strict,
+            gap_factor=self.gap_factor,
+            quat_norm_tol=self.quat_norm_tol,
+            tasks=self._tasks,
+        )
 
     def _read_rows(
         self, meta: EpisodeMeta, columns: Sequence[str], *, required: Sequence[str] = ()
     ) -> tuple[pa.Table, int]:
         """Rows of one episode, only ``columns`` that exist; returns the table and file rows."""
-        where = f"{meta.data_file} (episode {meta.episode_index})"
-        try:
-            entry = self._files.get(meta.data_file)
-        except FileNotFoundError as exc:
-            raise _Rejected(f"{where}: data file missing") from exc
-        except (OSError, pa.ArrowException) as exc:
-            raise _Rejected(f"{where}: cannot open parquet: {exc}") from exc
-        absent = [c for c in required if c not in entry.names]
-        if absent:
-            raise _ColumnsAbsent(
-                f"{where}: required columns {absent} are absent (file has {sorted(entry.names)})"
-            )
-        cols = [c for c in dict.fromkeys(columns) if c in entry.names]
-        try:
-            if not self.info.is_v3:
-                return entry.pf.read(columns=cols), entry.num_rows
-            a, b = meta.row_range
-            starts = entry.rg_starts
-            if not 0 <= a <= b <= entry.num_rows:
-                raise _Rejected(
-                    f"{where}: rows {a}:{b} lie outside the file's {entry.num_rows} rows"
-                )
-            g0 = int(np.searchsorted(starts, a, side="right")) - 1
-            g1 = int(np.searchsorted(starts, b, side="left"))
-            g1 = max(g1, g0 + 1)
-            if g1 - g0 == 1:
-                tbl = entry.pf.read_row_group(g0, columns=cols)
-            else:
-                tbl = entry.pf.read_row_groups(list(range(g0, g1)), columns=cols)
-            off = a - int(starts[g0])
-            if off or tbl.num_rows != b - a:
-                tbl = tbl.slice(off, b - a)
-            return tbl, b - a
-        except (OSError, pa.ArrowException) as exc:
-            raise _Rejected(f"{where}: cannot read parquet: {exc}") from exc
-
-    def _is_scalar(self, name: str) -> bool:
-        spec = self.info.features.get(name)
-        return name in DEFAULT_FEATURES or (spec is not None and spec.shape in ((1,), ()))
-
-    def _columns_to_numpy(
-        self, table: pa.Table, where: str
-    ) -> tuple[dict[str, NDArray[Any]], list[Repair]]:
-        out: dict[str, NDArray[Any]] = {}
-        repairs: list[Repair] = []
-        for name in table.column_names:
-            try:
-                arr, rep = to_numpy(
-                    table.column(name), name, scalar=self._is_scalar(name), where=where
-                )
-            except FormatError as exc:
-                raise _Rejected(str(exc)) from exc
-            out[name] = arr
-            if rep is not None:
-                self._strict_check(rep, where)
-                repairs.append(rep)
-        return out, repairs
+        return read_episode_rows(
+            self._files, meta, columns, is_v3=self.info.is_v3, required=required
+        )
 
     def read_columns(self, episode_index: int, columns: Sequence[str]) -> dict[str, NDArray[Any]]:
         """Columns of one episode as numpy arrays, reading nothing else.
@@ -450,18 +333,55 @@ class LeafReader:
 
         Raises:
             DatasetNotFoundError: no such episode, or a column is not in the file.
-            FormatError: the file cannot be read (the episode is recorded as rejected).
+            EpisodeRejectedError: the file cannot be read (the episode is recorded as rejected).
         """
         meta = self.meta(episode_index)
         try:
             tbl, _ = self._read_rows(meta, columns, required=columns)
-            out, _ = self._columns_to_numpy(tbl, _where(meta))
-        except _ColumnsAbsent as exc:
+            out, _ = self._rows.to_numpy(tbl, where_of(meta))
+        except ColumnsAbsentError as exc:
             raise DatasetNotFoundError(str(exc)) from exc
-        except _Rejected as exc:
+        except EpisodeRejectedError as exc:
             self._rejected[meta.episode_index] = str(exc)
             raise
         return {c: out[c] for c in columns}
+
+    def read_clock(self, episode_index: int) -> EpisodeClock:
+        """The recording clock of one episode, without reading its arm columns.
+
+        The rows are checked and the clock repaired by the code of :meth:`read_episode`, so
+        frames, gaps and repair counts are the same whether or not the arms can be located
+        (the inspect report uses it for leaves whose arms are not found).
+
+        Raises:
+            DatasetNotFoundError: no such episode.
+            EpisodeRejectedError: the episode cannot be read (reason in the message; recorded
+                in :attr:`rejected`).
+            RepairError: ``strict=True`` and the rows or clock needed a repair.
+        """
+        meta = self.meta(episode_index)
+        reason = self._rejected.get(meta.episode_index)
+        if reason is not None:
+            raise EpisodeRejectedError(
+                f"{self.episode_key(meta.episode_index)} is rejected: {reason}"
+            )
+        where = where_of(meta)
+        rows = self._rows
+        try:
+            tbl, _ = self._read_rows(meta, ["timestamp", "frame_index", "episode_index"])
+            n = tbl.num_rows
+            if n == 0:
+                raise EpisodeRejectedError(f"{where}: no rows")
+            cols, repairs = rows.to_numpy(tbl, where)
+            repairs.extend(
+                rows.check_rows(cols, n, meta.episode_index, meta, where=where, source="file")
+            )
+        except EpisodeRejectedError as exc:
+            self._rejected[meta.episode_index] = str(exc)
+            raise
+        ts, fi, clock_reps = rows.clock(cols, n, where)
+        repairs.extend(clock_reps)
+        return EpisodeClock(ts, fi, rows.intervals(ts, fi), tuple(repairs))
 
     # -- episodes ---------------------------------------------------------------------------
     def read_episode(self, episode_index: int) -> Episode:
@@ -469,18 +389,21 @@ class LeafReader:
 
         Raises:
             DatasetNotFoundError: no such episode.
-            FormatError: the episode cannot be read (reason in the message; recorded in
-                :attr:`rejected`), or the arms cannot be located.
+            EpisodeRejectedError: the episode cannot be read (reason in the message; recorded
+                in :attr:`rejected`).
+            FormatError: the arms cannot be located.
             RepairError: ``strict=True`` and the episode needed a repair.
         """
         meta = self.meta(episode_index)
         reason = self._rejected.get(meta.episode_index)
         if reason is not None:
-            raise _Rejected(f"{self.episode_key(meta.episode_index)} is rejected: {reason}")
+            raise EpisodeRejectedError(
+                f"{self.episode_key(meta.episode_index)} is rejected: {reason}"
+            )
         amap = self.arm_map
         try:
             return self._build_episode(meta, amap)
-        except _Rejected as exc:
+        except EpisodeRejectedError as exc:
             self._rejected[meta.episode_index] = str(exc)
             raise
 
@@ -495,7 +418,7 @@ class LeafReader:
                 continue
             try:
                 yield self.read_episode(meta.episode_index)
-            except _Rejected:
+            except EpisodeRejectedError:
                 continue
 
     def _wanted_columns(self, amap: ArmMap, meta: EpisodeMeta | None) -> list[str]:
@@ -521,7 +444,7 @@ class LeafReader:
             "videos": {k: str(v.path) for k, v in meta.videos.items()},
         }
         return self._episode_from_rows(
-            tbl, meta.episode_index, meta, amap, where=_where(meta), source="file", extra=extra
+            tbl, meta.episode_index, meta, amap, where=where_of(meta), source="file", extra=extra
         )
 
     def episode_from_table(
@@ -585,84 +508,6 @@ class LeafReader:
             table.select(wanted), idx, meta, amap, where=here, source="table", extra=extra
         )
 
-    def _check_rows(
-        self,
-        cols: Mapping[str, NDArray[Any]],
-        n: int,
-        episode_index: int,
-        meta: EpisodeMeta | None,
-        *,
-        where: str,
-        source: str,
-    ) -> list[Repair]:
-        """Reject rows of another episode; a ``length_mismatch`` repair when ``n`` is off."""
-        repairs: list[Repair] = []
-        ep_col = cols.get("episode_index")
-        if ep_col is not None:
-            ep_col = np.asarray(ep_col).reshape(n, -1)[:, 0]
-            wrong = ep_col != episode_index
-            if wrong.any():
-                other = np.unique(ep_col[wrong])
-                raise _Rejected(
-                    f"{where}: rows hold episode_index values {other[:5].tolist()}, not "
-                    f"{episode_index}"
-                )
-        if meta is not None and n != meta.length:
-            if source == "table":
-                detail = (
-                    f"{where}: declared length {meta.length} but the table has {n} rows; "
-                    "the table is used"
-                )
-            elif self.info.is_v3:
-                detail = (
-                    f"{where}: declared length {meta.length} but dataset_from/to_index give {n} "
-                    "rows; the row range is used"
-                )
-            else:
-                detail = (
-                    f"{where}: declared length {meta.length} but the file has {n} rows; "
-                    "the file is used"
-                )
-            rep = Repair("length_mismatch", detail)
-            self._strict_check(rep, where)
-            repairs.append(rep)
-        return repairs
-
-    def _clock(
-        self, cols: Mapping[str, NDArray[Any]], n: int, where: str
-    ) -> tuple[NDArray[np.float64], NDArray[np.int64], list[Repair]]:
-        """Timestamps (s, ``(n,)``), frame indices ``(n,)`` and the clock repairs of ``n`` rows.
-
-        ``frame_index_missing`` (0..n-1 used), ``timestamps_missing`` (frame_index / fps) or
-        ``timestamps_broken`` (see :func:`openh_kin.episode.repair_timestamps`); with
-        ``strict`` each raises :class:`RepairError`. Repairing the clock comes before gap
-        detection, so a broken clock is never taken for a gap.
-        """
-        repairs: list[Repair] = []
-        if "frame_index" in cols:
-            fi = np.asarray(cols["frame_index"]).reshape(n, -1)[:, 0].astype(np.int64)
-        else:
-            fi = np.arange(n, dtype=np.int64)
-            rep = Repair("frame_index_missing", f"{where}: no frame_index column; 0..T-1 used")
-            self._strict_check(rep, where)
-            repairs.append(rep)
-        fps = self.info.fps
-        if "timestamp" in cols:
-            ts_raw = np.asarray(cols["timestamp"]).reshape(n, -1)[:, 0]
-            ts, rep_ts = repair_timestamps(ts_raw, fi, fps)
-            if rep_ts is not None:
-                rep_ts = Repair(rep_ts.kind, f"{where}: {rep_ts.detail}", rep_ts.count)
-                self._strict_check(rep_ts, where)
-                repairs.append(rep_ts)
-        else:
-            ts = (fi - fi[0]).astype(np.float64) / fps
-            rep = Repair(
-                "timestamps_missing", f"{where}: no timestamp column; frame_index/fps used"
-            )
-            self._strict_check(rep, where)
-            repairs.append(rep)
-        return np.asarray(ts, dtype=np.float64), fi, repairs
-
     def _episode_from_rows(
         self,
         tbl: pa.Table,
@@ -675,29 +520,30 @@ class LeafReader:
         extra: Mapping[str, Any],
     ) -> Episode:
         """The Episode from the rows ``tbl`` (wanted columns only); see episode_from_table."""
+        rows = self._rows
         n = tbl.num_rows
         if n == 0:
-            raise _Rejected(f"{where}: no rows")
-        cols, repairs = self._columns_to_numpy(
+            raise EpisodeRejectedError(f"{where}: no rows")
+        cols, repairs = rows.to_numpy(
             tbl.drop_columns(
                 [c for c in (*TOOL_COLUMNS.values(), TASK_COLUMN) if c in tbl.column_names]
             ),
             where,
         )
-        repairs.extend(self._check_rows(cols, n, episode_index, meta, where=where, source=source))
-        ts, fi, clock_reps = self._clock(cols, n, where)
+        repairs.extend(rows.check_rows(cols, n, episode_index, meta, where=where, source=source))
+        ts, fi, clock_reps = rows.clock(cols, n, where)
         repairs.extend(clock_reps)
         fps = self.info.fps
-        intervals = Intervals.from_timestamps(ts, fps, frame_index=fi, gap_factor=self.gap_factor)
+        intervals = rows.intervals(ts, fi)
         arms: dict[str, ArmStates] = {}
         for arm, src in amap.arms.items():
-            st, reps = self._arm_states(cols, src, arm, where)
+            st, reps = rows.arm_states(cols, src, arm, where)
             for r in reps:
-                self._strict_check(r, where)
+                rows.strict_check(r, where)
             repairs.extend(reps)
             arms[arm] = st
-        task = self._episode_task(meta, cols, tbl)
-        tools = {a: _first_str(tbl, c) for a, c in TOOL_COLUMNS.items()}
+        task = rows.task(meta, cols, tbl)
+        tools = {a: first_str(tbl, c) for a, c in TOOL_COLUMNS.items()}
         provenance = {
             "leaf_path": str(self.path),
             "format_version": self.info.codebase_version,
@@ -722,65 +568,6 @@ class LeafReader:
             flags=meta.flags if meta is not None else (),
             provenance=provenance,
         )
-
-    def _arm_states(
-        self, cols: Mapping[str, NDArray[Any]], src: ArmSource, arm: str, where: str
-    ) -> tuple[ArmStates, list[Repair]]:
-        repairs: list[Repair] = []
-        pos = src.position.gather(cols)
-        q = src.quaternion.gather(cols)[:, list(src.to_xyzw)]
-        jaw = src.jaw.gather(cols)[:, 0]
-        norm = np.sqrt(np.sum(q * q, axis=1))
-        finite_q = np.all(np.isfinite(q), axis=1)
-        bad_q = ~finite_q | ~(norm >= QUAT_ZERO_EPS)
-        bad_state = ~np.all(np.isfinite(pos), axis=1) | ~np.isfinite(jaw)
-        off = ~bad_q & (np.abs(norm - 1.0) > self.quat_norm_tol)
-        if np.any(off):
-            k = int(off.sum())
-            worst = float(norm[off][np.argmax(np.abs(norm[off] - 1.0))])
-            q[off] /= norm[off, None]
-            repairs.append(
-                Repair(
-                    "quaternion_renormalized",
-                    f"{where}: {arm}: {k} quaternions with norm off 1 by more than "
-                    f"{self.quat_norm_tol:g} (worst {worst:.6g}) renormalised",
-                    k,
-                )
-            )
-        if np.any(bad_q):
-            k = int(bad_q.sum())
-            first = int(np.flatnonzero(bad_q)[0])
-            repairs.append(
-                Repair(
-                    "quaternion_invalid",
-                    f"{where}: {arm}: {k} zero or non-finite quaternions (first at row {first}, "
-                    f"value {q[first].tolist()}); frames marked invalid",
-                    k,
-                )
-            )
-        if np.any(bad_state):
-            k = int(bad_state.sum())
-            repairs.append(
-                Repair(
-                    "state_non_finite",
-                    f"{where}: {arm}: {k} frames with non-finite position or jaw; marked invalid",
-                    k,
-                )
-            )
-        valid = ~(bad_q | bad_state)
-        return ArmStates(pos, q, jaw, valid), repairs
-
-    def _episode_task(
-        self, meta: EpisodeMeta | None, cols: Mapping[str, NDArray[Any]], tbl: pa.Table
-    ) -> str:
-        if meta is not None and meta.tasks:
-            return meta.tasks[0]
-        ti = cols.get("task_index")
-        if ti is not None and ti.size:
-            t = self._tasks.get(int(np.asarray(ti).reshape(len(ti), -1)[0, 0]))
-            if t is not None:
-                return t
-        return _first_str(tbl, TASK_COLUMN)
 
     # -- video ------------------------------------------------------------------------------
     def default_camera(self) -> str | None:
@@ -870,32 +657,7 @@ class LeafReader:
                     }
         return out
 
-    # -- summary ----------------------------------------------------------------------------
-    def _scan_clock(self, meta: EpisodeMeta) -> tuple[int, int, list[Repair]]:
-        """Frames, gaps and repairs of one episode without the arm columns.
-
-        Used by :meth:`summary` when the arms cannot be located. The rows are checked and the
-        clock repaired by the same code as :meth:`read_episode` (``length_mismatch``,
-        ``frame_index_missing``, ``timestamps_missing``, ``timestamps_broken``,
-        ``singleton_list_column``), so repair counts do not depend on whether the arms were
-        found. Raises ``_Rejected`` as :meth:`read_episode` would for these rows.
-        """
-        where = _where(meta)
-        tbl, _ = self._read_rows(meta, ["timestamp", "frame_index", "episode_index"])
-        n = tbl.num_rows
-        if n == 0:
-            raise _Rejected(f"{where}: no rows")
-        cols, repairs = self._columns_to_numpy(tbl, where)
-        repairs.extend(
-            self._check_rows(cols, n, meta.episode_index, meta, where=where, source="file")
-        )
-        ts, fi, clock_reps = self._clock(cols, n, where)
-        repairs.extend(clock_reps)
-        iv = Intervals.from_timestamps(
-            ts, self.info.fps, frame_index=fi, gap_factor=self.gap_factor
-        )
-        return n, iv.n_gaps, repairs
-
+    # -- summary (deprecated) -----------------------------------------------------------------
     def summary(
         self,
         *,
@@ -903,124 +665,21 @@ class LeafReader:
         read_data: bool = True,
         progress: Callable[[Iterable[EpisodeMeta]], Iterable[EpisodeMeta]] | None = None,
     ) -> dict[str, Any]:
-        """What ``openh-kin inspect`` prints, as JSON-ready data.
+        """Deprecated: use :func:`openh_kin.io.inspect.summarize_leaf` ``(reader, ...)``.
 
-        Args:
-            check_videos: Also compare video frame counts with parquet rows (decodes headers).
-            read_data: Read every episode (repairs, gaps, rejections); else metadata only.
-            progress: Wraps the episode iterable (e.g. a progress bar); used for the data
-                pass and again for the video check.
-
-        Returns:
-            A dict with ``leaf``, ``path``, ``format_version``, ``robot_type``, ``fps``,
-            ``episodes``, ``declared_episodes``, ``frames``, ``declared_frames``, ``duration_s``,
-            ``cameras``, ``arms``, ``gaps``, ``repairs`` (``{kind: count}``), ``leaf_repairs``,
-            ``notes``, ``rejected``, ``flagged``, ``splits``, ``splits_inclusive`` and, with
-            ``check_videos``, ``video_mismatches``, ``videos_checked`` (episode-camera files
-            present in episodes not rejected) and ``videos_missing`` (episode-camera pairs
-            with no file, in episodes not rejected).
+        What ``openh-kin inspect`` prints, as JSON-ready data; the report moved to the inspect
+        layer (:mod:`openh_kin.io.inspect`), which this calls with the same arguments.
         """
-        info = self.info
-        cameras = {}
-        for k in info.video_keys:
-            vi = info.features[k].info or {}
-            shape = info.features[k].shape
-            cameras[k] = {
-                "codec": vi.get("video.codec"),
-                "height": vi.get("video.height", shape[0] if len(shape) == 3 else None),
-                "width": vi.get("video.width", shape[1] if len(shape) == 3 else None),
-                "pix_fmt": vi.get("video.pix_fmt"),
-                "fps": vi.get("video.fps"),
-                "files_present": sum(1 for m in self.episodes if k in m.videos),
-            }
-        arms: dict[str, Any]
-        if self._arm_map is not None:
-            arms = {
-                "source": self._arm_map.source,
-                "quat_order": self._arm_map.quat_order,
-                "fields": self._arm_map.describe(),
-            }
-        else:
-            arms = {"error": str(self._arm_map_error)}
-        repair_counts: dict[str, int] = {}
-        for r in self.repairs:
-            repair_counts[r.kind] = repair_counts.get(r.kind, 0) + r.count
-        repaired_episodes: dict[str, int] = {}
-        frames = 0
-        gaps = 0
-        with_gaps = 0
-        metas: Iterable[EpisodeMeta] = self.episodes
-        if progress is not None and read_data:
-            metas = progress(metas)
-        if read_data:
-            for meta in metas:
-                if meta.episode_index in self._rejected:
-                    continue
-                try:
-                    if self._arm_map is not None:
-                        ep = self.read_episode(meta.episode_index)
-                        n, g, reps = ep.n_frames, ep.intervals.n_gaps, list(ep.repairs)
-                    else:
-                        n, g, reps = self._scan_clock(meta)
-                except _Rejected as exc:
-                    self._rejected.setdefault(meta.episode_index, str(exc))
-                    continue
-                frames += n
-                gaps += g
-                with_gaps += int(g > 0)
-                for kind in {r.kind for r in reps}:
-                    repaired_episodes[kind] = repaired_episodes.get(kind, 0) + 1
-                for r in reps:
-                    repair_counts[r.kind] = repair_counts.get(r.kind, 0) + r.count
-        else:
-            frames = sum(m.length for m in self.episodes if m.episode_index not in self._rejected)
-        out: dict[str, Any] = {
-            "leaf": self.leaf,
-            "path": str(self.path),
-            "format_version": info.codebase_version,
-            "robot_type": info.robot_type,
-            "fps": info.fps,
-            "episodes": len(self.episodes),
-            "declared_episodes": info.total_episodes,
-            "episode_table": self.episode_table_source,
-            "frames": frames,
-            "declared_frames": info.total_frames,
-            "duration_s": frames / info.fps,
-            "cameras": cameras,
-            "arms": arms,
-            "gaps": {"total": gaps, "episodes_with_gaps": with_gaps} if read_data else None,
-            "repairs": repair_counts,
-            "repaired_episodes": repaired_episodes,
-            "leaf_repairs": [r.to_dict() for r in self.repairs],
-            "notes": list(self.notes),
-            "rejected": {int(k): v for k, v in sorted(self._rejected.items())},
-            "flagged": {m.episode_index: list(m.flags) for m in self.episodes if m.flags},
-            "splits": {k: list(v) for k, v in self.split_ranges.items()},
-            "splits_inclusive": {k: list(v) for k, v in self.split_ranges_inclusive.items()},
-            "read_data": read_data,
-        }
-        if check_videos:
-            out["video_mismatches"] = self.check_videos(progress=progress)
-            live = [m for m in self.episodes if m.episode_index not in self._rejected]
-            out["videos_checked"] = sum(len(m.videos) for m in live)
-            out["videos_missing"] = sum(
-                1 for m in live for k in info.video_keys if k not in m.videos
-            )
-        return out
+        from openh_kin.io.inspect import summarize_leaf
 
-
-def _where(meta: EpisodeMeta) -> str:
-    return f"{meta.data_file} (episode {meta.episode_index})"
-
-
-def _first_str(tbl: pa.Table, name: str) -> str:
-    if name not in tbl.column_names or tbl.num_rows == 0:
-        return ""
-    col = tbl.column(name)
-    while pa.types.is_list(col.type) or pa.types.is_fixed_size_list(col.type):
-        col = pa.chunked_array([c.flatten() for c in col.chunks], type=col.type.value_type)
-    v = col[0].as_py() if len(col) else None
-    return "" if v is None else str(v)
+        warnings.warn(
+            "LeafReader.summary() is deprecated; use openh_kin.io.inspect.summarize_leaf(reader)",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return summarize_leaf(
+            self, check_videos=check_videos, read_data=read_data, progress=progress
+        )
 
 
 def _coerce_arm_map(arm_map: ArmMap | Mapping[str, Any] | str | os.PathLike[str]) -> ArmMap:

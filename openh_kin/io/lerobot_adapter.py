@@ -50,10 +50,14 @@ import pyarrow as pa
 from numpy.typing import NDArray
 
 from openh_kin.episode import Episode
-from openh_kin.errors import DatasetNotFoundError, FormatError, OpenHError
-
-from ._columns import to_numpy
-from .lerobot import LeafReader
+from openh_kin.errors import (
+    ArgumentError,
+    DatasetNotFoundError,
+    FormatError,
+    MissingDependencyError,
+)
+from openh_kin.io.columns import to_numpy
+from openh_kin.io.lerobot import LeafReader
 
 __all__ = [
     "LEROBOT_INSTALL_HINT",
@@ -75,8 +79,12 @@ LEROBOT_INSTALL_HINT = (
 )
 
 
-class LeRobotUnavailableError(OpenHError, ImportError):
-    """The ``lerobot`` package (or the part of it needed) cannot be imported."""
+class LeRobotUnavailableError(MissingDependencyError):
+    """The ``lerobot`` package (or the part of it needed) cannot be imported.
+
+    A :class:`~openh_kin.errors.MissingDependencyError` (an ``ImportError``); the message
+    names the extra (``openh-kin[lerobot]``) and which lerobot reads which format.
+    """
 
 
 def installed_lerobot_version() -> str | None:
@@ -95,11 +103,13 @@ def lerobot_format(version: str) -> str:
     """The LeRobot dataset format a lerobot release reads: ``"v2.1"`` (< 0.4) or ``"v3.0"``.
 
     Raises:
-        ValueError: ``version`` has no numeric release part.
+        ArgumentError: ``version`` has no numeric release part (a ``ValueError``).
     """
-    parts = _version_tuple(version)
+    parts = _version_tuple(version) if isinstance(version, str) else ()
     if not parts:
-        raise ValueError(f"cannot parse lerobot version {version!r}")
+        raise ArgumentError(
+            f"cannot parse lerobot version {version!r}; expected a release such as '0.3.3'"
+        )
     return "v2.1" if parts[:2] < (0, 4) else "v3.0"
 
 

@@ -53,7 +53,7 @@ from openh_kin.synth.presets import CohortPreset, LeafPreset, cohort_preset
 from openh_kin.synth.render import ArmPose, Renderer
 
 if TYPE_CHECKING:
-    from openh_kin.io._leaf_writer import EncodedVideo, VideoSpec
+    from openh_kin.io.leaf_videos import EncodedVideo, VideoSpec
 
 __all__ = [
     "GENERATOR_VERSION",

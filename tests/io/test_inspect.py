@@ -5,10 +5,16 @@ from __future__ import annotations
 import json
 import shutil
 
+import numpy as np
+import pyarrow as pa
 import pytest
-from factories import edit_json
+from factories import edit_json, rewrite_parquet
+from leaf_helpers import data_file
 
 from openh_kin.cli.main import main
+from openh_kin.errors import RepairError
+from openh_kin.io.inspect import summarize_leaf
+from openh_kin.io.lerobot import LeafReader
 
 
 def run(capsys, *argv):
@@ -181,3 +187,46 @@ def test_repair_counts_are_labelled_by_unit(make_leaf, capsys):
     rc, out, _ = run(capsys, built.path)
     assert rc == 0
     assert "fps_non_integer: 1 (leaf)" in out and "values" not in out
+
+
+# --- the report as data (summarize_leaf) ---------------------------------------------------
+
+
+def test_clock_repairs_do_not_depend_on_finding_the_arms(make_leaf):
+    # the report reads only the clock when the arms cannot be located; it must record the same
+    # repairs as reading the episodes does
+    built = make_leaf(n_episodes=3, layout="hamlyn", with_modality=False)
+    epoch = pa.array(1.7e9 + np.arange(24) / 30, type=pa.float32())
+    rewrite_parquet(
+        data_file(built.path, 0),
+        lambda t: t.set_column(t.column_names.index("timestamp"), "timestamp", epoch),
+    )
+    rewrite_parquet(data_file(built.path, 1), lambda t: t.drop_columns(["timestamp"]))
+    rewrite_parquet(
+        data_file(built.path, 2), lambda t: t.drop_columns(["frame_index"]).slice(0, 35)
+    )
+
+    def drop_names(info):
+        for k in ("observation.state.left_arm_cartesian", "observation.state.right_arm_cartesian"):
+            info["features"][k]["names"] = None
+
+    edit_json(built.path / "meta/info.json", drop_names)
+    blind = summarize_leaf(LeafReader(built.path))
+    assert "error" in blind["arms"]
+    located = summarize_leaf(LeafReader(built.path, quat_order="xyzw"))
+    assert "error" not in located["arms"]
+    expected = {
+        "timestamps_broken": 24,
+        "timestamps_missing": 1,
+        "frame_index_missing": 1,
+        "length_mismatch": 1,
+    }
+    assert located["repairs"] == expected
+    assert blind["repairs"] == expected
+    assert blind["repaired_episodes"] == located["repaired_episodes"] == dict.fromkeys(expected, 1)
+    assert (blind["frames"], blind["gaps"]) == (located["frames"], located["gaps"])
+    assert blind["frames"] == 24 + 30 + 35 and blind["rejected"] == {}
+    with pytest.raises(
+        RepairError, match=r"episode_000000\.parquet \(episode 0\): first timestamp"
+    ):
+        summarize_leaf(LeafReader(built.path, strict=True))

@@ -464,7 +464,7 @@ def test_image_stats_match_lerobot_compute_stats(n: int, hw: tuple[int, int]) ->
     (0.6's quantiles are histogram estimates: equal within its 5000-bin resolution)."""
     from lerobot.datasets import compute_stats as cs
 
-    from openh_kin.io._leaf_writer import ImageStats
+    from openh_kin.io.leaf_stats import ImageStats
 
     rng = np.random.default_rng(n)
     frames = rng.integers(0, 256, size=(n, *hw, 3), dtype=np.uint8)
