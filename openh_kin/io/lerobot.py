@@ -45,6 +45,7 @@ from openh_kin.episode import (
     episode_key,
 )
 from openh_kin.errors import ArgumentError, DatasetNotFoundError, FormatError, RepairError
+from openh_kin.io._errors import LeafArgumentError
 from openh_kin.io.arm_locate import locate_arms
 from openh_kin.io.arm_map import ArmMap, ArmSource, FieldRef
 from openh_kin.io.episode_rows import EpisodeClock, RowDecoder, first_str
@@ -111,7 +112,8 @@ class LeafReader:
 
     Raises:
         ArgumentError: ``gap_factor`` is not a finite number > 1, ``quat_norm_tol`` not a
-            finite number >= 0, or ``quat_order`` not ``"xyzw"``/``"wxyz"``.
+            finite number >= 0, or ``quat_order`` not ``"xyzw"``/``"wxyz"`` (that one also a
+            ``FormatError``, as it was when raised later, on reading).
         DatasetNotFoundError: ``path`` has no ``meta/info.json``.
         FormatError: invalid ``info.json`` or episode table, or an invalid ``arm_map``.
         RepairError: ``strict=True`` and the leaf needed a leaf-level repair.
@@ -158,6 +160,10 @@ class LeafReader:
             or quat_norm_tol < 0
         ):
             raise ArgumentError(f"quat_norm_tol={quat_norm_tol!r} must be a finite number >= 0")
+        if quat_order is not None and (
+            not isinstance(quat_order, str) or sorted(quat_order.lower()) != sorted("wxyz")
+        ):
+            raise LeafArgumentError(f"quat_order={quat_order!r} must be 'xyzw' or 'wxyz'")
         self.path = Path(path).expanduser()
         self.strict = strict
         self.gap_factor = float(gap_factor)

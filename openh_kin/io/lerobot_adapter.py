@@ -119,7 +119,8 @@ def _lerobot_dataset_class() -> Any:
         module = importlib.import_module("lerobot.datasets.lerobot_dataset")
     except ImportError as exc:
         raise LeRobotUnavailableError(
-            f"lerobot is not importable in this environment ({exc}); {LEROBOT_INSTALL_HINT}"
+            f"lerobot is not importable in this environment ({exc}); it is the optional extra "
+            f"'openh-kin[lerobot]': {LEROBOT_INSTALL_HINT}"
         ) from exc
     return module.LeRobotDataset
 

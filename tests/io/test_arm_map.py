@@ -175,3 +175,108 @@ def test_modality_json_fallback(make_leaf):
 
     edit_json(built.path / "meta/modality.json", state_order)
     assert LeafReader(built.path).arm_map.source == "modality.json"
+
+
+# --------------------------------------------------------------------------------------------
+# arm-map files: one schema layer, pydantic validation, messages naming file, field and value
+# --------------------------------------------------------------------------------------------
+def test_arm_map_file_round_trip_and_schema_header(make_leaf, tmp_path):
+    from openh_kin.errors import OutputExistsError
+    from openh_kin.io.arm_map import ARM_MAP_SCHEMA
+
+    built = make_leaf(n_episodes=1)
+    found = LeafReader(built.path).arm_map
+    path = found.to_json(tmp_path / "arm_map.json")
+    obj = json.loads(path.read_text())
+    assert (obj["schema"], obj["schema_version"]) == ("openh_kin.arm_map", 1)
+    assert ARM_MAP_SCHEMA.id == "openh_kin.arm_map"
+    back = ArmMap.from_json(path)
+    assert back.source == "override"
+    assert {**back.to_dict(), "source": "names"} == found.to_dict()
+    with pytest.raises(OutputExistsError):
+        found.to_json(path)
+    hand = tmp_path / "hand.json"  # hand-written: no header, as docs/formats.md shows
+    hand.write_text(json.dumps({k: v for k, v in found.to_dict().items() if k != "source"}))
+    assert ArmMap.from_json(hand) == back
+    ep_names = LeafReader(built.path).read_episode(0)
+    ep_file = LeafReader(built.path, arm_map=path).read_episode(0)
+    np.testing.assert_array_equal(ep_file.arms["psm2"].quat_xyzw, ep_names.arms["psm2"].quat_xyzw)
+    newer = tmp_path / "newer.json"
+    newer.write_text(json.dumps({**obj, "schema_version": 2}))
+    with pytest.raises(FormatError, match=r"newer\.json: openh_kin\.arm_map version 2 .*upgrade"):
+        ArmMap.from_json(newer)
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps({**obj, "schema": "openh_kin.splits"}))
+    with pytest.raises(FormatError, match=r"schema is 'openh_kin\.splits', expected 'openh_kin"):
+        ArmMap.from_json(other)
+
+
+def _edited(good, edit):
+    bad = json.loads(json.dumps(good))
+    edit(bad)
+    return bad
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (lambda m: m.pop("psm2"), r"^bad\.json: psm2: value .*: Field required; the arm-map "),
+        (
+            lambda m: m["psm1"]["position"].update(index=[0, "1", 2]),
+            r"psm1\.position\.index\.1: value '1': Input should be a valid integer",
+        ),
+        (
+            lambda m: m["psm1"]["jaw"].update(index=[True]),
+            r"psm1\.jaw\.index\.0: value True: Input should be a valid integer",
+        ),
+        (
+            lambda m: m["psm2"]["jaw"].update(index=[-1]),
+            r"psm2\.jaw\.index\.0: value -1: Input should be greater than or equal to 0",
+        ),
+        (
+            lambda m: m["psm1"]["jaw"].update(scale=float("inf")),
+            r"psm1\.jaw\.scale: value inf: Input should be a finite number",
+        ),
+        (
+            lambda m: m["psm1"]["jaw"].update(scale="2"),
+            r"psm1\.jaw\.scale: value '2': Input should be a valid number",
+        ),
+        (
+            lambda m: m["psm1"]["position"].pop("index"),
+            r"psm1\.position: .*column needs index",
+        ),
+        (
+            lambda m: m["psm1"]["position"].update(columns=["x", "y", "z"]),
+            r"give exactly one of column\+index, columns, or elements \(found column\+index "
+            r"and columns\)",
+        ),
+        (
+            lambda m: m["psm1"]["quaternion"].pop("order"),
+            r"bad\.json: psm1\.quaternion\.order is missing: it must be 'xyzw' or 'wxyz'",
+        ),
+    ],
+)
+def test_arm_map_errors_name_the_file_field_and_value(make_leaf, edit, message):
+    built = make_leaf(n_episodes=1)
+    good = LeafReader(built.path).arm_map.to_dict()
+    with pytest.raises(FormatError, match=message):
+        ArmMap.from_dict(_edited(good, edit), where="bad.json")
+
+
+def test_arm_map_file_errors_and_top_level(tmp_path):
+    path = tmp_path / "m.json"
+    path.write_text("[1, 2]")
+    with pytest.raises(FormatError, match=r"m\.json: \(top level\): value \[1, 2\]: Input should"):
+        ArmMap.from_json(path)
+    path.write_text("{not json")
+    with pytest.raises(FormatError, match=r"m\.json is not valid JSON"):
+        ArmMap.from_json(path)
+
+
+def test_bad_quat_order_argument_is_an_argument_error(make_leaf):
+    from openh_kin.errors import ArgumentError
+
+    built = make_leaf(n_episodes=1)
+    with pytest.raises(ArgumentError, match="quat_order='xyz' must be 'xyzw' or 'wxyz'") as info:
+        LeafReader(built.path, quat_order="xyz")
+    assert isinstance(info.value, FormatError)  # what it was before: old handlers still work

@@ -230,3 +230,72 @@ def test_clock_repairs_do_not_depend_on_finding_the_arms(make_leaf):
         RepairError, match=r"episode_000000\.parquet \(episode 0\): first timestamp"
     ):
         summarize_leaf(LeafReader(built.path, strict=True))
+
+
+def test_summary_method_is_a_deprecated_wrapper(make_leaf):
+    built = make_leaf(n_episodes=2, gaps={1: (10,)})
+    expected = summarize_leaf(LeafReader(built.path), read_data=True)
+    with pytest.deprecated_call(match=r"summarize_leaf\(reader\)"):
+        got = LeafReader(built.path).summary(read_data=True)
+    assert got == expected
+    assert got["gaps"] == {"total": 1, "episodes_with_gaps": 1}
+
+
+def test_library_inspect_path_without_and_with_bars(make_leaf):
+    from openh_kin.io.inspect import format_summary, inspect_path
+
+    a = make_leaf(n_episodes=2, name="a")
+    b = make_leaf(n_episodes=1, name="b")
+    shutil.move(b.path, a.path.parent / "b")
+    plain = inspect_path(a.path.parent)  # no bar: the library prints nothing
+    assert [s["leaf"] for s in plain] == ["a", "b"]
+    seen: list[tuple[str, int]] = []
+
+    def bar(items, *, total, desc):
+        seen.append((desc, total))
+        return items
+
+    assert inspect_path(a.path.parent, progress=bar) == plain
+    assert seen == [("leaves", 2), ("a", 2), ("b", 1)]
+    assert format_summary(plain[0]).startswith("a  [LeRobot v2.1, robot dvrk]")
+
+
+_SHIM_SCRIPT = """
+import importlib, sys, warnings
+
+old_new = {
+    "openh_kin.io._leaf_writer": ("openh_kin.io.leaf_writer", "LeafWriter"),
+    "openh_kin.io._leaf_meta": ("openh_kin.io.leaf_splits", "parse_splits"),
+    "openh_kin.io._arm_map": ("openh_kin.io.arm_locate", "locate_arms"),
+    "openh_kin.io._columns": ("openh_kin.io.columns", "to_numpy"),
+}
+for old, (new, name) in old_new.items():
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        mod = importlib.import_module(old)
+    kinds = {w.category.__name__ for w in caught}
+    assert kinds == {"DeprecationWarning"}, (old, kinds)
+    assert old + " is deprecated" in str(caught[0].message), caught[0].message
+    assert getattr(mod, name) is getattr(importlib.import_module(new), name), old
+    for attr in mod.__all__:
+        getattr(mod, attr)
+print("ok")
+"""
+
+
+def test_old_private_modules_are_deprecated_shims():
+    # In a fresh interpreter, so that this test session never imports the shims.
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    out = subprocess.run(
+        [sys.executable, "-c", _SHIM_SCRIPT],
+        cwd=Path(__file__).resolve().parents[2],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "ok"

@@ -8,7 +8,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 from factories import synthetic_episode
-from leaf_helpers import STATE, VERSIONS, data_file, f32
+from leaf_helpers import CAM, STATE, VERSIONS, data_file, f32
 
 from openh_kin.errors import (
     FormatError,
@@ -123,3 +123,27 @@ def test_v3_many_data_files_and_chunks(make_leaf):
         np.testing.assert_array_equal(ep.arms["psm2"].jaw_rad, f32(src.arms["psm2"].jaw_rad))
     idx = np.concatenate([r.read_columns(i, ["index"])["index"] for i in range(5)])
     np.testing.assert_array_equal(idx, np.arange(idx.size))
+
+
+def test_writer_argument_errors(tmp_path):
+    from openh_kin.errors import ArgumentError
+
+    cases = [
+        ({"version": "v9.9"}, r"version='v9\.9': LeafWriter writes 'v2\.1' or 'v3\.0'"),
+        ({"version": 3}, r"version=3"),
+        ({"layout": "dvrk"}, r"layout='dvrk': expected 'jhu' or 'hamlyn'"),
+        ({"quat_order": "xyz"}, r"quat_order='xyz'"),
+        ({"fps": float("nan")}, r"fps=nan must be finite and > 0"),
+        ({"fps": True}, r"fps=True"),
+        ({"fps": -30}, r"fps=-30"),
+        ({"chunks_size": 0}, r"chunks_size=0 must be an integer >= 1"),
+        ({"data_files_size_in_mb": -1}, r"data_files_size_in_mb=-1 must be an integer >= 0"),
+        ({"video_files_size_in_mb": -5}, r"video_files_size_in_mb=-5 must be an integer >= 0"),
+        ({"cameras": {CAM: (-32, 48)}}, r"\(H, W\) > 0, got \(-32, 48\)"),
+        ({"cameras": {"a/b": (32, 48)}}, r"camera 'a/b'"),
+    ]
+    for kwargs, message in cases:
+        with pytest.raises(ArgumentError, match=message) as info:
+            LeafWriter(tmp_path / "leaf", **kwargs)
+        assert isinstance(info.value, FormatError)  # the class it had before
+    assert list(tmp_path.iterdir()) == []  # nothing was staged

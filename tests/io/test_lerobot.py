@@ -504,3 +504,95 @@ def test_episode_from_table_repairs_strict_and_errors(make_leaf):
     # an episode the table does not list: named by the index given, no declared length
     unlisted = r.episode_from_table(table.drop_columns(["episode_index"]), 7)
     assert unlisted.key.endswith("episode_000007") and unlisted.repairs == ()
+
+
+# --------------------------------------------------------------------------------------------
+# the clock alone, rejected episodes, bad arguments, the shared zero-quaternion tolerance
+# --------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("version", VERSIONS)
+def test_read_clock_equals_the_clock_of_read_episode(make_leaf, version):
+    from openh_kin.io.lerobot import EpisodeRejectedError
+
+    built = make_leaf(n_episodes=3, version=version, gaps={1: (10,), 2: (3, 20)})
+    epoch = pa.array(1.7e9 + np.arange(24) / 30, type=pa.float32())  # a broken clock
+    target = data_file(built.path, 0) if version == "v2.1" else None
+    if target is not None:
+        rewrite_parquet(
+            target, lambda t: t.set_column(t.column_names.index("timestamp"), "timestamp", epoch)
+        )
+    r = LeafReader(built.path)
+    for i in range(3):
+        clock, ep = r.read_clock(i), r.read_episode(i)
+        assert clock.n_frames == ep.n_frames
+        np.testing.assert_array_equal(clock.timestamp_s, ep.timestamp_s)
+        np.testing.assert_array_equal(clock.frame_index, ep.frame_index)
+        assert clock.intervals == ep.intervals
+        assert clock.repairs == ep.repairs
+    assert [r.read_clock(i).intervals.n_gaps for i in range(3)] == [0, 1, 2]
+    if target is not None:
+        assert [x.kind for x in r.read_clock(0).repairs] == ["timestamps_broken"]
+    if version == "v2.1":  # rows of another episode: rejected by read_clock, and recorded
+        rewrite_parquet(
+            data_file(built.path, 2),
+            lambda t: t.set_column(
+                t.schema.get_field_index("episode_index"),
+                "episode_index",
+                pc.add(t.column("episode_index"), 3),
+            ),
+        )
+        r = LeafReader(built.path)
+        with pytest.raises(EpisodeRejectedError, match=r"episode_index values \[5\]") as info:
+            r.read_clock(2)
+        assert isinstance(info.value, FormatError)
+        assert "episode_index values [5]" in r.rejected[2]
+        with pytest.raises(EpisodeRejectedError, match=r"is rejected: .*episode_index values"):
+            r.read_episode(2)
+        data_file(built.path, 1).unlink()
+        with pytest.raises(EpisodeRejectedError, match="is rejected: data file missing"):
+            LeafReader(built.path).read_clock(1)
+
+
+def test_reader_argument_errors(make_leaf):
+    from openh_kin.errors import ArgumentError
+
+    built = make_leaf(n_episodes=1)
+    for bad in (1.0, 0.5, float("nan"), float("inf"), True, "2"):
+        with pytest.raises(ArgumentError, match="gap_factor=.* must be a finite number > 1"):
+            LeafReader(built.path, gap_factor=bad)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="gap_factor=1.0"):  # still a ValueError, as before
+        LeafReader(built.path, gap_factor=1.0)
+    for bad in (-1e-3, float("nan")):
+        with pytest.raises(ArgumentError, match="quat_norm_tol=.* must be a finite number >= 0"):
+            LeafReader(built.path, quat_norm_tol=bad)
+    assert LeafReader(built.path, gap_factor=1.01).gap_factor == 1.01
+
+
+def test_zero_quaternion_tolerance_is_the_shared_one(make_leaf):
+    from openh_kin.quaternion import ZERO_NORM_TOL
+
+    built = make_leaf(n_episodes=1)
+    below, above = 0.5 * ZERO_NORM_TOL, 4.0 * ZERO_NORM_TOL
+
+    def damage(t: pa.Table) -> pa.Table:
+        i = t.schema.get_field_index(STATE)
+        v = t.column(i).combine_chunks().flatten().to_numpy().reshape(-1, 16).copy()
+        v[3, 3:7] = [0.0, 0.0, 0.0, below]  # psm1: a zero quaternion
+        v[4, 3:7] = [0.0, 0.0, 0.0, above]  # psm1: tiny but usable: renormalised
+        arr = pa.FixedSizeListArray.from_arrays(pa.array(v.reshape(-1).astype(np.float32)), 16)
+        return t.set_column(i, STATE, arr)
+
+    rewrite_parquet(data_file(built.path), damage)
+    ep = LeafReader(built.path).read_episode(0)
+    psm1 = ep.arms["psm1"]
+    assert np.flatnonzero(~psm1.valid).tolist() == [3]
+    np.testing.assert_allclose(psm1.quat_xyzw[4], [0.0, 0.0, 0.0, 1.0], atol=1e-7)
+    assert ep.repair_counts() == {"quaternion_renormalized": 1, "quaternion_invalid": 1}
+
+
+def test_episode_keys_come_from_the_one_function(make_leaf):
+    from openh_kin.episode import episode_key
+
+    built = make_leaf(n_episodes=2, name="cautery")
+    r = LeafReader(built.path, root=built.path.parent)
+    assert r.episode_key(1) == episode_key("cautery", 1) == "cautery/episode_000001"
+    assert [ep.key for ep in r] == [episode_key("cautery", i) for i in range(2)]

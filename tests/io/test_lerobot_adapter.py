@@ -170,3 +170,22 @@ def test_clock_problems_offset_clock_and_tolerance(make_leaf: Callable[..., Any]
     (why,) = lerobot_clock_problems(reader).values()
     assert why.startswith("from row 0 the timestamp is +0.0002 s off")
     assert lerobot_clock_problems(reader, tolerance_s=5e-4) == {}
+
+
+def test_error_classes_follow_the_policy() -> None:
+    # a bad version string is an argument error (still a ValueError); a missing lerobot is
+    # the one missing-dependency error, naming the extra
+    from openh_kin.errors import ArgumentError, MissingDependencyError
+
+    with pytest.raises(ArgumentError, match="expected a release such as '0.3.3'"):
+        lerobot_format("dev")
+    with pytest.raises(ArgumentError):
+        lerobot_format(3)  # type: ignore[arg-type]
+    assert issubclass(LeRobotUnavailableError, MissingDependencyError)
+
+
+@pytest.mark.skipif(HAS_LEROBOT, reason="lerobot is installed here")
+def test_missing_lerobot_names_the_extra(make_leaf: Callable[..., Any]) -> None:
+    b = make_leaf(n_episodes=1, n_frames=5)
+    with pytest.raises(LeRobotUnavailableError, match=r"openh-kin\[lerobot\]"):
+        load_lerobot_dataset(b.path)

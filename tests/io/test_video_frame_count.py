@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 from video_helpers import id_frame
 
@@ -33,3 +34,14 @@ def test_check_frame_count(tmp_path: Path) -> None:
     win = check_frame_count(path, 14, fps=30, from_timestamp_s=0.0, to_timestamp_s=14 / 30)
     assert (win.n_window, win.n_frames, win.missing) == (14, 12, (12, 13))
     assert "missing episode frames 12-13" in win.message
+
+
+def test_negative_row_count_is_an_argument_error(tmp_path: Path) -> None:
+    from openh_kin.errors import ArgumentError
+
+    path = tmp_path / "v.mp4"
+    encode_video(path, [id_frame(i) for i in range(4)], fps=30, codec="mpeg4")
+    for bad in (-1, 2.5, True):
+        with pytest.raises(ArgumentError, match="expected_rows must be an integer >= 0"):
+            check_frame_count(path, bad, fps=30)  # type: ignore[arg-type]
+    assert check_frame_count(path, np.int64(4), fps=30).ok

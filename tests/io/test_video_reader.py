@@ -335,3 +335,23 @@ def test_memory_stays_flat_over_long_iteration(tmp_path: Path) -> None:
     assert n == 3000
     # 3000 frames of 320x180 RGB would be 518 MiB if any were kept.
     assert rss_mib() - start < 40
+
+
+def test_bad_arguments_are_argument_errors(tmp_path: Path) -> None:
+    from openh_kin.errors import ArgumentError
+
+    path = tmp_path / "v.mp4"
+    encode_video(path, [id_frame(i) for i in range(10)], fps=30, codec="mpeg4")
+    for kwargs in ({"fps": 0}, {"fps": 30, "from_timestamp_s": -1}, {"fps": 30, "threads": 0}):
+        with pytest.raises(ArgumentError) as info:
+            VideoReader(path, **kwargs)
+        assert isinstance(info.value, VideoError)
+    r = VideoReader(path, fps=30)
+    with pytest.raises(ArgumentError, match="index 10 is out of range"):
+        r.read([10])
+    with pytest.raises(ArgumentError, match="1-D sequence of integers"):
+        r.read(np.array([0.5]))
+    # content errors stay VideoError only
+    with pytest.raises(VideoError) as info:
+        VideoReader(path, fps=30, from_timestamp_s=5.0, to_timestamp_s=6.0)
+    assert not isinstance(info.value, ArgumentError)

@@ -219,3 +219,27 @@ def test_gop_sets_keyframe_interval(tmp_path: Path) -> None:
             s = c.streams.video[0]
             keys = [int(p.pts) // 512 for p in c.demux(s) if p.size and p.is_keyframe]
         assert keys == list(range(0, 20, gop))
+
+
+def test_bad_arguments_are_argument_errors(tmp_path: Path) -> None:
+    from openh_kin.errors import ArgumentError
+
+    out = tmp_path / "v.mp4"
+    for kwargs, message in [
+        ({"width": -64}, "width must be a positive integer, got -64"),
+        ({"height": 0}, "height must be a positive integer, got 0"),
+        ({"fps": 0}, "fps must be a positive finite number"),
+        ({"gop": 0}, "gop must be a positive integer"),
+        ({"threads": 0}, "threads must be a positive integer or None"),
+        ({"codec": "prores"}, "unsupported video codec 'prores'"),
+        ({"pix_fmt": "nope"}, "unknown pixel format 'nope'"),
+    ]:
+        args = {"fps": 30, "width": W, "height": H, **kwargs}
+        with pytest.raises(ArgumentError, match=message) as info:
+            VideoWriter(out, **args)
+        assert isinstance(info.value, VideoError)  # the class it had before
+    with pytest.raises(ArgumentError, match="no input videos"):
+        concat_videos([], out, fps=30)
+    with pytest.raises(ArgumentError, match="no frames given"):
+        encode_video(out, [], fps=30)
+    assert list(tmp_path.iterdir()) == []
