@@ -20,20 +20,10 @@ import os
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import (
-    BaseModel,
-    ConfigDict,
-    Field,
-    Strict,
-    StrictInt,
-    StrictStr,
-    field_validator,
-    model_validator,
-)
 
 from openh_kin.episode import ARMS
 from openh_kin.errors import DatasetNotFoundError, FormatError
@@ -228,15 +218,17 @@ class ArmMap:
                 another schema or a newer version; the message names ``where``, the field
                 (e.g. ``psm1.quaternion.order``) and the value found.
         """
+        from openh_kin.io._arm_map_model import ArmMapModel  # pydantic, imported when used
+
         if isinstance(obj, Mapping) and "schema" in obj:
             ARM_MAP_SCHEMA.check(obj.get("schema"), obj.get("schema_version"), where=where)
         try:
-            model = validate_model(_ArmMapModel, obj, where=where)
+            model = validate_model(ArmMapModel, obj, where=where)
         except FormatError as exc:
             raise FormatError(f"{exc}; {ARM_MAP_FORMAT_HINT}") from None
         arms = {}
         for arm in ARMS:
-            spec: _ArmModel = getattr(model, arm)
+            spec = model.psm1 if arm == "psm1" else model.psm2
             order = spec.quaternion.order
             if order is None:
                 raise FormatError(
@@ -306,72 +298,3 @@ class ArmMap:
                             f"{leaf}: arm map {arm}.{fname} uses element {e} of {col!r}, which "
                             f"has {spec.size} elements"
                         )
-
-
-_Element = Annotated[StrictInt, Field(ge=0)]
-"""An element number of a vector column (an int, not a bool or float)."""
-
-
-class _FieldModel(BaseModel):
-    """One field of the arm-map JSON (exactly one of column+index, columns, elements)."""
-
-    model_config = ConfigDict(extra="ignore", frozen=True)
-
-    column: StrictStr | None = None
-    index: list[_Element] | None = None
-    columns: list[StrictStr] | None = None
-    elements: list[tuple[StrictStr, int | None]] | None = None
-    scale: Annotated[float, Strict(), Field(allow_inf_nan=False)] = 1.0
-    order: StrictStr | None = None
-
-    @field_validator("index", mode="before")
-    @classmethod
-    def _one_index(cls, value: Any) -> Any:
-        return [value] if isinstance(value, int) and not isinstance(value, bool) else value
-
-    @model_validator(mode="after")
-    def _one_form(self) -> _FieldModel:
-        given = [
-            name
-            for name, present in (
-                ("column+index", self.column is not None),
-                ("columns", self.columns is not None),
-                ("elements", self.elements is not None),
-            )
-            if present
-        ]
-        if len(given) != 1:
-            raise ValueError(
-                "give exactly one of column+index, columns, or elements"
-                + (f" (found {' and '.join(given)})" if given else "")
-            )
-        if self.column is not None and self.index is None:
-            raise ValueError("column needs index: a list of element numbers")
-        return self
-
-    def to_ref(self) -> FieldRef:
-        """The :class:`FieldRef` this field describes."""
-        elements: list[tuple[str, int | None]]
-        if self.column is not None:
-            elements = [(self.column, int(i)) for i in self.index or []]
-        elif self.columns is not None:
-            elements = [(c, None) for c in self.columns]
-        else:
-            elements = [(c, None if e is None else int(e)) for c, e in self.elements or []]
-        return FieldRef(tuple(elements), float(self.scale))
-
-
-class _ArmModel(BaseModel):
-    model_config = ConfigDict(extra="ignore", frozen=True)
-
-    position: _FieldModel
-    quaternion: _FieldModel
-    jaw: _FieldModel
-
-
-class _ArmMapModel(BaseModel):
-    model_config = ConfigDict(extra="ignore", frozen=True)
-
-    psm1: _ArmModel
-    psm2: _ArmModel
-    source: StrictStr = "override"
