@@ -1,23 +1,34 @@
-"""Benchmark LeafReader against bare pyarrow (and lerobot when importable); check memory is flat.
+"""Benchmark LeafReader against the strongest bare-pyarrow and lerobot paths; check memory is flat.
 
 Writes synthetic state-only leaves with LeafWriter into a temporary folder:
 
 * a leaf of ``--episodes`` (default 200) episodes of ``--frames`` (default 300) frames, in v2.1
-  and v3.0, and times whole-episode state reads: ``LeafReader.read_columns`` and
-  ``LeafReader.read_episode`` against a bare ``pyarrow.parquet.read_table`` of the same columns
-  converted to numpy (v3.0: ``read_table(..., filters=[("episode_index", "==", i)])``), best of
-  ``--repeat`` passes, all in one run, with the ratio (target: LeafReader >= 0.5x bare);
-* when ``import lerobot`` works: the same frames through ``LeRobotDataset[i]`` (target: 20x);
+  and v3.0, and times whole-episode state reads, ``LeafReader.read_columns`` and
+  ``LeafReader.read_episode``, against bare pyarrow reading the same columns into numpy, best
+  of ``--repeat`` passes, all passes interleaved, with the ratio to the *fastest* bare path
+  (target: LeafReader >= 0.5x). Bare paths: v2.1 (one file per episode) ``read_table`` and
+  ``ParquetFile(memory_map=True).read`` per file; v3.0 (one file, one row group per episode)
+  the file opened once with ``ParquetFile(memory_map=True)`` and ``read_row_group`` of the
+  episode's row groups (found once from the footer, as LeafReader finds them at open), and
+  for reference ``read_table(..., filters=[("episode_index", "==", i)])``, which reopens and
+  scans the file per episode;
+* when ``import lerobot`` works (run it in a lerobot venv): the same episodes through
+  lerobot's own table, the ``LeRobotDataset.hf_dataset`` slice of each episode's rows over the
+  state column (the fastest of its ``numpy`` and ``arrow`` formats), and, for reference, the
+  per-frame ``dataset[i]`` a training loop would call;
 * a 1,000-episode leaf (``--memory-episodes``), iterated with ``for ep in LeafReader(...)``
   while tracemalloc, pyarrow's memory pool and RSS are sampled every 100 episodes.
 
-Run: ``python tools/bench_io.py`` (``--quick`` for a smaller smoke run).
+The load average (``os.getloadavg``) is printed before and after. Run from the repository root
+(``PYTHONPATH=. python tools/bench_io.py``, so the checkout's ``openh_kin`` is measured;
+``--quick`` for a smaller smoke run).
 """
 
 from __future__ import annotations
 
 import argparse
 import gc
+import os
 import resource
 import sys
 import tempfile
@@ -101,31 +112,58 @@ def best_rates(fns: list[Callable[[int], Any]], n: int, repeat: int) -> list[flo
     return [n / b for b in best]
 
 
-def bare_reader(leaf: Path, version: str, columns: list[str]) -> Callable[[int], Any]:
+def bare_readers(leaf: Path, version: str, columns: list[str]) -> dict[str, Callable[[int], Any]]:
+    """The bare pyarrow ways to read one episode's ``columns`` into numpy, by name."""
     if version == "v2.1":
 
-        def read(i: int) -> Any:
-            p = leaf / f"data/chunk-000/episode_{i:06d}.parquet"
-            return to_numpy(pq.read_table(p, columns=columns))
+        def path(i: int) -> Path:
+            return leaf / f"data/chunk-000/episode_{i:06d}.parquet"
 
-        return read
+        def read_table(i: int) -> Any:
+            return to_numpy(pq.read_table(path(i), columns=columns))
+
+        def parquet_file(i: int) -> Any:
+            return to_numpy(pq.ParquetFile(path(i), memory_map=True).read(columns=columns))
+
+        return {"read_table": read_table, "ParquetFile(memory_map).read": parquet_file}
     data = leaf / "data/chunk-000/file-000.parquet"
+    pf = pq.ParquetFile(data, memory_map=True)  # opened once, like LeafReader's file cache
+    groups = episode_row_groups(pf)
 
-    def read_v3(i: int) -> Any:
+    def row_groups(i: int) -> Any:
+        g = groups[i]
+        tbl = pf.read_row_group(g[0], columns=columns) if len(g) == 1 else None
+        if tbl is None:
+            tbl = pf.read_row_groups(g, columns=columns)
+        return to_numpy(tbl)
+
+    def filtered(i: int) -> Any:
         return to_numpy(pq.read_table(data, columns=columns, filters=[("episode_index", "==", i)]))
 
-    return read_v3
+    return {"open once, read_row_group": row_groups, "read_table + filter (reference)": filtered}
+
+
+def episode_row_groups(pf: pq.ParquetFile) -> dict[int, list[int]]:
+    """``episode_index -> row groups`` from the footer's ``episode_index`` statistics."""
+    md = pf.metadata
+    col = md.schema.to_arrow_schema().names.index("episode_index")
+    out: dict[int, list[int]] = {}
+    for g in range(md.num_row_groups):
+        st = md.row_group(g).column(col).statistics
+        for e in range(int(st.min), int(st.max) + 1):
+            out.setdefault(e, []).append(g)
+    return out
 
 
 def bench_versions(tmp: Path, n_eps: int, n_frames: int, repeat: int) -> dict[str, Path]:
     leaves = {}
     print(
         f"\n== whole-episode state reads: {n_eps} episodes x {n_frames} frames, states only, "
-        f"best of {repeat} =="
+        f"best of {repeat}; ratio against the fastest bare path =="
     )
     header = (
-        f"{'version':8}{'access':34}{'LeafReader ep/s':>16}{'bare pyarrow ep/s':>19}"
-        f"{'ratio':>8}  target"
+        f"{'version':8}{'access':28}{'LeafReader ep/s':>16}{'fastest bare ep/s':>19}"
+        f"{'ratio':>8}  target   fastest bare path (all bare paths, ep/s)"
     )
     print(header)
     for version in ("v2.1", "v3.0"):
@@ -133,60 +171,90 @@ def bench_versions(tmp: Path, n_eps: int, n_frames: int, repeat: int) -> dict[st
         dt = write_leaf(leaf, n_eps, n_frames, version)
         leaves[version] = leaf
         r = LeafReader(leaf)
-        # sanity: both paths give the same numbers
+        # sanity: every path gives the same numbers
         ours = r.read_columns(3, [STATE])[STATE]
-        theirs = bare_reader(leaf, version, [STATE])(3)[STATE]
-        if not np.array_equal(ours, theirs):
-            raise SystemExit(f"{version}: LeafReader and pyarrow disagree on episode 3")
+        for name, fn in bare_readers(leaf, version, [STATE]).items():
+            if not np.array_equal(ours, fn(3)[STATE]):
+                raise SystemExit(f"{version}: LeafReader and {name} disagree on episode 3")
         rows = [
             (
-                "read_columns([observation.state])",
+                "read_columns([state])",
                 lambda i, r=r: r.read_columns(i, [STATE]),
-                bare_reader(leaf, version, [STATE]),
+                bare_readers(leaf, version, [STATE]),
             ),
             (
                 "read_episode (-> Episode)",
                 lambda i, r=r: r.read_episode(i),
-                bare_reader(leaf, version, EPISODE_COLUMNS),
+                bare_readers(leaf, version, EPISODE_COLUMNS),
             ),
         ]
-        for name, ours_fn, bare_fn in rows:
-            a, b = best_rates([ours_fn, bare_fn], n_eps, repeat)
-            print(f"{version:8}{name:34}{a:16.0f}{b:19.0f}{a / b:8.2f}  >= 0.5")
+        for name, ours_fn, bare in rows:
+            rates = best_rates([ours_fn, *bare.values()], n_eps, repeat)
+            a, bare_rates = rates[0], dict(zip(bare, rates[1:], strict=True))
+            best = max(bare_rates, key=bare_rates.__getitem__)
+            b = bare_rates[best]
+            others = ", ".join(f"{k} {v:.0f}" for k, v in bare_rates.items())
+            print(f"{version:8}{name:28}{a:16.0f}{b:19.0f}{a / b:8.2f}  >= 0.5   {best} ({others})")
         print(f"{'':8}(leaf written by LeafWriter in {dt:.2f} s, {n_eps / dt:.0f} episodes/s)")
     return leaves
 
 
 def bench_lerobot(leaves: dict[str, Path], n_eps: int, repeat: int) -> None:
-    print("\n== LeafReader vs lerobot LeRobotDataset (same frames) ==")
+    print("\n== LeafReader vs lerobot's own table (same episodes, state column) ==")
+    import logging
+
+    # the leaves hold no video: torchcodec's loading report is noise here
+    logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)
     try:
         import lerobot
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
     except Exception as exc:  # lerobot absent or broken in this environment
-        print(f"lerobot not importable here ({type(exc).__name__}: {exc}); skipped")
+        print(f"lerobot not importable here ({type(exc).__name__}: {exc}); not measured")
         return
     version = getattr(lerobot, "__version__", "?")
     fmt = "v2.1" if version.startswith("0.3") else "v3.0"
     leaf = leaves[fmt]
+    t0 = time.perf_counter()
     ds = LeRobotDataset(repo_id=f"bench/{fmt}", root=leaf)
+    t_ds = time.perf_counter() - t0
+    t0 = time.perf_counter()
     r = LeafReader(leaf)
-    n = min(n_eps, 20)
-    bounds = [(m.row_range, m.length) for m in r.episodes]
-    starts = np.cumsum([0] + [b[1] for b in bounds])
+    t_r = time.perf_counter() - t0
+    starts = np.cumsum([0] + [m.length for m in r.episodes])  # rows of each episode, found once
+    as_numpy = ds.hf_dataset.with_format("numpy", columns=[STATE])
+    as_arrow = ds.hf_dataset.with_format("arrow", columns=[STATE])
 
-    def via_lerobot(i: int) -> np.ndarray:
+    def hf_numpy(i: int) -> np.ndarray:
+        return np.asarray(as_numpy[int(starts[i]) : int(starts[i + 1])][STATE])
+
+    def hf_arrow(i: int) -> np.ndarray:
+        return to_numpy(as_arrow[int(starts[i]) : int(starts[i + 1])])[STATE]
+
+    def per_frame(i: int) -> np.ndarray:
         return np.stack([ds[int(k)][STATE].numpy() for k in range(starts[i], starts[i + 1])])
 
     ours = r.read_columns(1, [STATE])[STATE]
-    if not np.array_equal(via_lerobot(1), ours):
-        raise SystemExit("lerobot and LeafReader disagree on episode 1")
-    a = best_rate(lambda i: r.read_columns(i, [STATE]), n, repeat)
-    b = best_rate(via_lerobot, n, 1)
-    print(f"lerobot {version} reading {fmt}: {n} episodes")
-    print(f"{'access':44}{'episodes/s':>12}")
-    print(f"{'LeafReader.read_columns([observation.state])':44}{a:12.1f}")
-    print(f"{'LeRobotDataset[i] for every frame':44}{b:12.1f}")
-    print(f"ratio LeafReader / lerobot: {a / b:.1f}x  (target >= 20x)")
+    for name, fn in (("numpy", hf_numpy), ("arrow", hf_arrow), ("per frame", per_frame)):
+        if not np.array_equal(fn(1), ours):
+            raise SystemExit(f"lerobot ({name}) and LeafReader disagree on episode 1")
+    n = min(n_eps, 200)
+    a, b_np, b_ar = best_rates(
+        [lambda i: r.read_columns(i, [STATE]), hf_numpy, hf_arrow], n, repeat
+    )
+    n_frame = min(n_eps, 10)
+    c = best_rate(per_frame, n_frame, 1)
+    b = max(b_np, b_ar)
+    print(f"lerobot {version} reading {fmt}: {n} episodes ({n_frame} per frame)")
+    print(f"{'access':52}{'episodes/s':>12}")
+    print(f"{'LeafReader.read_columns([observation.state])':52}{a:12.1f}")
+    print(f"{'hf_dataset[start:stop] (numpy format)':52}{b_np:12.1f}")
+    print(f"{'hf_dataset[start:stop] (arrow format, to numpy)':52}{b_ar:12.1f}")
+    print(f"{'LeRobotDataset[i] for every frame (reference)':52}{c:12.1f}")
+    print(f"ratio LeafReader / fastest hf_dataset slice: {a / b:.2f}x")
+    print(
+        f"opening the leaf: LeRobotDataset {t_ds:.2f} s (its first load builds the datasets "
+        f"Arrow cache), LeafReader {t_r:.3f} s"
+    )
 
 
 def rss_mib() -> tuple[float, float, float]:
@@ -250,12 +318,20 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.quick:
         args.episodes, args.memory_episodes, args.repeat = 40, 200, 1
+    import openh_kin
+
     print(f"python {sys.version.split()[0]}, pyarrow {pa.__version__}, numpy {np.__version__}")
+    print(f"openh_kin from {Path(openh_kin.__file__).parent}")
+    print("load average (1, 5, 15 min) at start: {:.2f} {:.2f} {:.2f}".format(*os.getloadavg()))
     with tempfile.TemporaryDirectory(prefix="bench_io_") as d:
         tmp = Path(d)
+        # lerobot's datasets cache goes to the temporary folder too: the run leaves nothing
+        os.environ.setdefault("HF_DATASETS_CACHE", str(tmp / "hf_datasets_cache"))
+        os.environ.setdefault("HF_HUB_OFFLINE", "1")
         leaves = bench_versions(tmp, args.episodes, args.frames, args.repeat)
         bench_lerobot(leaves, args.episodes, args.repeat)
         bench_memory(tmp, args.memory_episodes, args.memory_frames)
+    print("load average (1, 5, 15 min) at end: {:.2f} {:.2f} {:.2f}".format(*os.getloadavg()))
     return 0
 
 
