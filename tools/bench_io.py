@@ -19,7 +19,9 @@ Writes synthetic state-only leaves with LeafWriter into a temporary folder:
 * a 1,000-episode leaf (``--memory-episodes``), iterated with ``for ep in LeafReader(...)``
   while tracemalloc, pyarrow's memory pool and RSS are sampled every 100 episodes.
 
-The load average (``os.getloadavg``) is printed before and after. Run from the repository root
+The load average (``os.getloadavg``) is printed before and after; ``--clock cpu`` times the rates
+by the process's CPU time instead of wall time, which other jobs on a shared machine disturb
+less. Run from the repository root
 (``PYTHONPATH=. python tools/bench_io.py``, so the checkout's ``openh_kin`` is measured;
 ``--quick`` for a smaller smoke run).
 """
@@ -100,15 +102,20 @@ def best_rate(fn: Callable[[int], Any], n: int, repeat: int) -> float:
     return best_rates([fn], n, repeat)[0]
 
 
+CLOCK: Callable[[], float] = time.perf_counter
+"""The timer of the rate measurements: wall time, or this process's CPU time (``--clock cpu``:
+all its threads, not counting time other jobs hold the cores; for shared, loaded machines)."""
+
+
 def best_rates(fns: list[Callable[[int], Any]], n: int, repeat: int) -> list[float]:
     """Like :func:`best_rate` for several functions, passes interleaved (same machine load)."""
     best = [float("inf")] * len(fns)
     for _ in range(repeat):
         for k, fn in enumerate(fns):
-            t0 = time.perf_counter()
+            t0 = CLOCK()
             for i in range(n):
                 fn(i)
-            best[k] = min(best[k], time.perf_counter() - t0)
+            best[k] = min(best[k], CLOCK() - t0)
     return [n / b for b in best]
 
 
@@ -315,7 +322,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--memory-frames", type=int, default=240)
     p.add_argument("--repeat", type=int, default=5)
     p.add_argument("--quick", action="store_true", help="40 episodes, 200 for memory")
+    p.add_argument(
+        "--clock",
+        choices=("wall", "cpu"),
+        default="wall",
+        help="time the rates by wall time or by this process's CPU time (shared machines)",
+    )
     args = p.parse_args(argv)
+    global CLOCK
+    CLOCK = time.process_time if args.clock == "cpu" else time.perf_counter
     if args.quick:
         args.episodes, args.memory_episodes, args.repeat = 40, 200, 1
     import openh_kin
@@ -323,6 +338,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"python {sys.version.split()[0]}, pyarrow {pa.__version__}, numpy {np.__version__}")
     print(f"openh_kin from {Path(openh_kin.__file__).parent}")
     print("load average (1, 5, 15 min) at start: {:.2f} {:.2f} {:.2f}".format(*os.getloadavg()))
+    print(f"rates timed by {'CPU' if args.clock == 'cpu' else 'wall'} time, {os.cpu_count()} cores")
     with tempfile.TemporaryDirectory(prefix="bench_io_") as d:
         tmp = Path(d)
         # lerobot's datasets cache goes to the temporary folder too: the run leaves nothing
