@@ -6,7 +6,9 @@ the folds balance, and the split policy. The built-in cohorts live in the packag
 ``openh_kin/data/cohorts.json``: ``main``, ``cao``, ``hamlyn``, ``jhu_extra`` and
 ``sanoscience`` (paper, "Open-H evaluation cohorts", "Training and evaluation splits",
 "Additional recordings", "Rendered depth data", Table ``tab:data``). Users add their own with
-:func:`register_cohort`.
+:func:`register_cohort`. This module is the registry only: it reads definitions and never
+touches leaves. Episode manifests are :mod:`openh_kin.manifests`; the episodes of a cohort on
+disk (what the reader accepts) are :mod:`openh_kin.inventory`.
 
 Conventions (stated once here, tested in ``tests/test_cohorts.py``):
 
@@ -14,74 +16,66 @@ Conventions (stated once here, tested in ``tests/test_cohorts.py``):
   ``Surgical/``, ``Ultrasound/`` and ``Endoscopy/``; so the main cohort's first leaf is
   ``Surgical/jhu/lcsr/arcade/cholecystectomy``. A path may hold ``*`` wildcards (one path
   segment each), which expand to the leaves found under the root, sorted.
-* An episode key is ``f"{leaf}/episode_{episode_index:06d}"`` (what
-  ``LeafReader.episode_key`` returns with ``root`` given).
+* An episode key is ``f"{leaf}/episode_{episode_index:06d}"``
+  (:func:`openh_kin.episode.episode_key`; :func:`parse_episode_key` is its inverse).
 * *Source order* is the rank of an episode's ``episode_index`` among **all** episodes of its
-  leaf on disk (released, rejected or not), so narrowing by a manifest never shifts blocks.
+  leaf on disk (usable, rejected or not), so narrowing by a manifest never shifts blocks.
 * Grouping ``"episode"``: every episode is its own group (its frames and both arms stay
   together). ``"block:N"``: blocks of ``N`` consecutive source episodes of one leaf; block
   ``b`` holds source positions ``[b*N, (b+1)*N)`` and is named ``f"{leaf}/block_{b:05d}"``.
   ``"leaf"``: the whole leaf is one group.
-* An episode manifest narrows the episodes (the main cohort keeps 930 of 15,608 released
-  episodes). It is either a list of episode keys or, as written by ``openh-sync review``, the
-  retained frame intervals of each key; with intervals an episode's frame count is its retained
-  frame count. With no manifest every usable episode is used. Episodes the reader rejects, and
-  episodes without the cohort's camera video, are excluded and counted by reason.
+
+The registry file format (schema :data:`COHORTS`, ``openh_kin.cohorts`` version 2; version 1
+files used the id ``openh-kin.cohorts`` and are read unchanged) is validated by
+:class:`CohortModel`; a failure names the file, the cohort, the field, the value and the rule.
 """
 
 from __future__ import annotations
 
-import itertools
-import json
+import importlib
 import os
 import re
-from collections import Counter
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+import warnings
+from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path, PurePosixPath
-from typing import TYPE_CHECKING, Any
+from typing import Annotated, Any, Literal
 
-from openh_kin.errors import DatasetNotFoundError, FormatError, SplitError
-from openh_kin.files import dumps_json, hash_bytes
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationInfo, field_validator
+from pydantic_core import PydanticCustomError
 
-if TYPE_CHECKING:
-    from openh_kin.io.lerobot import LeafReader
-
+from openh_kin.episode import episode_key
+from openh_kin.errors import FormatError, SplitError
+from openh_kin.files import Schema, dumps_json, hash_bytes, validate_model
+from openh_kin.manifests import check_schema, decode_json, parse_episode_key, read_user_file
 
 __all__ = [
     "BALANCES",
+    "COHORTS",
     "COHORTS_SCHEMA",
     "POLICIES",
+    "SPLIT_NAMES",
     "Cohort",
-    "CohortTable",
-    "EpisodeManifest",
-    "EpisodeRow",
+    "CohortModel",
     "FitOn",
-    "LeafInventory",
     "LeafSpec",
-    "build_cohort_table",
     "episode_key",
-    "episode_table",
     "get_cohort",
-    "iter_cohort_leaves",
     "known_cohorts",
-    "load_manifest",
-    "open_leaf",
     "parse_episode_key",
     "register_cohort",
     "resolve_cohort",
-    "resolve_leaves",
-    "scan_cohort",
     "unregister_cohort",
 ]
 
-COHORTS_SCHEMA = "openh-kin.cohorts"
-"""``schema`` of the registry file (built-in ``data/cohorts.json`` or a user file)."""
-
-COHORTS_SCHEMA_VERSION = 1
-MANIFEST_SCHEMA = "openh-kin.episode-manifest"
-"""Optional ``schema`` of a JSON episode manifest (other schemas are accepted by shape)."""
+COHORTS = Schema("openh_kin.cohorts", 2)
+"""Schema of the registry file (built-in ``data/cohorts.json`` or a user file)."""
+COHORTS_SCHEMA = COHORTS.id
+"""``schema`` of the registry file (the id of :data:`COHORTS`)."""
+COHORTS_SCHEMA_VERSION = COHORTS.version
+_LEGACY_COHORTS_ID = "openh-kin.cohorts"  # version 1 files
+_HEADER_KEYS = ("schema", "schema_version", "openh_kin_version", "parameters", "inputs")
 
 POLICIES: tuple[str, ...] = ("kfold", "evaluate_only", "fixed")
 """``kfold``: grouped K-fold CV; ``evaluate_only``: every episode is test data for networks
@@ -93,28 +87,39 @@ BALANCES: tuple[str, ...] = ("setting", "task", "none")
 
 SPLIT_NAMES: tuple[str, ...] = ("train", "val", "test", "trainval")
 
-_KEY_RE = re.compile(r"^(?P<leaf>.+)/episode_(?P<index>\d{6,})$")
 _GROUPING_RE = re.compile(r"^(episode|leaf|block:(?P<n>[1-9]\d*))$")
+_NAME_RE = re.compile(r"^[A-Za-z0-9_.\-]+$")
+
+_MOVED = {
+    "MANIFEST_SCHEMA": "openh_kin.manifests",
+    "EpisodeManifest": "openh_kin.manifests",
+    "load_manifest": "openh_kin.manifests",
+    "CohortTable": "openh_kin.inventory",
+    "EpisodeRow": "openh_kin.inventory",
+    "LeafInventory": "openh_kin.inventory",
+    "build_cohort_table": "openh_kin.inventory",
+    "episode_table": "openh_kin.inventory",
+    "iter_cohort_leaves": "openh_kin.inventory",
+    "open_leaf": "openh_kin.inventory",
+    "resolve_leaves": "openh_kin.inventory",
+    "scan_cohort": "openh_kin.inventory",
+}
+"""Names that lived here before the registry, manifests and inventory were split."""
 
 
-def episode_key(leaf: str, episode_index: int) -> str:
-    """The episode key ``f"{leaf}/episode_{episode_index:06d}"``."""
-    return f"{leaf}/episode_{episode_index:06d}"
-
-
-def parse_episode_key(key: str) -> tuple[str, int]:
-    """Split an episode key into ``(leaf, episode_index)``.
-
-    Raises:
-        FormatError: ``key`` does not end in ``/episode_NNNNNN``.
-    """
-    m = _KEY_RE.match(key)
-    if m is None:
-        raise FormatError(
-            f"{key!r} is not an episode key; expected '<leaf>/episode_<index:06d>', e.g. "
-            "'Surgical/jhu/lcsr/arcade/cholecystectomy/episode_000012'"
-        )
-    return m.group("leaf"), int(m.group("index"))
+def __getattr__(name: str) -> Any:
+    """Deprecated names: import them from :mod:`openh_kin.manifests` / :mod:`~.inventory`."""
+    target = _MOVED.get(name)
+    if target is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    warnings.warn(
+        f"openh_kin.cohorts.{name} moved to {target}.{name}; import it from there "
+        "(the old location goes in the next minor version)",
+        DeprecationWarning,
+        stacklevel=2,
+    )
+    # A dynamic import: the inventory sits above the registry (it imports this module).
+    return getattr(importlib.import_module(target), name)
 
 
 # --------------------------------------------------------------------------- definitions
@@ -208,6 +213,29 @@ class Cohort:
         """A copy whose episodes are narrowed by ``manifest`` (``None``: no manifest)."""
         return replace(self, episode_manifest=None if manifest is None else str(manifest))
 
+    def group_of(self, leaf: str, key: str, source_order: int) -> str:
+        """The group of an episode (``key``) of ``leaf`` at ``source_order`` in its leaf."""
+        if self.grouping == "episode":
+            return key
+        if self.grouping == "leaf":
+            return leaf
+        n = self.block_size
+        if n is None:  # unreachable for a validated definition
+            raise FormatError(f"cohort {self.name!r}: grouping {self.grouping!r} is invalid")
+        return f"{leaf}/block_{source_order // n:05d}"
+
+    def describe(self) -> list[str]:
+        """Lines for ``openh-split cohorts``: the policy, then one line per leaf."""
+        paper = self.paper.get("episodes")
+        extra = f", paper: {paper:,} episodes" if isinstance(paper, int) else ""
+        lines = [
+            f"{self.name}: {self.policy}, grouping {self.grouping}, balance {self.balance}{extra}"
+        ]
+        lines += [f"    {spec.path}  [{spec.stratum}]" for spec in self.leaves]
+        if not self.leaves:
+            lines.append("    (no leaves: give the episodes with --manifest)")
+        return lines
+
     def to_dict(self) -> dict[str, Any]:
         """The definition as stored in registry files and in splits files."""
         out: dict[str, Any] = {
@@ -250,128 +278,233 @@ class Cohort:
         Relative ``episode_manifest`` paths are resolved against ``base_dir`` when given.
 
         Raises:
-            FormatError: a field is missing or holds an unsupported value (quoted).
+            FormatError: a field is missing, unknown or holds an unsupported value; the message
+                names the source, the cohort, the field, the value and the rule.
         """
-        where = f"{source}: cohort {obj.get('name', '?')!r}"
-
-        def need(key: str, kind: type | tuple[type, ...]) -> Any:
-            if key not in obj:
-                raise FormatError(f"{where}: missing field {key!r}")
-            val = obj[key]
-            if not isinstance(val, kind) or isinstance(val, bool):
-                raise FormatError(f"{where}: field {key!r} is {val!r}, expected {kind}")
-            return val
-
-        name = need("name", str)
-        if not re.fullmatch(r"[A-Za-z0-9_.\-]+", name):
-            raise FormatError(f"{where}: name {name!r} may only use letters, digits, _ . -")
-        policy = obj.get("policy", "kfold")
-        if policy not in POLICIES:
-            raise FormatError(f"{where}: policy {policy!r} is not one of {list(POLICIES)}")
-        grouping = obj.get("grouping", "episode")
-        if not isinstance(grouping, str) or not _GROUPING_RE.match(grouping):
-            raise FormatError(
-                f"{where}: grouping {grouping!r} is not 'episode', 'leaf' or 'block:N' (N >= 1)"
+        name = obj.get("name", "?") if isinstance(obj, Mapping) else "?"
+        m = validate_model(CohortModel, obj, where=f"{source}: cohort {name!r}")
+        manifest = m.episode_manifest
+        if manifest is not None and base_dir is not None and not Path(manifest).is_absolute():
+            manifest = str(base_dir / manifest)
+        leaves = tuple(
+            LeafSpec(
+                path=lf.path,
+                stratum=lf.stratum if lf.stratum is not None else PurePosixPath(lf.path).name,
+                camera_key=lf.camera_key if "camera_key" in lf.model_fields_set else m.camera_key,
             )
-        balance = obj.get("balance", "none")
-        if balance not in BALANCES:
-            raise FormatError(f"{where}: balance {balance!r} is not one of {list(BALANCES)}")
-        camera = obj.get("camera_key")
-        if camera is not None and not isinstance(camera, str):
-            raise FormatError(f"{where}: camera_key {camera!r} is not a string or null")
-        raw_leaves = obj.get("leaves", [])
-        if not isinstance(raw_leaves, list):
-            raise FormatError(f"{where}: leaves is {raw_leaves!r}, expected a list")
-        leaves: list[LeafSpec] = []
-        for item in raw_leaves:
-            if isinstance(item, str):
-                item = {"path": item}
-            if not isinstance(item, Mapping) or not isinstance(item.get("path"), str):
-                raise FormatError(f"{where}: leaf entry {item!r} needs a string 'path'")
-            path = item["path"].rstrip("/")
-            pp = PurePosixPath(path)
-            if not path or pp.is_absolute() or ".." in pp.parts or "\\" in path:
-                raise FormatError(
-                    f"{where}: leaf path {item['path']!r} must be a relative POSIX path under "
-                    "the Open-H root, e.g. 'Surgical/jhu/lcsr/arcade/cholecystectomy'"
-                )
-            stratum = item.get("stratum", pp.name)
-            if not isinstance(stratum, str) or not stratum:
-                raise FormatError(f"{where}: leaf {path!r} has stratum {stratum!r}")
-            leaf_cam = item.get("camera_key", camera)
-            if leaf_cam is not None and not isinstance(leaf_cam, str):
-                raise FormatError(f"{where}: leaf {path!r} camera_key {leaf_cam!r} is invalid")
-            leaves.append(LeafSpec(path=path, stratum=stratum, camera_key=leaf_cam))
-        if len({s.path for s in leaves}) != len(leaves):
-            raise FormatError(f"{where}: a leaf path is listed twice")
-        manifest = obj.get("episode_manifest")
-        if manifest is not None:
-            if not isinstance(manifest, str):
-                raise FormatError(f"{where}: episode_manifest {manifest!r} is not a path")
-            if base_dir is not None and not Path(manifest).is_absolute():
-                manifest = str(base_dir / manifest)
-        n_folds = obj.get("n_folds", 3)
-        val_every = obj.get("val_every", 5)
-        for key, val in (("n_folds", n_folds), ("val_every", val_every)):
-            if not isinstance(val, int) or isinstance(val, bool) or val < 2:
-                raise FormatError(f"{where}: {key} is {val!r}, expected an integer >= 2")
-        fit_on = None
-        if policy == "evaluate_only":
-            raw = obj.get("fit_on")
-            if not isinstance(raw, Mapping):
-                raise FormatError(
-                    f"{where}: an evaluate_only cohort needs fit_on "
-                    '{"cohort": ..., "fold": ..., "split": ...}'
-                )
-            fold = raw.get("fold")
-            if (
-                not isinstance(raw.get("cohort"), str)
-                or not isinstance(fold, int)
-                or isinstance(fold, bool)
-                or fold < 1
-                or raw.get("split") not in SPLIT_NAMES
-            ):
-                raise FormatError(f"{where}: fit_on {dict(raw)!r} is invalid")
-            fit_on = FitOn(cohort=raw["cohort"], fold=fold, split=raw["split"])
-        partition = None
-        if policy == "fixed":
-            raw = obj.get("partition")
-            if (
-                not isinstance(raw, Mapping)
-                or set(raw) != {"train", "val", "test"}
-                or not all(isinstance(v, int) and not isinstance(v, bool) for v in raw.values())
-                or min(raw.values()) < 0
-                or raw["train"] < 1
-                or raw["test"] < 1
-            ):
-                raise FormatError(
-                    f"{where}: a fixed cohort needs partition "
-                    '{"train": n >= 1, "val": n >= 0, "test": n >= 1}, found ' + repr(raw)
-                )
-            partition = tuple((k, int(raw[k])) for k in ("train", "val", "test"))
-        default_stratum = obj.get("default_stratum")
-        if default_stratum is not None and not isinstance(default_stratum, str):
-            raise FormatError(f"{where}: default_stratum {default_stratum!r} is not a string")
-        if not leaves and manifest is None and policy != "evaluate_only":
-            raise FormatError(f"{where}: lists no leaves and no episode_manifest")
-        paper = obj.get("paper", {})
+            for lf in m.leaves
+        )
         return cls(
-            name=name,
-            leaves=tuple(leaves),
-            grouping=grouping,
-            balance=balance,
+            name=m.name,
+            leaves=leaves,
+            grouping=m.grouping,
+            balance=m.balance,
             episode_manifest=manifest,
-            policy=policy,
-            n_folds=n_folds,
-            val_every=val_every,
-            camera_key=camera,
-            description=str(obj.get("description", "")),
-            fit_on=fit_on,
-            partition=partition,
-            default_stratum=default_stratum,
-            paper=dict(paper) if isinstance(paper, Mapping) else {},
+            policy=m.policy,
+            n_folds=m.n_folds,
+            val_every=m.val_every,
+            camera_key=m.camera_key,
+            description=m.description,
+            fit_on=(
+                FitOn(m.fit_on.cohort, m.fit_on.fold, m.fit_on.split)
+                if m.fit_on is not None and m.policy == "evaluate_only"
+                else None
+            ),
+            partition=(
+                (("train", m.partition.train), ("val", m.partition.val), ("test", m.partition.test))
+                if m.partition is not None and m.policy == "fixed"
+                else None
+            ),
+            default_stratum=m.default_stratum,
+            paper=dict(m.paper),
             source=source,
         )
+
+
+# --------------------------------------------------------------------------- the file model
+
+
+def _custom(kind: str, template: str, **ctx: Any) -> PydanticCustomError:
+    return PydanticCustomError(kind, template, {k: repr(v) for k, v in ctx.items()})
+
+
+def _choice(name: str, choices: tuple[str, ...]) -> Any:
+    def check(value: Any) -> str:
+        if not isinstance(value, str) or value not in choices:
+            raise _custom(name, name + " {value} is not one of " + str(list(choices)), value=value)
+        return value
+
+    return BeforeValidator(check)
+
+
+def _int_at_least(name: str, low: int) -> Any:
+    def check(value: Any) -> int:
+        if not isinstance(value, int) or isinstance(value, bool) or value < low:
+            raise _custom(
+                name, name + " is {value}, expected an integer >= " + str(low), value=value
+            )
+        return value
+
+    return BeforeValidator(check)
+
+
+def _grouping(value: Any) -> str:
+    if not isinstance(value, str) or not _GROUPING_RE.match(value):
+        raise _custom(
+            "grouping",
+            "grouping {value} is not 'episode', 'leaf' or 'block:N' (N >= 1)",
+            value=value,
+        )
+    return value
+
+
+def _leaf_entry(value: Any) -> Any:
+    if isinstance(value, str):
+        return {"path": value}
+    if not isinstance(value, Mapping) or not isinstance(value.get("path"), str):
+        raise _custom("leaf", "leaf entry {value} needs a string 'path'", value=value)
+    return value
+
+
+class LeafModel(BaseModel):
+    """One entry of ``leaves``: a path, its stratum (default: the folder name), its camera.
+
+    A ``camera_key`` left out inherits the cohort's; ``null`` means no video.
+    """
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+    path: str
+    stratum: str | None = None
+    camera_key: str | None = None
+
+    @field_validator("path")
+    @classmethod
+    def _relative(cls, value: str) -> str:
+        path = value.rstrip("/")
+        pp = PurePosixPath(path)
+        if not path or pp.is_absolute() or ".." in pp.parts or "\\" in path:
+            raise _custom(
+                "leaf_path",
+                "leaf path {value} must be a relative POSIX path under the Open-H root, e.g. "
+                "'Surgical/jhu/lcsr/arcade/cholecystectomy'",
+                value=value,
+            )
+        return path
+
+    @field_validator("stratum")
+    @classmethod
+    def _nonempty(cls, value: str | None) -> str | None:
+        if value is not None and not value:
+            raise _custom(
+                "stratum", "a leaf's stratum must not be empty, found {value}", value=value
+            )
+        return value
+
+
+class FitOnModel(BaseModel):
+    """``fit_on`` of an ``evaluate_only`` cohort."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+    cohort: str
+    fold: int = Field(ge=1)
+    split: Literal["train", "val", "test", "trainval"]
+
+
+class PartitionModel(BaseModel):
+    """``partition`` of a ``fixed`` cohort: group counts."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+    train: int = Field(ge=1)
+    val: int = Field(ge=0)
+    test: int = Field(ge=1)
+
+
+_FIT_ON_HELP = '{"cohort": ..., "fold": ..., "split": ...}'
+_PARTITION_HELP = '{"train": n >= 1, "val": n >= 0, "test": n >= 1}'
+
+
+class CohortModel(BaseModel):
+    """One cohort object of a registry file, validated (fields as in :class:`Cohort`).
+
+    Unknown fields are errors (a misspelt ``val_every`` must not be ignored). Fields are
+    validated in this order, so the rules that involve ``policy`` see it.
+    """
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+    name: str
+    description: str = ""
+    policy: Annotated[str, _choice("policy", POLICIES)] = "kfold"
+    grouping: Annotated[str, BeforeValidator(_grouping)] = "episode"
+    balance: Annotated[str, _choice("balance", BALANCES)] = "none"
+    camera_key: str | None = None
+    episode_manifest: str | None = None
+    leaves: list[Annotated[LeafModel, BeforeValidator(_leaf_entry)]] = Field(
+        default_factory=list, validate_default=True
+    )
+    n_folds: Annotated[int, _int_at_least("n_folds", 2)] = 3
+    val_every: Annotated[int, _int_at_least("val_every", 2)] = 5
+    fit_on: FitOnModel | None = Field(default=None, validate_default=True)
+    partition: PartitionModel | None = Field(default=None, validate_default=True)
+    default_stratum: str | None = None
+    paper: dict[str, Any] = Field(default_factory=dict)
+
+    @field_validator("name")
+    @classmethod
+    def _name(cls, value: str) -> str:
+        if not _NAME_RE.match(value):
+            raise _custom("name", "name {value} may only use letters, digits, _ . -", value=value)
+        return value
+
+    @field_validator("leaves")
+    @classmethod
+    def _leaves(cls, value: list[LeafModel], info: ValidationInfo) -> list[LeafModel]:
+        paths = [lf.path for lf in value]
+        twice = sorted({p for p in paths if paths.count(p) > 1})
+        if twice:
+            raise _custom("leaves", "a leaf path is listed twice: {paths}", paths=twice)
+        policy = info.data.get("policy", "kfold")
+        if not value and info.data.get("episode_manifest") is None and policy != "evaluate_only":
+            raise _custom(
+                "leaves",
+                "lists no leaves and no episode_manifest; a {policy} cohort needs one of them",
+                policy=policy,
+            )
+        return value
+
+    @field_validator("fit_on")
+    @classmethod
+    def _fit_on(cls, value: FitOnModel | None, info: ValidationInfo) -> FitOnModel | None:
+        if value is None and info.data.get("policy") == "evaluate_only":
+            raise _custom("fit_on", "an evaluate_only cohort needs fit_on " + _FIT_ON_HELP)
+        return value
+
+    @field_validator("partition")
+    @classmethod
+    def _partition(
+        cls, value: PartitionModel | None, info: ValidationInfo
+    ) -> PartitionModel | None:
+        if value is None and info.data.get("policy") == "fixed":
+            raise _custom("partition", "a fixed cohort needs partition " + _PARTITION_HELP)
+        return value
+
+
+def _named_items(value: Any) -> Any:
+    if isinstance(value, Mapping):
+        return [{"name": k, **v} if isinstance(v, Mapping) else v for k, v in value.items()]
+    return value
+
+
+class RegistryModel(BaseModel):
+    """A registry file: the provenance header and ``cohorts`` (a list, or ``name -> object``)."""
+
+    model_config = ConfigDict(extra="forbid", populate_by_name=True)
+    schema_id: str | None = Field(default=None, alias="schema")
+    schema_version: int | None = None
+    openh_kin_version: str | None = None
+    parameters: dict[str, Any] | None = None
+    inputs: dict[str, Any] | None = None
+    notes: str | None = None
+    cohorts: Annotated[list[dict[str, Any]], BeforeValidator(_named_items)]
 
 
 # --------------------------------------------------------------------------- registry
@@ -383,24 +516,22 @@ _USER: dict[str, Cohort] = {}
 def _builtin() -> dict[str, Cohort]:
     global _BUILTIN
     if _BUILTIN is None:
-        text = resources.files("openh_kin").joinpath("data/cohorts.json").read_text("utf-8")
-        _BUILTIN = {c.name: c for c in _parse_registry(json.loads(text), "builtin", None)}
+        text = resources.files("openh_kin").joinpath("data/cohorts.json").read_bytes()
+        obj = decode_json(text, what="cohort registry", path="openh_kin/data/cohorts.json")
+        _BUILTIN = {c.name: c for c in _parse_registry(obj, "builtin", None)}
     return _BUILTIN
 
 
 def _parse_registry(obj: Any, source: str, base_dir: Path | None) -> list[Cohort]:
-    if isinstance(obj, Mapping) and "cohorts" in obj:
-        if obj.get("schema", COHORTS_SCHEMA) != COHORTS_SCHEMA:
-            raise FormatError(f"{source}: schema {obj.get('schema')!r}, expected {COHORTS_SCHEMA}")
-        items = obj["cohorts"]
-        if isinstance(items, Mapping):
-            items = [{"name": k, **v} for k, v in items.items()]
-        if not isinstance(items, list):
-            raise FormatError(f"{source}: 'cohorts' must be a list of cohort objects")
-    elif isinstance(obj, Mapping):
-        items = [obj]
-    else:
+    """The cohorts of a registry object, or of a single cohort object."""
+    if not isinstance(obj, Mapping):
         raise FormatError(f"{source}: expected a cohort object, found {type(obj).__name__}")
+    if "schema" in obj:
+        check_schema(COHORTS, obj, where=source, legacy_id=_LEGACY_COHORTS_ID)
+    if "cohorts" in obj:
+        items: list[Any] = validate_model(RegistryModel, obj, where=source).cohorts
+    else:
+        items = [{k: v for k, v in obj.items() if k not in _HEADER_KEYS}]
     out = [Cohort.from_dict(it, source=source, base_dir=base_dir) for it in items]
     names = [c.name for c in out]
     if len(set(names)) != len(names):
@@ -430,17 +561,18 @@ def get_cohort(name: str) -> Cohort:
     )
 
 
-def _read_cohort_file(path: Path) -> Cohort:
-    """Parse a JSON file that defines exactly one cohort (paths relative to the file)."""
-    if not path.is_file():
-        raise DatasetNotFoundError(f"cohort file {path} does not exist")
-    try:
-        obj = json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as exc:
-        raise FormatError(f"cohort file {path} is not valid JSON: {exc}") from exc
-    parsed = _parse_registry(obj, str(path), path.resolve().parent)
+def read_cohort_file(path: str | os.PathLike[str]) -> Cohort:
+    """Parse a JSON file that defines exactly one cohort (manifest paths relative to the file).
+
+    Raises:
+        DatasetNotFoundError: no such file.
+        FormatError: unreadable, not JSON, an invalid definition, or several cohorts.
+    """
+    p = Path(path)
+    obj = decode_json(read_user_file(p, what="cohort file"), what="cohort file", path=p)
+    parsed = _parse_registry(obj, str(p), p.resolve().parent)
     if len(parsed) != 1:
-        raise FormatError(f"cohort file {path} holds {len(parsed)} cohorts, expected exactly one")
+        raise FormatError(f"cohort file {p} holds {len(parsed)} cohorts, expected exactly one")
     return parsed[0]
 
 
@@ -450,8 +582,8 @@ def register_cohort(
     """Register a user cohort from a JSON file, a mapping or a :class:`Cohort`.
 
     A file holds one cohort object (the format of one entry of ``data/cohorts.json``) or a
-    registry ``{"schema": "openh-kin.cohorts", "cohorts": [one cohort]}``. Relative
-    ``episode_manifest`` paths in a file are relative to the file's folder.
+    registry ``{"schema": "openh_kin.cohorts", "schema_version": 2, "cohorts": [one cohort]}``.
+    Relative ``episode_manifest`` paths in a file are relative to the file's folder.
 
     Args:
         source: The definition.
@@ -473,7 +605,7 @@ def register_cohort(
             raise FormatError(f"register_cohort takes one cohort, found {len(parsed)}")
         cohort = parsed[0]
     else:
-        cohort = _read_cohort_file(Path(source))
+        cohort = read_cohort_file(source)
     taken = cohort.name in _USER or cohort.name in _builtin()
     if taken and not replace:
         raise SplitError(
@@ -499,490 +631,5 @@ def resolve_cohort(cohort: str | os.PathLike[str] | Cohort) -> Cohort:
         return cohort
     text = os.fspath(cohort)
     if text.endswith(".json") or (os.sep in text and Path(text).is_file()):
-        return _read_cohort_file(Path(text))
+        return read_cohort_file(text)
     return get_cohort(text)
-
-
-# --------------------------------------------------------------------------- manifests
-
-
-@dataclass(frozen=True)
-class EpisodeManifest:
-    """Episodes kept by a cohort, optionally with retained frame intervals.
-
-    Attributes:
-        path: The file it was read from.
-        kind: ``"keys"`` (a list of episode keys) or ``"intervals"`` (retained intervals).
-        keys: The episode keys, sorted.
-        intervals: For ``"intervals"``: key -> ``((start, stop), ...)`` frame intervals, half
-            open, sorted and non-overlapping; ``None`` for ``"keys"``.
-        hash: ``sha256:`` of the file's bytes.
-    """
-
-    path: str
-    kind: str
-    keys: tuple[str, ...]
-    intervals: Mapping[str, tuple[tuple[int, int], ...]] | None
-    hash: str
-
-    def retained_frames(self, key: str) -> int | None:
-        """Frames retained for ``key`` (sum of interval lengths), ``None`` for a key list."""
-        if self.intervals is None:
-            return None
-        return sum(b - a for a, b in self.intervals[key])
-
-    def to_dict(self) -> dict[str, Any]:
-        """What a splits file records about the manifest."""
-        return {"path": self.path, "kind": self.kind, "episodes": len(self.keys), "hash": self.hash}
-
-
-def load_manifest(path: str | os.PathLike[str]) -> EpisodeManifest:
-    """Read an episode manifest.
-
-    Accepted forms:
-
-    * a text file, one episode key per line (blank lines and ``#`` comments ignored);
-    * a JSON list of episode keys;
-    * a JSON object whose ``"episodes"`` (or ``"retained"``) is a list of keys, or a mapping
-      ``key -> [[start, stop], ...]`` of retained frame intervals (half open, frame indices of
-      the episode); a key mapped to no interval is dropped.
-
-    Raises:
-        DatasetNotFoundError: the file does not exist.
-        FormatError: the content is none of the above (the offending value is quoted).
-    """
-    p = Path(path)
-    if not p.is_file():
-        raise DatasetNotFoundError(f"episode manifest {p} does not exist")
-    data = p.read_bytes()
-    digest = hash_bytes(data)
-    text = data.decode("utf-8")
-    obj: Any
-    if p.suffix.lower() == ".json" or text.lstrip().startswith(("[", "{")):
-        try:
-            obj = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise FormatError(f"episode manifest {p} is not valid JSON: {exc}") from exc
-    else:
-        obj = [ln.split("#", 1)[0].strip() for ln in text.splitlines()]
-        obj = [ln for ln in obj if ln]
-    if isinstance(obj, Mapping):
-        if "episodes" in obj:
-            obj = obj["episodes"]
-        elif "retained" in obj:
-            obj = obj["retained"]
-        else:
-            raise FormatError(
-                f"episode manifest {p}: a JSON object needs an 'episodes' (or 'retained') field"
-            )
-    intervals: dict[str, tuple[tuple[int, int], ...]] | None = None
-    if isinstance(obj, list):
-        keys = obj
-        kind = "keys"
-    elif isinstance(obj, Mapping):
-        kind = "intervals"
-        intervals = {}
-        for key, runs in obj.items():
-            if not isinstance(runs, list):
-                raise FormatError(f"episode manifest {p}: {key!r} maps to {runs!r}, not a list")
-            parsed: list[tuple[int, int]] = []
-            for run in runs:
-                ok = (
-                    isinstance(run, (list, tuple))
-                    and len(run) == 2
-                    and all(isinstance(x, int) and not isinstance(x, bool) for x in run)
-                    and 0 <= run[0] < run[1]
-                )
-                if not ok:
-                    raise FormatError(
-                        f"episode manifest {p}: interval {run!r} of {key!r} is not "
-                        "[start, stop] with 0 <= start < stop (frames, stop exclusive)"
-                    )
-                parsed.append((int(run[0]), int(run[1])))
-            parsed.sort()
-            for (_, b), (c, _) in itertools.pairwise(parsed):
-                if c < b:
-                    raise FormatError(f"episode manifest {p}: intervals of {key!r} overlap")
-            if parsed:
-                intervals[key] = tuple(parsed)
-        keys = list(intervals)
-    else:
-        raise FormatError(f"episode manifest {p}: expected a list or mapping of episode keys")
-    for key in keys:
-        if not isinstance(key, str):
-            raise FormatError(f"episode manifest {p}: {key!r} is not an episode key string")
-        parse_episode_key(key)
-    if len(set(keys)) != len(keys):
-        dup = sorted(k for k, n in Counter(keys).items() if n > 1)
-        raise FormatError(f"episode manifest {p}: keys listed twice: {dup[:5]}")
-    return EpisodeManifest(
-        path=str(p), kind=kind, keys=tuple(sorted(keys)), intervals=intervals, hash=digest
-    )
-
-
-# --------------------------------------------------------------------------- episode tables
-
-
-@dataclass(frozen=True)
-class LeafInventory:
-    """The episodes of one leaf on disk, from its metadata only (no parquet rows read).
-
-    Attributes:
-        leaf: Leaf path relative to the Open-H root (POSIX).
-        stratum: The cohort stratum of this leaf.
-        lengths: Usable episodes: ``episode_index -> n_frames``.
-        excluded: Episodes on disk that cannot be used: ``episode_index -> reason`` (a
-            reader rejection, or ``missing_video:<camera_key>``).
-    """
-
-    leaf: str
-    stratum: str
-    lengths: Mapping[int, int]
-    excluded: Mapping[int, str] = field(default_factory=dict)
-
-    def source_order(self) -> dict[int, int]:
-        """``episode_index -> rank`` among all episodes of the leaf (usable or excluded)."""
-        return {idx: pos for pos, idx in enumerate(sorted({*self.lengths, *self.excluded}))}
-
-    def digest(self) -> str:
-        """``sha256:`` over the usable ``(index, n_frames)`` and excluded ``(index, reason)``."""
-        lines = [f"{i}\t{n}" for i, n in sorted(self.lengths.items())]
-        lines += [f"{i}\tx\t{r}" for i, r in sorted(self.excluded.items())]
-        return hash_bytes(("\n".join(lines) + "\n").encode("utf-8"))
-
-    def to_dict(self) -> dict[str, Any]:
-        """What a splits file records about the leaf (compact index runs)."""
-        return {
-            "stratum": self.stratum,
-            "episodes": len(self.lengths),
-            "excluded": len(self.excluded),
-            "indices": _runs(sorted(self.lengths)),
-            "hash": self.digest(),
-        }
-
-    @classmethod
-    def from_reader(
-        cls, reader: LeafReader, *, stratum: str, camera_key: str | None
-    ) -> LeafInventory:
-        """Inventory of an open ``LeafReader`` (its episode table; no data rows read)."""
-        lengths: dict[int, int] = {}
-        excluded: dict[int, str] = {int(i): str(r) for i, r in reader.rejected.items()}
-        for meta in reader.episodes:
-            idx = int(meta.episode_index)
-            if idx in excluded:
-                continue
-            if camera_key is not None and camera_key not in meta.videos:
-                excluded[idx] = f"missing_video:{camera_key}"
-                continue
-            lengths[idx] = int(meta.length)
-        return cls(leaf=reader.leaf, stratum=stratum, lengths=lengths, excluded=excluded)
-
-
-def _runs(indices: Sequence[int]) -> list[list[int]]:
-    """Sorted integers as inclusive runs ``[[first, last], ...]``."""
-    out: list[list[int]] = []
-    for i in indices:
-        if out and i == out[-1][1] + 1:
-            out[-1][1] = i
-        else:
-            out.append([i, i])
-    return out
-
-
-@dataclass(frozen=True)
-class EpisodeRow:
-    """One episode of a cohort's episode table.
-
-    Attributes:
-        key: ``f"{leaf}/episode_{episode_index:06d}"``.
-        leaf: Leaf path relative to the Open-H root.
-        episode_index: The LeRobot episode index.
-        n_frames: Frames used (retained frames under an interval manifest).
-        stratum: Setting or task of the leaf.
-        source_order: Rank of the episode among all episodes of its leaf on disk.
-        group: The group the episode moves with (see the module docstring).
-    """
-
-    key: str
-    leaf: str
-    episode_index: int
-    n_frames: int
-    stratum: str
-    source_order: int
-    group: str
-
-
-@dataclass(frozen=True)
-class CohortTable:
-    """A cohort's episode table and what it was built from.
-
-    Attributes:
-        cohort: The definition (with the manifest actually used).
-        rows: Episodes sorted by key.
-        inventories: The leaves read, in sorted leaf order.
-        manifest: The manifest that narrowed the episodes, if any.
-        excluded: Episodes on disk left out, counted by reason (``not_in_manifest``,
-            ``missing_video:<key>``, reader rejection reasons).
-    """
-
-    cohort: Cohort
-    rows: tuple[EpisodeRow, ...]
-    inventories: tuple[LeafInventory, ...]
-    manifest: EpisodeManifest | None
-    excluded: Mapping[str, int]
-
-    def __len__(self) -> int:
-        return len(self.rows)
-
-    @property
-    def n_frames(self) -> int:
-        """Frames over all rows."""
-        return sum(r.n_frames for r in self.rows)
-
-    def digest(self) -> str:
-        """``sha256:`` over ``key<TAB>n_frames`` lines of the rows (the input hash of a split)."""
-        text = "".join(f"{r.key}\t{r.n_frames}\n" for r in self.rows)
-        return hash_bytes(text.encode("utf-8"))
-
-
-def _group_of(cohort: Cohort, leaf: str, key: str, source_order: int) -> str:
-    if cohort.grouping == "episode":
-        return key
-    if cohort.grouping == "leaf":
-        return leaf
-    n = cohort.block_size
-    assert n is not None  # validated in Cohort.from_dict
-    return f"{leaf}/block_{source_order // n:05d}"
-
-
-def build_cohort_table(
-    cohort: Cohort,
-    inventories: Iterable[LeafInventory],
-    *,
-    manifest: EpisodeManifest | None = None,
-) -> CohortTable:
-    """Build the episode table of ``cohort`` from leaf inventories (no disk access).
-
-    Args:
-        cohort: The cohort definition.
-        inventories: One per leaf; ``stratum`` is taken from each inventory.
-        manifest: Narrows the episodes (``None``: every usable episode).
-
-    Returns:
-        The table, rows sorted by key.
-
-    Raises:
-        SplitError: the manifest lists episodes that are not usable episodes of the leaves
-            (quoted, with the reason when the episode is excluded), an interval runs past its
-            episode's end, or a declared stratum has no episode left.
-    """
-    invs = tuple(sorted(inventories, key=lambda inv: inv.leaf))
-    leaves = {inv.leaf: inv for inv in invs}
-    if len(leaves) != len(invs):
-        raise SplitError(f"cohort {cohort.name!r}: a leaf is listed twice")
-    excluded: Counter[str] = Counter()
-    rows: list[EpisodeRow] = []
-    wanted: set[str] | None = set(manifest.keys) if manifest is not None else None
-    for inv in invs:
-        order = inv.source_order()
-        for reason in inv.excluded.values():
-            excluded[reason] += 1
-        for idx, n in sorted(inv.lengths.items()):
-            key = episode_key(inv.leaf, idx)
-            if wanted is not None:
-                if key not in wanted:
-                    excluded["not_in_manifest"] += 1
-                    continue
-                wanted.discard(key)
-                assert manifest is not None
-                kept = manifest.retained_frames(key)
-                if kept is not None:
-                    last = manifest.intervals[key][-1][1] if manifest.intervals else 0
-                    if last > n:
-                        raise SplitError(
-                            f"episode manifest {manifest.path}: retained interval of {key} ends "
-                            f"at frame {last} but the episode has {n} frames"
-                        )
-                    n = kept
-            src = order[idx]
-            rows.append(
-                EpisodeRow(
-                    key=key,
-                    leaf=inv.leaf,
-                    episode_index=idx,
-                    n_frames=int(n),
-                    stratum=inv.stratum,
-                    source_order=src,
-                    group=_group_of(cohort, inv.leaf, key, src),
-                )
-            )
-    if wanted:
-        assert manifest is not None
-        missing = sorted(wanted)
-        why = []
-        for key in missing[:5]:
-            leaf, idx = parse_episode_key(key)
-            owner = leaves.get(leaf)
-            if owner is None:
-                why.append(f"{key} (leaf not in cohort {cohort.name!r})")
-            elif idx in owner.excluded:
-                why.append(f"{key} ({owner.excluded[idx]})")
-            else:
-                why.append(f"{key} (no such episode on disk)")
-        raise SplitError(
-            f"episode manifest {manifest.path} lists {len(missing)} episodes that cohort "
-            f"{cohort.name!r} cannot use: {'; '.join(why)}"
-            + (" ..." if len(missing) > 5 else "")
-            + "; fix the manifest or the leaves (keys are relative to the Open-H root)"
-        )
-    present = Counter(r.stratum for r in rows)
-    declared = list(dict.fromkeys(inv.stratum for inv in invs))
-    empty = [s for s in declared if present[s] == 0]
-    if empty:
-        which = [inv.leaf for inv in invs if inv.stratum in empty]
-        raise SplitError(
-            f"cohort {cohort.name!r}: stratum {empty[0]!r} has no episodes "
-            f"(leaves {which}; excluded on disk: {dict(excluded) or 'none'}); "
-            "fix the manifest, or register a cohort without that stratum"
-        )
-    rows.sort(key=lambda r: r.key)
-    return CohortTable(
-        cohort=cohort.with_manifest(manifest.path) if manifest is not None else cohort,
-        rows=tuple(rows),
-        inventories=invs,
-        manifest=manifest,
-        excluded=dict(sorted(excluded.items())),
-    )
-
-
-def _is_leaf(path: Path) -> bool:
-    return (path / "meta" / "info.json").is_file()
-
-
-def resolve_leaves(
-    root: str | os.PathLike[str], cohort: Cohort, manifest: EpisodeManifest | None = None
-) -> list[tuple[LeafSpec, Path]]:
-    """The cohort's leaves on disk: ``(spec with concrete path, absolute folder)``, sorted.
-
-    Wildcard specs expand to every leaf matching under ``root``. A cohort without leaves
-    (``jhu_extra``) takes its leaves from the manifest keys, with ``default_stratum``.
-
-    Raises:
-        DatasetNotFoundError: ``root`` or a leaf does not exist (the message suggests the
-            root one level up when ``root`` looks like the ``Surgical/`` folder itself).
-        SplitError: a cohort without leaves is given no manifest.
-    """
-    base = Path(root).expanduser()
-    if not base.is_dir():
-        raise DatasetNotFoundError(f"Open-H root {base} does not exist")
-    specs = list(cohort.leaves)
-    if not specs:
-        if manifest is None:
-            expected = cohort.paper.get("episodes")
-            raise SplitError(
-                f"cohort {cohort.name!r} lists no leaves"
-                + (f": its {expected} episodes" if expected else ": its episodes")
-                + " are not identified in the release; pass an episode manifest with their "
-                "keys (--manifest FILE), or register a cohort that lists their leaves"
-            )
-        stratum = cohort.default_stratum or cohort.name
-        leaf_paths = sorted({parse_episode_key(k)[0] for k in manifest.keys})
-        specs = [LeafSpec(p, stratum, cohort.camera_key) for p in leaf_paths]
-    out: list[tuple[LeafSpec, Path]] = []
-    for spec in specs:
-        if spec.is_pattern:
-            found: list[Path] = []
-            for match in sorted(base.glob(spec.path)):
-                if not match.is_dir():
-                    continue
-                if _is_leaf(match):
-                    found.append(match)
-                else:
-                    found.extend(sorted(i.parent.parent for i in match.rglob("meta/info.json")))
-            if not found:
-                raise DatasetNotFoundError(
-                    f"cohort {cohort.name!r}: no leaf under {base} matches {spec.path!r}"
-                    + _root_hint(base, spec.path)
-                )
-            for p in found:
-                rel = p.relative_to(base).as_posix()
-                out.append((LeafSpec(rel, spec.stratum, spec.camera_key), p))
-        else:
-            p = base / spec.path
-            if not _is_leaf(p):
-                raise DatasetNotFoundError(
-                    f"cohort {cohort.name!r}: leaf {spec.path} not found under {base} "
-                    f"(no {p / 'meta' / 'info.json'})" + _root_hint(base, spec.path)
-                )
-            out.append((spec, p))
-    out.sort(key=lambda sp: sp[0].path)
-    return out
-
-
-def _root_hint(base: Path, rel: str) -> str:
-    head, _, tail = rel.partition("/")
-    if tail and base.name == head:
-        return f"; {base} looks like the {head}/ folder itself: pass its parent {base.parent}"
-    if tail and (base / tail).exists():
-        return f"; found {base / tail}: leaf paths include {head}/, pass the folder above it"
-    return "; --root must be the Open-H root (the folder that holds Surgical/)"
-
-
-def open_leaf(path: Path, *, root: Path, cohort: str) -> LeafReader:
-    """``openh_kin.io.lerobot.LeafReader(path, root=root, cohort=cohort)`` (imported lazily)."""
-    from openh_kin.io.lerobot import LeafReader
-
-    return LeafReader(path, root=root, cohort=cohort)
-
-
-def iter_cohort_leaves(
-    root: str | os.PathLike[str],
-    cohort: str | Cohort,
-    *,
-    manifest: EpisodeManifest | None = None,
-) -> Iterator[LeafReader]:
-    """Open each leaf of ``cohort`` under ``root`` with ``LeafReader`` (sorted by path)."""
-    c = resolve_cohort(cohort)
-    base = Path(root).expanduser()
-    for _, path in resolve_leaves(base, c, manifest):
-        yield open_leaf(path, root=base, cohort=c.name)
-
-
-def scan_cohort(
-    root: str | os.PathLike[str],
-    cohort: str | os.PathLike[str] | Cohort,
-    *,
-    manifest: str | os.PathLike[str] | None = None,
-) -> CohortTable:
-    """Read the cohort's leaves' metadata under ``root`` and build its :class:`CohortTable`.
-
-    Args:
-        root: The Open-H root (or a synthetic leaf set written with the same layout).
-        cohort: Name, path to a cohort JSON file, or a :class:`Cohort`.
-        manifest: Overrides the cohort's ``episode_manifest``.
-
-    Raises:
-        DatasetNotFoundError, FormatError, SplitError: see :func:`resolve_leaves`,
-            :func:`load_manifest` and :func:`build_cohort_table`.
-    """
-    c = resolve_cohort(cohort)
-    mpath = manifest if manifest is not None else c.episode_manifest
-    man = load_manifest(mpath) if mpath is not None else None
-    base = Path(root).expanduser()
-    invs = []
-    for spec, path in resolve_leaves(base, c, man):
-        reader = open_leaf(path, root=base, cohort=c.name)
-        invs.append(
-            LeafInventory.from_reader(reader, stratum=spec.stratum, camera_key=spec.camera_key)
-        )
-    return build_cohort_table(c, invs, manifest=man)
-
-
-def episode_table(
-    root: str | os.PathLike[str],
-    cohort: str | os.PathLike[str] | Cohort,
-    *,
-    manifest: str | os.PathLike[str] | None = None,
-) -> list[EpisodeRow]:
-    """The cohort's episodes under ``root``, sorted by key (see :func:`scan_cohort`)."""
-    return list(scan_cohort(root, cohort, manifest=manifest).rows)

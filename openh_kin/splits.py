@@ -1,80 +1,88 @@
-"""Grouped, stratified cross-validation folds exactly as the paper makes them, as data files.
+"""The splits file: grouped cross-validation folds of a cohort, written, read and checked.
 
-The paper ("Training and evaluation splits"): main endoscopy, CAO and Hamlyn use three-fold
-cross-validation; each run reserves one fold for testing; every fifth training group forms the
-validation set; stages are refitted on both training folds (``trainval``). An episode's frames
-and both arms stay together (a group never straddles two partitions); main folds balance the
-setting, Hamlyn folds the task, CAO groups blocks of 20 consecutive source episodes, and
-validation keeps the grouping and the task balance. This module implements that assignment
-itself, so that it cannot change with a third-party library's version.
+The folds themselves are made by the splitters of :mod:`openh_kin.splitters` (the paper's
+assignment, re-exported here); this module turns a cohort's episode table
+(:mod:`openh_kin.inventory`) into a :class:`Splits` object and its file.
 
-Algorithm (:class:`GroupKFoldBalanced`; the golden test pins its output):
+A splits file (:meth:`Splits.save`, schema :data:`SPLITS`, ``openh_kin.splits`` version 2)
+records, per episode key, its group, stratum, frames, test fold and the folds it validates,
+with the cohort definition, the parameters, input hashes and a checksum (sha256 of the
+canonical JSON of everything else) that :func:`load_splits` verifies. Version 1 files (id
+``openh-kin.splits``, made before the reader's rows decided the frame counts) are read
+unchanged. :func:`check_splits` takes each leaf's inventory again, with the same function that
+made the file, so an episode that became unreadable since is noticed.
 
-1. **Groups.** Rows are collapsed into groups; a group's stratum must be unique, its size is
-   the sum of its rows' frames. Groups are processed by name, so the result does not depend on
-   the order of the rows.
-2. **Seeded order.** Each group gets a 64-bit key, the first 8 bytes (big endian) of
-   ``sha256(f"openh-kin/splits/{seed}/{group}")``. Sorting by key is the seeded shuffle. The
-   key of a group depends only on the seed and the group's name, never on a random-number
-   library's stream or on the other groups.
-3. **Folds.** Strata are taken in sorted order (one stratum ``""`` when ``balance=False``).
-   Within a stratum the groups are sorted by frames, largest first, ties by key, and dealt in
-   rounds of ``K``: each group goes to the fold that (a) holds the fewest groups of its
-   stratum, then (b) in a remainder round (the last ``n_s mod K`` groups) holds the fewest
-   groups overall, then (c) holds the fewest frames, then (d) has the lowest number. So every
-   fold holds ``floor`` or ``ceil`` of ``n_s / K`` groups of each stratum, fold sizes differ by
-   at most one group, and frames are balanced greedily (largest first).
-4. **Validation.** For test fold ``k`` the training groups of each stratum are listed in key
-   order (the seeded shuffle) and every ``val_every``-th one (positions 4, 9, 14, ... for
-   ``val_every=5``) is validation. To make the total exactly
-   ``floor(n_train / val_every)`` with each stratum within one group of its share, the strata
-   with the largest remainders ``n_s mod val_every`` (ties: more groups, then name) also give
-   their last group. Validation therefore keeps the grouping and the stratum balance.
-   ``trainval`` is train plus validation: every group outside the test fold.
-
-A splits file (:meth:`Splits.save`, schema ``openh-kin.splits``) records, per episode key, its
-group, stratum, frames, test fold and the folds it validates, with the cohort definition, the
-parameters, input hashes and a checksum (sha256 of the canonical JSON of everything else)
-that :func:`load_splits` verifies.
+A k-fold cohort with too few groups gets an empty validation set in some fold; that is an
+error naming the counts unless ``allow_empty_val=True`` (``--allow-empty-val``), which makes
+the splits with an :class:`EmptyValidationWarning` and records the choice in the file.
 """
 
 from __future__ import annotations
 
 import fnmatch
-import hashlib
 import json
 import os
-from collections import Counter, defaultdict
-from collections.abc import Iterator, Mapping, Sequence
+import warnings
+from collections import Counter
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Annotated, Any, Literal
 
 import numpy as np
-from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field
 
-from openh_kin.cohorts import (
-    SPLIT_NAMES,
-    Cohort,
+from openh_kin.cohorts import SPLIT_NAMES, Cohort, FitOn, FitOnModel
+from openh_kin.errors import DatasetNotFoundError, FormatError, SplitError
+from openh_kin.files import (
+    Schema,
+    atomic_write_text,
+    dumps_json,
+    hash_bytes,
+    package_version,
+    validate_model,
+)
+from openh_kin.inventory import (
     CohortTable,
-    FitOn,
+    EpisodeRow,
     LeafInventory,
+    Progress,
     open_leaf,
     resolve_leaves,
+    root_hint,
     scan_cohort,
 )
-from openh_kin.errors import DatasetNotFoundError, FormatError, SplitError
-from openh_kin.files import atomic_write_text, dumps_json, hash_bytes, package_version
+from openh_kin.manifests import (
+    EpisodeKey,
+    check_schema,
+    decode_json,
+    parse_episode_key,
+    read_user_file,
+)
+from openh_kin.splitters import (
+    EvaluateOnly,
+    FixedGroupPartition,
+    FoldAssignment,
+    GroupKFoldBalanced,
+    SplitArgumentError,
+    shuffle_keys,
+)
 
 __all__ = [
+    "SPLITS",
     "SPLITS_SCHEMA",
     "SPLITS_SCHEMA_VERSION",
     "SPLIT_NAMES",
+    "CheckReport",
+    "EmptyValidationWarning",
     "EpisodeAssignment",
+    "EvaluateOnly",
     "FixedGroupPartition",
     "FoldAssignment",
     "GroupKFoldBalanced",
+    "SplitArgumentError",
     "Splits",
+    "SplitsFileModel",
     "check_splits",
     "load_splits",
     "make_splits",
@@ -82,328 +90,89 @@ __all__ = [
     "shuffle_keys",
 ]
 
-SPLITS_SCHEMA = "openh-kin.splits"
-SPLITS_SCHEMA_VERSION = 1
-
-IntArray = NDArray[np.int64]
-
-
-# --------------------------------------------------------------------------- splitters
-
-
-class _Row(Protocol):
-    @property
-    def group(self) -> str: ...
-    @property
-    def stratum(self) -> str: ...
-    @property
-    def n_frames(self) -> int: ...
+SPLITS = Schema("openh_kin.splits", 2)
+"""Schema of the splits file. Version 2: id ``openh_kin.splits``, frame counts are the rows the
+reader returns, ``parameters.allow_empty_val``, ``inputs.leaves.*.checked``. Version 1: id
+``openh-kin.splits``."""
+SPLITS_SCHEMA = SPLITS.id
+SPLITS_SCHEMA_VERSION = SPLITS.version
+_LEGACY_SPLITS_ID = "openh-kin.splits"
 
 
-def shuffle_keys(groups: Sequence[str], seed: int) -> NDArray[np.uint64]:
-    """The seeded sort key of each group: ``sha256(f"openh-kin/splits/{seed}/{group}")[:8]``.
-
-    Args:
-        groups: Group names ``(G,)``.
-        seed: Any integer.
-
-    Returns:
-        ``(G,)`` uint64, big-endian first 8 digest bytes.
-    """
-    prefix = f"openh-kin/splits/{int(seed)}/".encode()
-    raw = b"".join(hashlib.sha256(prefix + g.encode("utf-8")).digest()[:8] for g in groups)
-    return np.frombuffer(raw, dtype=">u8").astype(np.uint64)
+class EmptyValidationWarning(UserWarning):
+    """Splits were made with an empty validation set in some fold (``allow_empty_val``)."""
 
 
-def _columns(table: Any) -> tuple[list[str], list[str], IntArray]:
-    """``(group, stratum, n_frames)`` per row from rows with attributes or a column mapping."""
-    if isinstance(table, CohortTable):
-        table = table.rows
-    if isinstance(table, Mapping):
-        if "group" not in table:
-            raise SplitError(
-                f"the table has columns {sorted(table)}; it needs 'group' "
-                "(and optionally 'stratum' and 'n_frames')"
-            )
-        groups = [str(g) for g in table["group"]]
-        n = len(groups)
-        strata = [str(s) for s in table["stratum"]] if "stratum" in table else [""] * n
-        frames_in: Any = table["n_frames"] if "n_frames" in table else np.ones(n, np.int64)
-    else:
-        rows: Sequence[_Row] = list(table)
-        groups = [str(r.group) for r in rows]
-        strata = [str(r.stratum) for r in rows]
-        frames_in = [int(r.n_frames) for r in rows]
-    frames = np.asarray(frames_in, dtype=np.int64).reshape(-1)
-    if not (len(groups) == len(strata) == frames.shape[0]):
-        raise SplitError(
-            f"table columns differ in length: group {len(groups)}, stratum {len(strata)}, "
-            f"n_frames {frames.shape[0]}"
-        )
-    if frames.size and frames.min() < 0:
-        raise SplitError(f"n_frames holds a negative value: {int(frames.min())}")
-    return groups, strata, frames
+# --------------------------------------------------------------------------- file model
 
 
-@dataclass(frozen=True)
-class _Groups:
-    names: tuple[str, ...]  # sorted
-    stratum: tuple[str, ...]
-    frames: IntArray  # (G,)
-    row_group: IntArray  # (N,) index into names
-    keys: NDArray[np.uint64]  # (G,)
+class AssignmentModel(BaseModel):
+    """One entry of ``episodes``."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+    group: str
+    stratum: str
+    n_frames: int = Field(ge=0)
+    fold: Annotated[int, Field(ge=1)] | None
+    val: list[Annotated[int, Field(ge=1)]] = Field(default_factory=list)
 
 
-def _collapse(table: Any, seed: int, balance: bool) -> _Groups:
-    groups, strata, frames = _columns(table)
-    if not groups:
-        raise SplitError("the table has no rows: there is nothing to split")
-    names_arr, inverse = np.unique(np.asarray(groups, dtype=object), return_inverse=True)
-    names = tuple(str(x) for x in names_arr)
-    row_group = inverse.astype(np.int64).reshape(-1)
-    g_frames = np.bincount(row_group, weights=frames, minlength=len(names)).astype(np.int64)
-    g_stratum: list[str | None] = [None] * len(names)
-    for gi, s in zip(row_group.tolist(), strata, strict=True):
-        prev = g_stratum[gi]
-        if prev is None:
-            g_stratum[gi] = s
-        elif prev != s:
-            raise SplitError(
-                f"group {names[gi]!r} holds episodes of two strata, {prev!r} and {s!r}; a group "
-                "must lie in one stratum (check the cohort's grouping)"
-            )
-    final = tuple(s if balance else "" for s in g_stratum if s is not None)
-    return _Groups(names, final, g_frames, row_group, shuffle_keys(names, seed))
+class LeafRecordModel(BaseModel):
+    """One entry of ``inputs.leaves``: what the leaf held when the splits were made."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+    stratum: str
+    episodes: int = Field(ge=0)
+    excluded: int = Field(ge=0)
+    indices: list[Annotated[list[int], Field(min_length=2, max_length=2)]]
+    hash: str
+    checked: str = "given"
 
 
-@dataclass(frozen=True)
-class FoldAssignment:
-    """Where every group and row goes, for all folds at once.
+class ManifestRecordModel(BaseModel):
+    """``inputs.manifest``: the episode manifest that narrowed the cohort."""
 
-    Attributes:
-        groups: Group names, sorted ``(G,)``.
-        group_stratum: Stratum per group (``""`` everywhere when balancing is off).
-        group_frames: ``(G,)`` frames per group.
-        group_fold: ``(G,)`` test fold of each group, ``1..K``.
-        group_val: ``(K, G)`` bool: group is validation when fold ``k + 1`` is the test fold.
-        row_group: ``(N,)`` group index of each input row.
-    """
-
-    groups: tuple[str, ...]
-    group_stratum: tuple[str, ...]
-    group_frames: IntArray
-    group_fold: IntArray
-    group_val: NDArray[np.bool_]
-    row_group: IntArray
-
-    @property
-    def n_splits(self) -> int:
-        """Number of folds ``K``."""
-        return int(self.group_val.shape[0])
-
-    @property
-    def row_fold(self) -> IntArray:
-        """``(N,)`` test fold of each row."""
-        return self.group_fold[self.row_group]
-
-    def indices(self, fold: int) -> tuple[IntArray, IntArray, IntArray]:
-        """Row indices ``(train, val, test)`` for test fold ``fold`` (1-based), sorted."""
-        test_g = self.group_fold == fold
-        val_g = self.group_val[fold - 1]
-        test = self.row_group_mask(test_g)
-        val = self.row_group_mask(val_g)
-        train = ~(test | val)
-        return (
-            np.flatnonzero(train).astype(np.int64),
-            np.flatnonzero(val).astype(np.int64),
-            np.flatnonzero(test).astype(np.int64),
-        )
-
-    def row_group_mask(self, group_mask: NDArray[np.bool_]) -> NDArray[np.bool_]:
-        """Per-row mask from a per-group mask ``(G,) -> (N,)``."""
-        return np.asarray(group_mask[self.row_group], dtype=bool)
+    model_config = ConfigDict(extra="forbid", strict=True)
+    path: str
+    kind: Literal["keys", "intervals"]
+    episodes: int = Field(ge=0)
+    hash: str
 
 
-class GroupKFoldBalanced:
-    """Grouped K-fold cross-validation balanced on a stratum and on frames, with validation.
+class InputsModel(BaseModel):
+    """``inputs``: hashes and counts of what the splits were made from."""
 
-    Configured in the constructor, like scikit-learn's splitters; :meth:`split` yields
-    ``(train, val, test)`` row-index arrays per fold. The algorithm is in the module
-    docstring; it is deterministic for a seed and independent of the order of the rows.
-
-    Args:
-        n_splits: Number of folds ``K >= 2``.
-        seed: Seed of the group order (any integer).
-        val_every: Every ``val_every``-th training group (per stratum) is validation;
-            ``val_every >= 2``.
-        balance: Balance folds and validation on the stratum (``False``: one stratum).
-
-    Raises:
-        SplitError: invalid arguments (quoted); from :meth:`split`, more folds than groups,
-            an empty table, or a group in two strata.
-    """
-
-    def __init__(
-        self, n_splits: int = 3, *, seed: int = 0, val_every: int = 5, balance: bool = True
-    ) -> None:
-        for name, val, low in (("n_splits", n_splits, 2), ("val_every", val_every, 2)):
-            if not isinstance(val, (int, np.integer)) or isinstance(val, bool) or val < low:
-                raise SplitError(f"{name}={val!r} must be an integer >= {low}")
-        if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool):
-            raise SplitError(f"seed={seed!r} must be an integer")
-        self.n_splits = int(n_splits)
-        self.seed = int(seed)
-        self.val_every = int(val_every)
-        self.balance = bool(balance)
-
-    def __repr__(self) -> str:
-        return (
-            f"GroupKFoldBalanced(n_splits={self.n_splits}, seed={self.seed}, "
-            f"val_every={self.val_every}, balance={self.balance})"
-        )
-
-    def get_n_splits(self) -> int:
-        """Number of folds (scikit-learn's name)."""
-        return self.n_splits
-
-    def assign(self, table: Any) -> FoldAssignment:
-        """Assign every group of ``table`` to a test fold and to the validation sets.
-
-        Args:
-            table: Rows with ``group``, ``stratum`` and ``n_frames`` attributes (e.g.
-                :class:`~openh_kin.cohorts.EpisodeRow`), a :class:`CohortTable`, or a mapping
-                of columns ``{"group": (N,), "stratum": (N,), "n_frames": (N,)}`` (``stratum``
-                and ``n_frames`` optional).
-        """
-        g = _collapse(table, self.seed, self.balance)
-        n_groups = len(g.names)
-        k_folds = self.n_splits
-        if k_folds > n_groups:
-            raise SplitError(f"n_splits={k_folds} is greater than the number of groups: {n_groups}")
-        by_stratum: dict[str, list[int]] = defaultdict(list)
-        for gi, s in enumerate(g.stratum):
-            by_stratum[s].append(gi)
-        fold = np.zeros(n_groups, dtype=np.int64)
-        total_count = [0] * k_folds
-        total_frames = [0] * k_folds
-        frames = g.frames.tolist()
-        for s in sorted(by_stratum):
-            members = np.asarray(by_stratum[s], dtype=np.int64)
-            order = members[np.lexsort((g.keys[members], -g.frames[members]))].tolist()
-            count = [0] * k_folds
-            full = (len(order) // k_folds) * k_folds
-            for pos, gi in enumerate(order):
-                low = min(count)
-                cand = [k for k in range(k_folds) if count[k] == low]
-                if pos >= full:
-                    fewest = min(total_count[k] for k in cand)
-                    cand = [k for k in cand if total_count[k] == fewest]
-                best = min(cand, key=lambda k: (total_frames[k], k))
-                fold[gi] = best + 1
-                count[best] += 1
-                total_count[best] += 1
-                total_frames[best] += frames[gi]
-        val = np.zeros((k_folds, n_groups), dtype=bool)
-        for k in range(1, k_folds + 1):
-            val[k - 1, self._validation(g, fold, k, by_stratum)] = True
-        return FoldAssignment(
-            groups=g.names,
-            group_stratum=g.stratum,
-            group_frames=g.frames,
-            group_fold=fold,
-            group_val=val,
-            row_group=g.row_group,
-        )
-
-    def _validation(
-        self, g: _Groups, fold: IntArray, k: int, by_stratum: Mapping[str, list[int]]
-    ) -> list[int]:
-        """Validation groups for test fold ``k`` (step 4 of the module docstring)."""
-        every = self.val_every
-        listed: dict[str, list[int]] = {}
-        for s in sorted(by_stratum):
-            members = np.asarray(by_stratum[s], dtype=np.int64)
-            train = members[fold[members] != k]
-            listed[s] = train[np.argsort(g.keys[train], kind="stable")].tolist()
-        n_train = sum(len(v) for v in listed.values())
-        extra = n_train // every - sum(len(v) // every for v in listed.values())
-        ranked = sorted(listed, key=lambda s: (-(len(listed[s]) % every), -len(listed[s]), s))
-        bonus = set(ranked[:extra])
-        out: list[int] = []
-        for s, groups in listed.items():
-            out.extend(groups[every - 1 :: every])
-            if s in bonus:
-                out.append(groups[-1])
-        return out
-
-    def split(self, table: Any) -> Iterator[tuple[IntArray, IntArray, IntArray]]:
-        """Yield ``(train, val, test)`` sorted row-index arrays for folds ``1..K`` in order.
-
-        Train, val and test are disjoint, cover every row, and never split a group.
-        """
-        assignment = self.assign(table)
-        for k in range(1, self.n_splits + 1):
-            yield assignment.indices(k)
-
-    def trainval(self, table: Any) -> Iterator[tuple[IntArray, IntArray]]:
-        """Yield ``(trainval, test)`` row indices per fold: the refit view (train + val)."""
-        for train, val, test in self.split(table):
-            yield np.sort(np.concatenate([train, val])), test
+    model_config = ConfigDict(extra="forbid", strict=True)
+    episode_table: str = ""
+    episodes: int = Field(default=0, ge=0)
+    frames: int = Field(default=0, ge=0)
+    cohort_definition: str = ""
+    manifest: ManifestRecordModel | None = None
+    leaves: dict[str, LeafRecordModel] = Field(default_factory=dict)
+    excluded: dict[str, int] = Field(default_factory=dict)
 
 
-class FixedGroupPartition:
-    """One fixed train/val/test partition of groups with given group counts (not k-fold).
+class SplitsFileModel(BaseModel):
+    """A splits file (versions 1 and 2), validated; see ``docs/splits.md``."""
 
-    Groups are taken in the seeded key order of :func:`shuffle_keys`: the first ``test``
-    groups are test, the next ``val`` validation, the rest training (the Sanoscience depth
-    partition of 18/4/4 source groups, paper "Rendered depth data").
-
-    Args:
-        train, val, test: Group counts; they must add up to the number of groups.
-        seed: Seed of the group order.
-
-    Raises:
-        SplitError: from :meth:`split`, when the counts do not add up to the groups found.
-    """
-
-    def __init__(self, *, train: int, val: int, test: int, seed: int = 0) -> None:
-        if min(train, val, test) < 0 or train < 1 or test < 1:
-            raise SplitError(f"partition train={train}, val={val}, test={test} is invalid")
-        self.counts = {"train": int(train), "val": int(val), "test": int(test)}
-        self.seed = int(seed)
-
-    def __repr__(self) -> str:
-        c = self.counts
-        return (
-            f"FixedGroupPartition(train={c['train']}, val={c['val']}, test={c['test']}, "
-            f"seed={self.seed})"
-        )
-
-    def assign(self, table: Any) -> FoldAssignment:
-        """Partition the groups; one "fold" whose test set is the test partition."""
-        g = _collapse(table, self.seed, balance=False)
-        need = sum(self.counts.values())
-        if need != len(g.names):
-            c = self.counts
-            raise SplitError(
-                f"the fixed partition needs {need} groups (train {c['train']}, val {c['val']}, "
-                f"test {c['test']}) but the table has {len(g.names)}; check the cohort's "
-                "grouping, or register a cohort with your own partition"
-            )
-        order = np.argsort(g.keys, kind="stable")
-        fold = np.zeros(len(g.names), dtype=np.int64)
-        val = np.zeros((1, len(g.names)), dtype=bool)
-        n_test, n_val = self.counts["test"], self.counts["val"]
-        fold[order[:n_test]] = 1
-        val[0, order[n_test : n_test + n_val]] = True
-        return FoldAssignment(g.names, g.stratum, g.frames, fold, val, g.row_group)
-
-    def split(self, table: Any) -> Iterator[tuple[IntArray, IntArray, IntArray]]:
-        """Yield the single ``(train, val, test)`` row-index triple."""
-        yield self.assign(table).indices(1)
+    model_config = ConfigDict(extra="forbid", strict=True, populate_by_name=True)
+    schema_id: str = Field(alias="schema")
+    schema_version: int
+    openh_kin_version: str
+    parameters: dict[str, Any]
+    inputs: InputsModel
+    cohort: str
+    policy: Literal["kfold", "evaluate_only", "fixed"]
+    seed: int
+    n_folds: int = Field(ge=1)
+    val_every: Annotated[int, Field(ge=2)] | None
+    fit_on: FitOnModel | None
+    cohort_definition: dict[str, Any]
+    episodes: dict[EpisodeKey, AssignmentModel]
+    checksum: str = ""
 
 
-# --------------------------------------------------------------------------- splits files
+# --------------------------------------------------------------------------- splits objects
 
 
 @dataclass(frozen=True)
@@ -460,6 +229,7 @@ class Splits:
             ``leaves`` (per leaf: episodes, index runs, hash) and ``excluded`` counts.
         checksum: ``sha256:`` of the canonical JSON of the file without ``checksum``.
         path: Where it was loaded from or saved to.
+        allow_empty_val: The splits were made accepting an empty validation set.
     """
 
     cohort: str
@@ -473,6 +243,7 @@ class Splits:
     inputs: Mapping[str, Any] = field(default_factory=dict)
     checksum: str = ""
     path: Path | None = None
+    allow_empty_val: bool = False
 
     def __len__(self) -> int:
         return len(self.episodes)
@@ -487,9 +258,13 @@ class Splits:
 
     def _check_fold(self, fold: int, split: str) -> None:
         if split not in SPLIT_NAMES:
-            raise SplitError(f"split {split!r} is not one of {list(SPLIT_NAMES)}")
-        if not isinstance(fold, (int, np.integer)) or not 1 <= fold <= self.n_folds:
-            raise SplitError(
+            raise SplitArgumentError(f"split {split!r} is not one of {list(SPLIT_NAMES)}")
+        if (
+            not isinstance(fold, (int, np.integer))
+            or isinstance(fold, bool)
+            or not 1 <= fold <= self.n_folds
+        ):
+            raise SplitArgumentError(
                 f"fold {fold!r} is not a fold of {self.cohort!r}: folds are 1..{self.n_folds}"
             )
 
@@ -533,7 +308,7 @@ class Splits:
             return self.episodes[key]
         except KeyError:
             where = f" ({self.path})" if self.path else ""
-            raise SplitError(
+            raise SplitArgumentError(
                 f"episode {key!r} is not in the splits of cohort {self.cohort!r}{where}"
             ) from None
 
@@ -552,8 +327,8 @@ class Splits:
 
     def _body(self) -> dict[str, Any]:
         return {
-            "schema": SPLITS_SCHEMA,
-            "schema_version": SPLITS_SCHEMA_VERSION,
+            "schema": SPLITS.id,
+            "schema_version": SPLITS.version,
             "openh_kin_version": package_version(),
             "parameters": {
                 "cohort": self.cohort,
@@ -563,6 +338,7 @@ class Splits:
                 "val_every": self.val_every,
                 "grouping": self.cohort_definition.get("grouping"),
                 "balance": self.cohort_definition.get("balance"),
+                "allow_empty_val": self.allow_empty_val,
             },
             "inputs": dict(self.inputs),
             "cohort": self.cohort,
@@ -674,22 +450,96 @@ class Splits:
                 )
         return rows
 
+    def overview(self) -> dict[str, Any]:
+        """What ``openh-split show --json`` prints: the policy, totals and :meth:`summary`."""
+        recs = list(self.episodes.values())
+        d = self.cohort_definition
+        return {
+            "file": str(self.path) if self.path else None,
+            "cohort": self.cohort,
+            "policy": self.policy,
+            "n_folds": self.n_folds,
+            "seed": self.seed,
+            "val_every": self.val_every,
+            "grouping": d.get("grouping"),
+            "balance": d.get("balance"),
+            "fit_on": self.fit_on.to_dict() if self.fit_on else None,
+            "episodes": len(recs),
+            "groups": len({a.group for a in recs}),
+            "frames": sum(a.n_frames for a in recs),
+            "checksum": self.checksum,
+            "rows": self.summary(),
+        }
 
-def _checksum(obj: Mapping[str, Any]) -> str:
+    def describe(self) -> list[str]:
+        """What ``openh-split show`` prints: the policy, totals and a table per fold and split."""
+        o = self.overview()
+        name = o["file"] or "<splits>"
+        lines = [f"{name}: cohort {self.cohort} ({self.policy})"]
+        policy = f"grouping {o['grouping']}, balance {o['balance']}, seed {self.seed}"
+        if self.policy == "kfold":
+            policy += f", {self.n_folds} folds, every {self.val_every}th training group validates"
+        lines.append(policy)
+        if self.fit_on is not None:
+            f = self.fit_on
+            lines.append(
+                f"evaluated with networks fitted on cohort {f.cohort}, fold {f.fold}, {f.split}"
+            )
+        lines.append(
+            f"{o['episodes']:,} episodes in {o['groups']:,} groups, {o['frames']:,} frames; "
+            f"{self.checksum}"
+        )
+        lines.append("")
+        strata = list(self.strata)
+        head = ["fold", "split", "episodes", "groups", "frames", *strata]
+        body = [
+            [
+                str(r["fold"]),
+                r["split"],
+                f"{r['episodes']:,}",
+                f"{r['groups']:,}",
+                f"{r['frames']:,}",
+                *(f"{r['strata'][s]:,}" for s in strata),
+            ]
+            for r in o["rows"]
+        ]
+        widths = [max(len(row[i]) for row in [head, *body]) for i in range(len(head))]
+        for row in [head, *body]:
+            cells = [
+                c.ljust(w) if i == 1 else c.rjust(w)
+                for i, (c, w) in enumerate(zip(row, widths, strict=True))
+            ]
+            lines.append("  ".join(cells).rstrip())
+        return lines
+
+
+# --------------------------------------------------------------------------- making splits
+
+
+def _checksum(obj: Mapping[str, Any], where: str = "<splits>") -> str:
     """``sha256:`` of the compact canonical JSON of ``obj`` without ``checksum``.
 
     Canonical: sorted keys, separators ``","`` and ``":"``, UTF-8, no NaN. It does not depend
     on how the file is laid out, only on its content.
     """
     body = {k: v for k, v in obj.items() if k != "checksum"}
-    text = json.dumps(
-        body, sort_keys=True, separators=(",", ":"), ensure_ascii=False, allow_nan=False
-    )
+    try:
+        text = json.dumps(
+            body, sort_keys=True, separators=(",", ":"), ensure_ascii=False, allow_nan=False
+        )
+    except ValueError as exc:
+        raise FormatError(f"{where}: holds a value JSON does not allow ({exc})") from None
     return hash_bytes(text.encode("utf-8"))
 
 
 def _splits_from_assignment(
-    table: CohortTable, assignment: FoldAssignment, *, n_folds: int, seed: int, policy: str
+    table: CohortTable,
+    assignment: FoldAssignment,
+    *,
+    n_folds: int,
+    seed: int,
+    policy: str,
+    allow_empty_val: bool = False,
 ) -> Splits:
     cohort = table.cohort
     folds = [f if f > 0 else None for f in assignment.group_fold.tolist()]
@@ -716,6 +566,7 @@ def _splits_from_assignment(
         fit_on=cohort.fit_on,
         cohort_definition=cohort.to_dict(),
         inputs=_inputs(table),
+        allow_empty_val=allow_empty_val,
     )
 
 
@@ -731,29 +582,13 @@ def _inputs(table: CohortTable) -> dict[str, Any]:
     }
 
 
-def make_splits_from_table(
-    table: CohortTable,
-    *,
-    n_folds: int | None = None,
-    seed: int = 0,
-    val_every: int | None = None,
-) -> Splits:
-    """Make the cohort's splits from its episode table (no disk access).
-
-    Args:
-        table: From :func:`~openh_kin.cohorts.scan_cohort` or
-            :func:`~openh_kin.cohorts.build_cohort_table`.
-        n_folds: Folds for a ``kfold`` cohort (default: the cohort's, 3); must be ``None``
-            for other policies.
-        seed: Seed of the group order.
-        val_every: Overrides the cohort's validation spacing (``kfold``).
-
-    Raises:
-        SplitError: see :class:`GroupKFoldBalanced` and :class:`FixedGroupPartition`.
-    """
+def _assign(
+    table: CohortTable, *, n_folds: int | None, seed: int, val_every: int | None
+) -> tuple[CohortTable, FoldAssignment, int, str]:
+    """The cohort's policy applied to ``table``: ``(table, assignment, folds, policy)``."""
     cohort = table.cohort
     if cohort.policy != "kfold" and n_folds is not None and n_folds != 1:
-        raise SplitError(
+        raise SplitArgumentError(
             f"cohort {cohort.name!r} has policy {cohort.policy!r}; n_folds={n_folds} does not "
             "apply (leave --folds out)"
         )
@@ -765,30 +600,83 @@ def make_splits_from_table(
         splitter = GroupKFoldBalanced(
             k, seed=seed, val_every=cohort.val_every, balance=cohort.balance != "none"
         )
-        assignment = splitter.assign(table)
-        return _splits_from_assignment(table, assignment, n_folds=k, seed=seed, policy="kfold")
+        return table, splitter.assign(table), k, "kfold"
     if cohort.policy == "fixed":
-        assert cohort.partition is not None  # validated in Cohort.from_dict
-        parts = dict(cohort.partition)
+        parts = dict(cohort.partition or ())
+        if set(parts) != {"train", "val", "test"}:
+            raise SplitError(f"cohort {cohort.name!r}: a fixed cohort needs a partition")
         fixed = FixedGroupPartition(
             train=parts["train"], val=parts["val"], test=parts["test"], seed=seed
         )
-        return _splits_from_assignment(
-            table, fixed.assign(table), n_folds=1, seed=seed, policy="fixed"
-        )
-    # evaluate_only: every episode is test data of the single fold.
+        return table, fixed.assign(table), 1, "fixed"
     if not table.rows:
         raise SplitError(f"cohort {cohort.name!r} has no episodes to evaluate")
-    g = _collapse(table, seed, balance=False)
-    assignment = FoldAssignment(
-        g.names,
-        g.stratum,
-        g.frames,
-        np.ones(len(g.names), dtype=np.int64),
-        np.zeros((1, len(g.names)), dtype=bool),
-        g.row_group,
+    return table, EvaluateOnly().assign(table), 1, "evaluate_only"
+
+
+def _check_validation(
+    table: CohortTable, assignment: FoldAssignment, *, allow_empty_val: bool
+) -> None:
+    """An empty validation set in a k-fold split is an error (or a warning when allowed)."""
+    counts = assignment.group_counts()
+    empty = [k + 1 for k in range(counts.shape[0]) if counts[k, 1] == 0]
+    if not empty:
+        return
+    cohort = table.cohort
+    k0 = empty[0] - 1
+    n_tv = int(counts[k0, 0] + counts[k0, 1])
+    every = cohort.val_every
+    what = (
+        f"cohort {cohort.name!r}: the validation set of fold{'s' if len(empty) > 1 else ''} "
+        f"{', '.join(map(str, empty))} is empty: fold {empty[0]} trains on {n_tv} groups and "
+        f"every {every}th validates (floor({n_tv} / {every}) = 0); the cohort has "
+        f"{len(assignment.groups)} groups ({len(table.rows)} episodes) in "
+        f"{assignment.n_splits} folds"
     )
-    return _splits_from_assignment(table, assignment, n_folds=1, seed=seed, policy="evaluate_only")
+    if not allow_empty_val:
+        raise SplitError(
+            what + "; add episodes, lower --val-every, or pass --allow-empty-val "
+            "(allow_empty_val=True) to make the splits without validation data"
+        )
+    warnings.warn(what + "; made anyway (allow_empty_val)", EmptyValidationWarning, stacklevel=3)
+
+
+def make_splits_from_table(
+    table: CohortTable,
+    *,
+    n_folds: int | None = None,
+    seed: int = 0,
+    val_every: int | None = None,
+    allow_empty_val: bool = False,
+) -> Splits:
+    """Make the cohort's splits from its episode table (no disk access).
+
+    Args:
+        table: From :func:`~openh_kin.inventory.scan_cohort` or
+            :func:`~openh_kin.inventory.build_cohort_table`.
+        n_folds: Folds for a ``kfold`` cohort (default: the cohort's, 3); must be ``None``
+            for other policies.
+        seed: Seed of the group order.
+        val_every: Overrides the cohort's validation spacing (``kfold``).
+        allow_empty_val: Make k-fold splits even when a fold's validation set is empty
+            (too few groups), with an :class:`EmptyValidationWarning`; else that is an error.
+
+    Raises:
+        SplitArgumentError: ``n_folds`` for a cohort that is not k-fold; bad ``val_every``.
+        SplitError: an empty validation set (the message gives the counts), and see
+            :class:`GroupKFoldBalanced` and :class:`FixedGroupPartition`.
+    """
+    table, assignment, k, policy = _assign(table, n_folds=n_folds, seed=seed, val_every=val_every)
+    if policy == "kfold":
+        _check_validation(table, assignment, allow_empty_val=allow_empty_val)
+    return _splits_from_assignment(
+        table,
+        assignment,
+        n_folds=k,
+        seed=seed,
+        policy=policy,
+        allow_empty_val=bool(allow_empty_val),
+    )
 
 
 def make_splits(
@@ -799,8 +687,13 @@ def make_splits(
     seed: int = 0,
     val_every: int | None = None,
     manifest: str | os.PathLike[str] | None = None,
+    allow_empty_val: bool = False,
+    progress: Progress | None = None,
 ) -> Splits:
-    """Scan the cohort's leaves under ``root`` and make its splits.
+    """Read the cohort's leaves under ``root`` and make its splits.
+
+    Every episode is read (:func:`~openh_kin.inventory.scan_cohort`): the splits hold exactly
+    the episodes the reader accepts, with the rows it returns as their frame counts.
 
     Args:
         root: The Open-H root (holds ``Surgical/``), or a synthetic set with the same layout.
@@ -809,47 +702,44 @@ def make_splits(
         seed: Seed of the group order.
         val_every: Overrides the cohort's validation spacing.
         manifest: Episode (or retained-interval) manifest; overrides the cohort's.
+        allow_empty_val: See :func:`make_splits_from_table`.
+        progress: Wraps each leaf's episodes while they are read (a progress bar).
 
     Raises:
         DatasetNotFoundError: a leaf is missing. SplitError: see :func:`make_splits_from_table`.
     """
-    table = scan_cohort(root, cohort, manifest=manifest)
-    return make_splits_from_table(table, n_folds=n_folds, seed=seed, val_every=val_every)
+    table = scan_cohort(root, cohort, manifest=manifest, progress=progress)
+    return make_splits_from_table(
+        table, n_folds=n_folds, seed=seed, val_every=val_every, allow_empty_val=allow_empty_val
+    )
 
 
-def _splits_from_obj(obj: Mapping[str, Any], path: Path | None) -> Splits:
-    where = str(path) if path else "<splits>"
-    try:
-        episodes = {
-            str(k): EpisodeAssignment(
-                group=str(v["group"]),
-                stratum=str(v["stratum"]),
-                n_frames=int(v["n_frames"]),
-                fold=None if v["fold"] is None else int(v["fold"]),
-                val=tuple(int(x) for x in v.get("val", [])),
-            )
-            for k, v in obj["episodes"].items()
-        }
-        fit = obj.get("fit_on")
-        return Splits(
-            cohort=str(obj["cohort"]),
-            n_folds=int(obj["n_folds"]),
-            seed=int(obj["seed"]),
-            policy=str(obj["policy"]),
-            val_every=None if obj.get("val_every") is None else int(obj["val_every"]),
-            episodes=episodes,
-            fit_on=FitOn(str(fit["cohort"]), int(fit["fold"]), str(fit["split"])) if fit else None,
-            cohort_definition=dict(obj["cohort_definition"]),
-            inputs=dict(obj["inputs"]),
-            checksum=str(obj.get("checksum", "")),
-            path=path,
-        )
-    except (KeyError, TypeError, ValueError, AttributeError) as exc:
-        raise FormatError(f"{where} is not a valid splits file: {exc!r}") from exc
+# --------------------------------------------------------------------------- reading
+
+
+def _splits_from_model(m: SplitsFileModel, path: Path | None, checksum: str) -> Splits:
+    fit = m.fit_on
+    return Splits(
+        cohort=m.cohort,
+        n_folds=m.n_folds,
+        seed=m.seed,
+        policy=m.policy,
+        val_every=m.val_every,
+        episodes={
+            k: EpisodeAssignment(a.group, a.stratum, a.n_frames, a.fold, tuple(a.val))
+            for k, a in m.episodes.items()
+        },
+        fit_on=FitOn(fit.cohort, fit.fold, fit.split) if fit is not None else None,
+        cohort_definition=m.cohort_definition,
+        inputs=m.inputs.model_dump(),
+        checksum=checksum,
+        path=path,
+        allow_empty_val=m.parameters.get("allow_empty_val") is True,
+    )
 
 
 def load_splits(path: str | os.PathLike[str], *, verify: bool = True) -> Splits:
-    """Read a splits file.
+    """Read a splits file (versions 1 and 2).
 
     Args:
         path: The file written by :meth:`Splits.save` / ``openh-split make``.
@@ -857,38 +747,43 @@ def load_splits(path: str | os.PathLike[str], *, verify: bool = True) -> Splits:
 
     Raises:
         DatasetNotFoundError: no such file.
-        FormatError: not JSON, wrong schema or version, missing fields.
+        FormatError: unreadable, not JSON, wrong schema or version (newer: upgrade
+            openh-kin), or a field missing or of the wrong type (the message names the file,
+            the field, the value and the rule).
         SplitError: the checksum does not match (the file was edited or damaged; expected and
             found checksums are quoted), or the assignment leaks.
     """
     p = Path(path)
-    if not p.is_file():
-        raise DatasetNotFoundError(f"splits file {p} does not exist; make it with openh-split make")
-    try:
-        obj = json.loads(p.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise FormatError(f"splits file {p} is not valid JSON: {exc}") from exc
-    if not isinstance(obj, dict) or obj.get("schema") != SPLITS_SCHEMA:
-        found = obj.get("schema") if isinstance(obj, dict) else type(obj).__name__
-        raise FormatError(f"{p}: schema is {found!r}, expected {SPLITS_SCHEMA!r}")
-    ver = obj.get("schema_version")
-    if not isinstance(ver, int) or ver > SPLITS_SCHEMA_VERSION:
+    data = read_user_file(p, what="splits file", hint="; make it with openh-split make")
+    obj = decode_json(data, what="splits file", path=p)
+    if not isinstance(obj, dict):
         raise FormatError(
-            f"{p}: schema_version {ver!r} is not supported (this openh-kin reads up to "
-            f"{SPLITS_SCHEMA_VERSION}); upgrade openh-kin"
+            f"{p}: schema is {type(obj).__name__!r}, expected {SPLITS.id!r}: a splits file "
+            "is a JSON object made by openh-split make"
         )
+    check_schema(SPLITS, obj, where=str(p), legacy_id=_LEGACY_SPLITS_ID)
     if verify:
         stored = obj.get("checksum")
-        actual = _checksum(obj)
+        actual = _checksum(obj, str(p))
         if stored != actual:
             raise SplitError(
                 f"splits file {p} fails its checksum: the file says {stored!r}, its content "
                 f"hashes to {actual!r}; it was edited or damaged — remake it with openh-split make"
             )
-    splits = _splits_from_obj(obj, p)
+    try:
+        model = validate_model(SplitsFileModel, obj, where=f"splits file {p}")
+    except FormatError as exc:
+        raise FormatError(
+            f"{exc}; the file is damaged or was not made by openh-split: remake it with "
+            "openh-split make"
+        ) from None
+    splits = _splits_from_model(model, p, str(obj.get("checksum", "")))
     if verify:
         splits.validate()
     return splits
+
+
+# --------------------------------------------------------------------------- checking
 
 
 @dataclass(frozen=True)
@@ -899,67 +794,123 @@ class CheckReport:
     reproduces: bool
 
 
+def _leaf_changed(
+    where: str,
+    leaf: str,
+    info: LeafRecordModel,
+    inv: LeafInventory,
+    s: Splits,
+) -> SplitError:
+    """The error for a leaf whose inventory differs from the recorded one."""
+    then = {i for a, b in info.indices for i in range(a, b + 1)}
+    now = set(inv.lengths)
+    added, removed = sorted(now - then), sorted(then - now)
+    parts = []
+    if added:
+        parts.append(f"new on disk: {added[:5]}")
+    if removed:
+        gone = f"gone from disk: {removed[:5]}"
+        why = [f"{i}: {inv.explain(i)}" for i in removed[:3] if i in inv.excluded]
+        if why:
+            gone += f" (excluded now: {'; '.join(why)})"
+        parts.append(gone)
+    if not parts:
+        frames = []
+        if s.inputs.get("manifest") is None:
+            for i in sorted(now):
+                a = s.episodes.get(f"{leaf}/episode_{i:06d}")
+                if a is not None and a.n_frames != inv.lengths[i]:
+                    frames.append(f"episode {i}: {a.n_frames} then, {inv.lengths[i]} now")
+        if frames or len(inv.excluded) == info.excluded:
+            parts.append(
+                "same indices, different frame counts"
+                + (f" ({'; '.join(frames[:3])})" if frames else "")
+            )
+        else:
+            parts.append(
+                f"same usable episodes; excluded episodes changed ({info.excluded} then, "
+                f"{len(inv.excluded)} now)"
+            )
+    return SplitError(
+        f"{where}leaf {leaf} changed since the splits were made: {info.episodes} usable "
+        f"episodes then, {len(now)} now; "
+        + "; ".join(parts)
+        + "; remake the splits (openh-split make --force)"
+    )
+
+
 def check_splits(
-    splits: Splits | str | os.PathLike[str], root: str | os.PathLike[str]
+    splits: Splits | str | os.PathLike[str],
+    root: str | os.PathLike[str],
+    *,
+    progress: Progress | None = None,
 ) -> CheckReport:
     """Verify a splits file against the leaves under ``root``.
 
     Checks, in order: the checksum and the assignment (coverage, no leakage; see
-    :meth:`Splits.validate`); that every leaf still holds the same episodes with the same
-    frame counts (per-leaf hashes); that no episode of the file is missing on disk and, when no
-    manifest narrowed the cohort, that no usable episode on disk is missing from the file; and
-    whether this openh-kin regenerates the same assignment from the recorded seed.
+    :meth:`Splits.validate`); that every leaf still holds the same usable episodes with the
+    same frame counts (its inventory is taken again, every episode read, by the function that
+    made the file; per-leaf hashes); that no episode of the file is missing or unreadable on
+    disk and, when no manifest narrowed the cohort, that no usable episode on disk is missing
+    from the file; and whether this openh-kin regenerates the same assignment from the
+    recorded seed.
+
+    Args:
+        splits: A :class:`Splits` or the path of its file.
+        root: The Open-H root the splits were made from.
+        progress: Wraps each leaf's episodes while they are read.
 
     Raises:
-        SplitError: any check but the last fails; the message names the leaf, the episodes and
-            the counts.
+        DatasetNotFoundError: ``root`` does not exist.
+        SplitError: any check but the last fails; the message names the leaf, the episodes
+            and the counts (and, for a missing leaf, whether ``root`` is one level off).
     """
     s = splits if isinstance(splits, Splits) else load_splits(splits)
     if isinstance(splits, Splits):
         s.validate()
     where = f"{s.path}: " if s.path else ""
-    cohort = Cohort.from_dict(s.cohort_definition, source=str(s.path or "<splits>"))
+    source = str(s.path or "<splits>")
+    cohort = Cohort.from_dict(s.cohort_definition, source=f"{source}: cohort_definition")
+    inputs = validate_model(InputsModel, dict(s.inputs), where=f"{source}: inputs")
     lines = [
         f"checksum ok ({s.checksum or 'not saved'})",
         f"assignment ok: {len(s)} episodes, {len({a.group for a in s.episodes.values()})} "
         f"groups, {s.n_folds} fold(s), no group in two partitions",
     ]
     base = Path(root).expanduser()
-    stored_leaves: Mapping[str, Any] = s.inputs.get("leaves", {})
-    manifest_info = s.inputs.get("manifest")
+    if not base.is_dir():
+        raise DatasetNotFoundError(f"Open-H root {base} does not exist")
+    if not inputs.leaves:
+        raise SplitError(
+            f"{where}the splits record no leaves, so they cannot be checked against {base}; "
+            "make them with openh-split make"
+        )
     invs: list[LeafInventory] = []
-    found_leaves: set[str] = set()
-    for leaf, info in stored_leaves.items():
+    for leaf, info in inputs.leaves.items():
         path = base / leaf
         if not (path / "meta" / "info.json").is_file():
             raise SplitError(
                 f"{where}leaf {leaf} is missing under {base}; the splits hold "
-                f"{info.get('episodes')} of its episodes"
+                f"{info.episodes} of its episodes" + root_hint(base, leaf)
             )
-        reader = open_leaf(path, root=base, cohort=s.cohort)
-        camera = _camera_of(cohort, leaf)
-        inv = LeafInventory.from_reader(reader, stratum=str(info.get("stratum")), camera_key=camera)
+        with open_leaf(path, root=base, cohort=s.cohort) as reader:
+            inv = LeafInventory.from_reader(
+                reader,
+                stratum=info.stratum,
+                camera_key=_camera_of(cohort, leaf),
+                leaf=leaf,
+                progress=progress,
+            )
         invs.append(inv)
-        found_leaves.add(inv.leaf)
-        if inv.digest() != info.get("hash"):
-            then = {i for a, b in info.get("indices", []) for i in range(a, b + 1)}
-            now = set(inv.lengths)
-            added, removed = sorted(now - then), sorted(then - now)
-            raise SplitError(
-                f"{where}leaf {leaf} changed since the splits were made: "
-                f"{info.get('episodes')} usable episodes then, {len(now)} now"
-                + (f"; new on disk: {added[:5]}" if added else "")
-                + (f"; gone from disk: {removed[:5]}" if removed else "")
-                + ("" if added or removed else "; same indices, different frame counts")
-                + "; remake the splits (openh-split make --force)"
-            )
+        if inv.digest() != info.hash:
+            raise _leaf_changed(where, leaf, info, inv, s)
     # Leaves matching the cohort now but not recorded (a new leaf under a wildcard).
     if cohort.leaves:
         try:
             now_leaves = {sp.path for sp, _ in resolve_leaves(base, cohort)}
         except DatasetNotFoundError:
-            now_leaves = set(stored_leaves)
-        new = sorted(now_leaves - set(stored_leaves))
+            now_leaves = set(inputs.leaves)
+        new = sorted(now_leaves - set(inputs.leaves))
         if new:
             raise SplitError(
                 f"{where}leaves {new} now belong to cohort {s.cohort!r} but are not in the "
@@ -968,11 +919,20 @@ def check_splits(
     on_disk = {f"{inv.leaf}/episode_{i:06d}" for inv in invs for i in inv.lengths}
     missing = sorted(k for k in s.episodes if k not in on_disk)
     if missing:
+        by_leaf = {inv.leaf: inv for inv in invs}
+        why = []
+        for key in missing[:3]:
+            leaf, idx = parse_episode_key(key)
+            inv_of = by_leaf.get(leaf)
+            if inv_of is not None and idx in inv_of.excluded:
+                why.append(f"{key}: {inv_of.explain(idx)}")
         raise SplitError(
-            f"{where}{len(missing)} episodes of the splits are missing on disk under {base}: "
-            f"{missing[:5]}" + (" ..." if len(missing) > 5 else "")
+            f"{where}{len(missing)} episodes of the splits are missing or unusable on disk "
+            f"under {base}: {missing[:5]}"
+            + (" ..." if len(missing) > 5 else "")
+            + (f" ({'; '.join(why)})" if why else "")
         )
-    if manifest_info is None:
+    if inputs.manifest is None:
         extra = sorted(on_disk - set(s.episodes))
         if extra:
             raise SplitError(
@@ -982,8 +942,8 @@ def check_splits(
             )
     lines.append(
         f"leaves ok: {len(invs)} leaves hold the same {sum(len(i.lengths) for i in invs)} "
-        f"usable episodes as when the splits were made"
-        + (f" (narrowed by manifest {manifest_info.get('path')})" if manifest_info else "")
+        f"usable episodes as when the splits were made (every episode read again)"
+        + (f" (narrowed by manifest {inputs.manifest.path})" if inputs.manifest else "")
     )
     reproduces = _reproduces(s, cohort, invs)
     lines.append(
@@ -1011,15 +971,13 @@ def _camera_of(cohort: Cohort, leaf: str) -> str | None:
 
 def _reproduces(s: Splits, cohort: Cohort, invs: Sequence[LeafInventory]) -> bool:
     """Whether re-running the assignment on the file's own episode table gives the file."""
-    from openh_kin.cohorts import EpisodeRow, parse_episode_key
-
     rows = []
     for key, a in s.episodes.items():
         leaf, idx = parse_episode_key(key)
         rows.append(EpisodeRow(key, leaf, idx, a.n_frames, a.stratum, 0, a.group))
     table = CohortTable(cohort, tuple(rows), tuple(invs), None, {})
     try:
-        again = make_splits_from_table(
+        table, assignment, k, policy = _assign(
             table,
             n_folds=s.n_folds if s.policy == "kfold" else None,
             seed=s.seed,
@@ -1027,4 +985,5 @@ def _reproduces(s: Splits, cohort: Cohort, invs: Sequence[LeafInventory]) -> boo
         )
     except SplitError:
         return False
+    again = _splits_from_assignment(table, assignment, n_folds=k, seed=s.seed, policy=policy)
     return dict(again.episodes) == dict(s.episodes)

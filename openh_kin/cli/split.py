@@ -1,6 +1,7 @@
 """``openh-split``: make, show and check the grouped cross-validation splits of a cohort.
 
-A thin layer over :mod:`openh_kin.splits` and :mod:`openh_kin.cohorts`; heavy imports happen
+A thin layer over :mod:`openh_kin.splits` and :mod:`openh_kin.cohorts`: each command parses
+its options, calls one library function and prints what it returns. Heavy imports happen
 inside the commands so that ``--help`` stays fast.
 """
 
@@ -9,11 +10,12 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Sequence
+import warnings
+from collections.abc import Iterable, Sequence
 from typing import Any
 
 from openh_kin import __version__
-from openh_kin.cli._common import Formatter, add_force, run_main
+from openh_kin.cli._common import Formatter, add_force, progress, run_main
 
 __all__ = ["build_parser", "main"]
 
@@ -28,6 +30,37 @@ examples:
   openh-split check splits/main.json --root ~/data/open-h
   openh-split cohorts
 """
+
+MAKE_EPILOG = """\
+examples:
+  openh-split make --root ~/data/open-h --cohort main --folds 3 --seed 0 --out splits/main.json
+  openh-split make --root ~/data/open-h --cohort main --manifest keep.txt --out splits/keep.json
+  openh-split make --root ~/data/open-h --cohort my_cohort.json --out splits/mine.json
+  openh-split make --root synth-out --cohort cao --out splits/cao.json --allow-empty-val
+"""
+
+SHOW_EPILOG = """\
+examples:
+  openh-split show splits/main.json
+  openh-split show splits/main.json --json > main-summary.json
+"""
+
+CHECK_EPILOG = """\
+examples:
+  openh-split check splits/main.json --root ~/data/open-h
+  openh-split check splits/cao.json --root synth-out
+"""
+
+COHORTS_EPILOG = """\
+examples:
+  openh-split cohorts
+  openh-split cohorts --json > cohorts.json
+"""
+
+ROOT_HELP = (
+    "Open-H root: the folder that holds Surgical/ (leaf paths such as "
+    "Surgical/jhu/lcsr/arcade/cholecystectomy are relative to it)"
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -47,12 +80,17 @@ def build_parser() -> argparse.ArgumentParser:
     make = sub.add_parser(
         "make",
         help="make the splits file of a cohort",
-        description="Scan a cohort's leaves (metadata only) and write its splits file.",
-        epilog=EPILOG,
+        description=(
+            "Read every episode of a cohort's leaves with the reader, keep the episodes it "
+            "accepts (with the cohort's camera video), and write the splits file: per episode "
+            "its group, stratum, frame count (the rows read), test fold and validation folds, "
+            "with a checksum."
+        ),
+        epilog=MAKE_EPILOG,
         formatter_class=Formatter,
     )
     src = make.add_argument_group("input")
-    src.add_argument("--root", required=True, help="Open-H root: the folder holding Surgical/")
+    src.add_argument("--root", required=True, help=ROOT_HELP)
     src.add_argument(
         "--cohort",
         required=True,
@@ -66,14 +104,25 @@ def build_parser() -> argparse.ArgumentParser:
     )
     pol = make.add_argument_group("policy")
     pol.add_argument(
-        "--folds", type=int, default=None, help="number of folds; the cohort's when omitted (3)"
+        "--folds",
+        type=int,
+        default=None,
+        help="number of folds of a k-fold cohort (default: the cohort's n_folds, 3 for the "
+        "built-in cohorts)",
     )
     pol.add_argument("--seed", type=int, default=0, help="seed of the group order")
     pol.add_argument(
         "--val-every",
         type=int,
         default=None,
-        help="every N-th training group validates; the cohort's when omitted (5)",
+        help="every N-th training group validates (default: the cohort's val_every, 5 for "
+        "the built-in cohorts)",
+    )
+    pol.add_argument(
+        "--allow-empty-val",
+        action="store_true",
+        help="make the splits even when a fold has no validation group (too few groups); "
+        "without it that is an error giving the counts",
     )
     out = make.add_argument_group("output")
     out.add_argument("--out", required=True, help="splits file to write (JSON)")
@@ -83,115 +132,97 @@ def build_parser() -> argparse.ArgumentParser:
     show = sub.add_parser(
         "show",
         help="table of episodes, frames and strata per fold and split",
+        description=(
+            "Verify a splits file's checksum and assignment, then print its policy and, for "
+            "each fold and split (train, val, test, trainval), the episodes, groups, frames "
+            "and episodes per stratum. Reads only the file."
+        ),
+        epilog=SHOW_EPILOG,
         formatter_class=Formatter,
     )
-    show.add_argument("file", help="splits file")
+    show.add_argument("file", help="splits file (made by openh-split make)")
     show.add_argument("--json", action="store_true", help="print the table as JSON")
     show.set_defaults(func=_show)
 
     check = sub.add_parser(
         "check",
         help="verify checksum, coverage, leakage and that the leaves are unchanged",
+        description=(
+            "Verify a splits file against the leaves it was made from: the checksum, the "
+            "assignment (every episode in one test fold, no group in two partitions), and that "
+            "each leaf still holds the same usable episodes with the same frame counts. Every "
+            "episode is read again, so one that became unreadable is found. Also says whether "
+            "this openh-kin regenerates the same assignment."
+        ),
+        epilog=CHECK_EPILOG,
         formatter_class=Formatter,
     )
-    check.add_argument("file", help="splits file")
-    check.add_argument("--root", required=True, help="Open-H root the splits were made from")
+    check.add_argument("file", help="splits file (made by openh-split make)")
+    check.add_argument("--root", required=True, help=ROOT_HELP + "; the one the splits used")
     check.set_defaults(func=_check)
 
     cohorts = sub.add_parser(
-        "cohorts", help="list the known cohorts and their policies", formatter_class=Formatter
+        "cohorts",
+        help="list the known cohorts and their policies",
+        description=(
+            "List the built-in cohorts (and any registered in this process): policy, grouping, "
+            "balance, the paper's episode count and each leaf with its stratum. --json prints "
+            "the full definitions, in the format of a cohort file."
+        ),
+        epilog=COHORTS_EPILOG,
+        formatter_class=Formatter,
     )
     cohorts.add_argument("--json", action="store_true", help="print the definitions as JSON")
     cohorts.set_defaults(func=_cohorts)
     return parser
 
 
+def _bar(items: Sequence[Any], leaf: str) -> Iterable[Any]:
+    """A progress bar over one leaf's episodes (shown on a terminal only)."""
+    return progress(items, total=len(items), desc=leaf.rsplit("/", 1)[-1])
+
+
+def _print_warnings(caught: Sequence[warnings.WarningMessage]) -> None:
+    for w in caught:
+        print(f"openh-split: warning: {w.message}", file=sys.stderr)
+
+
 def _make(args: argparse.Namespace) -> int:
     from openh_kin.files import check_output
     from openh_kin.splits import make_splits
 
-    check_output(args.out, args.force)  # fail before scanning terabytes
-    splits = make_splits(
-        args.root,
-        args.cohort,
-        n_folds=args.folds,
-        seed=args.seed,
-        val_every=args.val_every,
-        manifest=args.manifest,
-    )
+    check_output(args.out, args.force)  # fail before reading terabytes
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        splits = make_splits(
+            args.root,
+            args.cohort,
+            n_folds=args.folds,
+            seed=args.seed,
+            val_every=args.val_every,
+            manifest=args.manifest,
+            allow_empty_val=args.allow_empty_val,
+            progress=_bar,
+        )
+    _print_warnings(caught)
     path = splits.save(args.out, force=args.force)
-    frames = sum(a.n_frames for a in splits.episodes.values())
+    o = splits.overview()
     print(
         f"wrote {path}: cohort {splits.cohort}, {splits.policy}, {splits.n_folds} fold(s), "
-        f"seed {splits.seed}, {len(splits)} episodes, {frames:,} frames"
+        f"seed {splits.seed}, {o['episodes']} episodes, {o['frames']:,} frames"
     )
     return 0
-
-
-def _table(splits: Any) -> list[str]:
-    strata = list(splits.strata)
-    head = ["fold", "split", "episodes", "groups", "frames", *strata]
-    body = [
-        [
-            str(r["fold"]),
-            r["split"],
-            f"{r['episodes']:,}",
-            f"{r['groups']:,}",
-            f"{r['frames']:,}",
-            *(f"{r['strata'][s]:,}" for s in strata),
-        ]
-        for r in splits.summary()
-    ]
-    widths = [max(len(row[i]) for row in [head, *body]) for i in range(len(head))]
-    lines = []
-    for row in [head, *body]:
-        cells = [
-            c.ljust(w) if i == 1 else c.rjust(w)
-            for i, (c, w) in enumerate(zip(row, widths, strict=True))
-        ]
-        lines.append("  ".join(cells).rstrip())
-    return lines
 
 
 def _show(args: argparse.Namespace) -> int:
     from openh_kin.splits import load_splits
 
     splits = load_splits(args.file)
-    recs = list(splits.episodes.values())
-    frames = sum(a.n_frames for a in recs)
-    groups = len({a.group for a in recs})
-    d = splits.cohort_definition
     if args.json:
-        out = {
-            "file": str(args.file),
-            "cohort": splits.cohort,
-            "policy": splits.policy,
-            "n_folds": splits.n_folds,
-            "seed": splits.seed,
-            "val_every": splits.val_every,
-            "grouping": d.get("grouping"),
-            "balance": d.get("balance"),
-            "fit_on": splits.fit_on.to_dict() if splits.fit_on else None,
-            "episodes": len(recs),
-            "groups": groups,
-            "frames": frames,
-            "checksum": splits.checksum,
-            "rows": splits.summary(),
-        }
-        json.dump(out, sys.stdout, indent=2, sort_keys=True)
+        json.dump(splits.overview(), sys.stdout, indent=2, sort_keys=True)
         sys.stdout.write("\n")
         return 0
-    print(f"{args.file}: cohort {splits.cohort} ({splits.policy})")
-    policy = f"grouping {d.get('grouping')}, balance {d.get('balance')}, seed {splits.seed}"
-    if splits.policy == "kfold":
-        policy += f", {splits.n_folds} folds, every {splits.val_every}th training group validates"
-    print(policy)
-    if splits.fit_on is not None:
-        f = splits.fit_on
-        print(f"evaluated with networks fitted on cohort {f.cohort}, fold {f.fold}, {f.split}")
-    print(f"{len(recs):,} episodes in {groups:,} groups, {frames:,} frames; {splits.checksum}")
-    print()
-    for line in _table(splits):
+    for line in splits.describe():
         print(line)
     return 0
 
@@ -199,7 +230,7 @@ def _show(args: argparse.Namespace) -> int:
 def _check(args: argparse.Namespace) -> int:
     from openh_kin.splits import check_splits
 
-    report = check_splits(args.file, args.root)
+    report = check_splits(args.file, args.root, progress=_bar)
     for line in report.lines:
         print(line)
     print(f"{args.file}: ok")
@@ -215,13 +246,8 @@ def _cohorts(args: argparse.Namespace) -> int:
         sys.stdout.write("\n")
         return 0
     for c in cohorts:
-        paper = c.paper.get("episodes")
-        extra = f", paper: {paper:,} episodes" if isinstance(paper, int) else ""
-        print(f"{c.name}: {c.policy}, grouping {c.grouping}, balance {c.balance}{extra}")
-        for spec in c.leaves:
-            print(f"    {spec.path}  [{spec.stratum}]")
-        if not c.leaves:
-            print("    (no leaves: give the episodes with --manifest)")
+        for line in c.describe():
+            print(line)
     return 0
 
 
