@@ -35,7 +35,7 @@ from numpy.typing import NDArray
 
 from openh_kin.cohorts import Cohort, LeafSpec, resolve_cohort
 from openh_kin.episode import episode_key, find_runs
-from openh_kin.errors import DatasetNotFoundError, FormatError, SplitError
+from openh_kin.errors import DatasetNotFoundError, FormatError, OpenHError, SplitError
 from openh_kin.files import hash_bytes
 from openh_kin.manifests import EpisodeManifest, load_manifest, parse_episode_key
 
@@ -524,10 +524,25 @@ def root_hint(base: Path, rel: str) -> str:
 
 
 def open_leaf(path: Path, *, root: Path, cohort: str) -> LeafReader:
-    """``openh_kin.io.lerobot.LeafReader(path, root=root, cohort=cohort)`` (imported lazily)."""
+    """``openh_kin.io.lerobot.LeafReader(path, root=root, cohort=cohort)`` (imported lazily).
+
+    Raises:
+        DatasetNotFoundError, FormatError: as ``LeafReader``; a file error the reader lets
+            through (``OSError``, a pyarrow error) becomes a :class:`FormatError` naming the
+            leaf, so ``openh-split`` never shows a traceback for a damaged leaf.
+    """
+    import pyarrow as pa
+
     from openh_kin.io.lerobot import LeafReader
 
-    return LeafReader(path, root=root, cohort=cohort)
+    try:
+        return LeafReader(path, root=root, cohort=cohort)
+    except OpenHError:
+        raise
+    except (OSError, pa.ArrowException) as exc:
+        raise FormatError(
+            f"leaf {path} cannot be opened: {exc}; repair the leaf or leave it out of the cohort"
+        ) from exc
 
 
 def iter_cohort_leaves(

@@ -148,3 +148,109 @@ def test_episode_keys():
     assert parse_episode_key("Surgical/a/b/episode_000012") == ("Surgical/a/b", 12)
     with pytest.raises(FormatError, match="is not an episode key"):
         parse_episode_key("Surgical/a/b/ep12")
+
+
+# --------------------------------------------------------------------------- the file format
+
+
+def _registry(schema: str, version: int) -> dict:
+    return {
+        "schema": schema,
+        "schema_version": version,
+        "cohorts": [{"name": "reg", "leaves": ["X/a"]}],
+    }
+
+
+def test_registry_files_old_and_new_versions(tmp_path: Path):
+    f = tmp_path / "reg.json"
+    for schema, version in (("openh-kin.cohorts", 1), ("openh_kin.cohorts", 2)):
+        f.write_text(json.dumps(_registry(schema, version)))
+        assert resolve_cohort(str(f)).leaves[0].path == "X/a"
+    f.write_text(json.dumps(_registry("openh_kin.cohorts", 3)))
+    with pytest.raises(
+        FormatError, match=r"schema_version 3 is not supported: .*upgrade openh-kin"
+    ):
+        resolve_cohort(str(f))
+    f.write_text(json.dumps(_registry("openh_kin.splits", 2)))
+    with pytest.raises(
+        FormatError, match="schema is 'openh_kin.splits', expected 'openh_kin.cohorts'"
+    ):
+        resolve_cohort(str(f))
+    # a single cohort object may carry the header too
+    f.write_text(
+        json.dumps(
+            {"schema": "openh_kin.cohorts", "schema_version": 2, "name": "one", "leaves": ["X/a"]}
+        )
+    )
+    assert resolve_cohort(str(f)).name == "one"
+
+
+@pytest.mark.parametrize(
+    ("patch", "match"),
+    [
+        ({"val_evry": 3}, r"cohort 'bad': val_evry: value 3: Extra inputs are not permitted"),
+        ({"n_folds": 2.5}, r"n_folds: value 2\.5: n_folds is 2\.5, expected an integer >= 2"),
+        ({"n_folds": True}, "n_folds is True"),
+        ({"leaves": [{"path": "X/a", "stratum": ""}]}, "stratum must not be empty"),
+        (
+            {"leaves": [{"path": "X/a", "camera": "c"}]},
+            r"leaves\.0\.camera: value 'c': Extra inputs",
+        ),
+        ({"leaves": [7]}, "leaf entry 7 needs a string 'path'"),
+        ({"name": "a b"}, "name 'a b' may only use letters"),
+        (
+            {
+                "policy": "evaluate_only",
+                "fit_on": {"cohort": "main", "fold": 0, "split": "trainval"},
+            },
+            r"fit_on\.fold: value 0",
+        ),
+        (
+            {"policy": "fixed", "partition": {"train": 1, "val": 0}},
+            r"partition\.test: .*Field required",
+        ),
+        ({"paper": []}, r"paper: value \[\]: Input should be a valid dictionary"),
+    ],
+)
+def test_invalid_definitions_name_field_value_and_rule(patch, match):
+    with pytest.raises(FormatError, match=match) as err:
+        Cohort.from_dict({"name": "bad", "leaves": ["X/a"], **patch}, source="mine.json")
+    assert str(err.value).startswith("mine.json: cohort ")
+
+
+def test_cohort_file_errors_are_one_line(tmp_path: Path):
+    from openh_kin.errors import DatasetNotFoundError
+
+    with pytest.raises(DatasetNotFoundError, match="cohort file .* does not exist"):
+        resolve_cohort(str(tmp_path / "none.json"))
+    (tmp_path / "bin.json").write_bytes(b'{"name": "\xff"}')
+    with pytest.raises(FormatError, match="is not UTF-8 text"):
+        resolve_cohort(str(tmp_path / "bin.json"))
+    (tmp_path / "two.json").write_text(
+        json.dumps({"cohorts": {"a": {"leaves": ["X/a"]}, "b": {"leaves": ["X/b"]}}})
+    )
+    with pytest.raises(FormatError, match="holds 2 cohorts, expected exactly one"):
+        resolve_cohort(str(tmp_path / "two.json"))
+    (tmp_path / "list.json").write_text("[]")
+    with pytest.raises(FormatError, match="expected a cohort object, found list"):
+        resolve_cohort(str(tmp_path / "list.json"))
+
+
+def test_groups_and_description():
+    main, cao = get_cohort("main"), get_cohort("cao")
+    key = "L/episode_000045"
+    assert main.group_of("L", key, 45) == key
+    assert cao.group_of("L", key, 45) == "L/block_00002"
+    leafy = Cohort.from_dict({"name": "l", "grouping": "leaf", "leaves": ["X/a"]})
+    assert leafy.group_of("X/a", "X/a/episode_000001", 1) == "X/a"
+    lines = main.describe()
+    assert lines[0] == "main: kfold, grouping episode, balance setting, paper: 930 episodes"
+    assert lines[1] == "    Surgical/jhu/lcsr/arcade/cholecystectomy  [cholecystectomy_training]"
+    assert get_cohort("jhu_extra").describe()[-1].endswith("give the episodes with --manifest)")
+
+
+def test_builtin_registry_uses_the_current_header():
+    from importlib import resources
+
+    obj = json.loads(resources.files("openh_kin").joinpath("data/cohorts.json").read_text())
+    assert (obj["schema"], obj["schema_version"]) == ("openh_kin.cohorts", 2)

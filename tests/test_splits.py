@@ -12,11 +12,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from openh_kin.cohorts import Cohort, get_cohort
-from openh_kin.errors import FormatError, OutputExistsError, SplitError
+from openh_kin.errors import ArgumentError, FormatError, OutputExistsError, SplitError
 from openh_kin.inventory import LeafInventory, build_cohort_table
 from openh_kin.manifests import load_manifest
 from openh_kin.splits import (
+    EmptyValidationWarning,
     EpisodeAssignment,
+    SplitArgumentError,
     Splits,
     load_splits,
     make_splits_from_table,
@@ -278,3 +280,207 @@ def test_user_cohort_block_grouping_balanced_on_strata():
     groups_per_fold = Counter((f, s) for f, s, _ in per)
     assert {groups_per_fold[(f, "a")] for f in (1, 2, 3)} == {2}
     assert sorted(groups_per_fold[(f, "b")] for f in (1, 2, 3)) == [1, 1, 2]
+
+
+# --------------------------------------------------------------------------- file versions and errors
+
+
+def canonical_checksum(obj: dict) -> str:
+    """Independent oracle of the checksum: sha256 of the sorted, compact JSON without it."""
+    import hashlib
+
+    body = {k: v for k, v in obj.items() if k != "checksum"}
+    text = json.dumps(body, sort_keys=True, separators=(",", ":"), ensure_ascii=False)
+    return "sha256:" + hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def rewrite(path: Path, obj: dict) -> None:
+    obj["checksum"] = canonical_checksum(obj)
+    path.write_text(json.dumps(obj))
+
+
+def test_checksum_matches_an_independent_oracle(tmp_path: Path):
+    path = make_splits_from_table(small_main_table(), seed=1).save(tmp_path / "s.json")
+    obj = json.loads(path.read_text())
+    assert obj["checksum"] == canonical_checksum(obj)
+
+
+def test_version_1_files_still_load(tmp_path: Path):
+    """A version-1 file: id openh-kin.splits, no allow_empty_val, no per-leaf 'checked'."""
+    made = make_splits_from_table(small_main_table(), seed=2)
+    obj = json.loads(made.save(tmp_path / "v2.json").read_text())
+    obj["schema"], obj["schema_version"] = "openh-kin.splits", 1
+    del obj["parameters"]["allow_empty_val"]
+    for leaf in obj["inputs"]["leaves"].values():
+        del leaf["checked"]
+    rewrite(tmp_path / "v1.json", obj)
+    old = load_splits(tmp_path / "v1.json")
+    assert dict(old.episodes) == dict(made.episodes) and old.allow_empty_val is False
+    assert old.keys(1, "test") == made.keys(1, "test")
+
+
+def test_newer_versions_are_refused_with_the_upgrade_hint(tmp_path: Path):
+    obj = json.loads(make_splits_from_table(small_main_table()).to_json())
+    obj["schema_version"] = 3
+    rewrite(tmp_path / "s.json", obj)
+    with pytest.raises(
+        FormatError,
+        match=r"schema_version 3 is not supported: openh_kin.splits version 3 was written by a "
+        r"newer openh-kin \(this one reads versions 1..2\); upgrade openh-kin",
+    ):
+        load_splits(tmp_path / "s.json")
+
+
+KEY = "Surgical/jhu/lcsr/arcade/cautery/episode_000002"
+
+
+def _set(path: tuple, value):
+    def edit(obj: dict) -> None:
+        d = obj
+        for p in path[:-1]:
+            d = d[p]
+        if value is KeyError:
+            del d[path[-1]]
+        else:
+            d[path[-1]] = value
+
+    return edit
+
+
+def _rename_key(obj: dict) -> None:
+    obj["episodes"]["cautery/ep2"] = obj["episodes"].pop(KEY)
+
+
+BAD_FIELDS = [
+    (
+        _set(("episodes", KEY), [1, 2]),
+        rf"episodes\.{KEY}: value \[1, 2\]: Input should be a valid dictionary",
+    ),
+    (
+        _set(("episodes", KEY, "n_frames"), "12"),
+        rf"episodes\.{KEY}\.n_frames: value '12': Input should be a valid integer",
+    ),
+    (
+        _set(("episodes", KEY, "fold"), 0),
+        rf"episodes\.{KEY}\.fold: value 0: Input should be greater than or equal to 1",
+    ),
+    (
+        _set(("episodes", KEY, "colour"), "red"),
+        rf"episodes\.{KEY}\.colour: value 'red': Extra inputs",
+    ),
+    (_rename_key, r"'cautery/ep2' is not an episode key"),
+    (_set(("fit_on",), "main"), r"fit_on: value 'main': Input should be a valid dictionary"),
+    (_set(("inputs",), []), r"inputs: value \[\]: Input should be a valid dictionary"),
+    (
+        _set(("inputs", "leaves", "Surgical/jhu/lcsr/arcade/cautery", "indices"), [[0]]),
+        r"indices\.0: value \[0\]",
+    ),
+    (_set(("seed",), KeyError), r"seed: value .*: Field required"),
+    (
+        _set(("cohort_definition",), 5),
+        r"cohort_definition: value 5: Input should be a valid dictionary",
+    ),
+    (
+        _set(("policy",), "loo"),
+        r"policy: value 'loo': Input should be 'kfold', 'evaluate_only' or 'fixed'",
+    ),
+]
+
+
+@pytest.mark.parametrize(("edit", "match"), BAD_FIELDS)
+@pytest.mark.parametrize("verify", [True, False])
+def test_bad_fields_name_file_field_value_and_fix(tmp_path: Path, edit, match, verify):
+    """Any malformed field is one FormatError naming it (never a raw AttributeError)."""
+    obj = json.loads(make_splits_from_table(small_main_table(), seed=0).to_json())
+    edit(obj)
+    path = tmp_path / "s.json"
+    rewrite(path, obj)
+    with pytest.raises(FormatError, match=match) as err:
+        load_splits(path, verify=verify)
+    msg = str(err.value)
+    assert msg.startswith(f"splits file {path}: ") and msg.endswith(
+        "remake it with openh-split make"
+    )
+    assert "AttributeError" not in msg and "KeyError" not in msg
+
+
+def test_files_that_are_not_splits(tmp_path: Path):
+    p = tmp_path / "s.json"
+    p.write_text("[1, 2]")
+    with pytest.raises(FormatError, match="schema is 'list', expected 'openh_kin.splits'"):
+        load_splits(p)
+    p.write_text('{"schema": "openh_kin.splits", "schema_version": 2, "seed": NaN}')
+    with pytest.raises(FormatError, match="a value JSON does not allow"):
+        load_splits(p)
+    p.write_bytes(b'{"schema": "\xff"}')
+    with pytest.raises(FormatError, match="is not UTF-8 text"):
+        load_splits(p)
+    (tmp_path / "d.json").mkdir()
+    with pytest.raises(FormatError, match="is a folder"):
+        load_splits(tmp_path / "d.json")
+
+
+# --------------------------------------------------------------------------- empty validation
+
+
+def test_empty_validation_set_is_an_error_with_the_counts(tmp_path: Path):
+    table = small_main_table((2, 2, 2))  # 6 groups: each fold trains on 4 -> floor(4/5) = 0
+    with pytest.raises(
+        SplitError,
+        match=r"validation set of folds 1, 2, 3 is empty: fold 1 trains on 4 groups and every "
+        r"5th validates \(floor\(4 / 5\) = 0\); the cohort has 6 groups \(6 episodes\) in 3 "
+        r"folds; add episodes, lower --val-every, or pass --allow-empty-val",
+    ):
+        make_splits_from_table(table)
+    with pytest.warns(EmptyValidationWarning, match="made anyway"):
+        splits = make_splits_from_table(table, allow_empty_val=True)
+    assert splits.allow_empty_val and all(not splits.keys(f, "val") for f in splits.folds)
+    path = splits.save(tmp_path / "s.json")
+    assert json.loads(path.read_text())["parameters"]["allow_empty_val"] is True
+    assert load_splits(path).allow_empty_val is True
+    # lowering val_every gives validation data: 4 training groups, every 2nd validates
+    assert all(
+        len(make_splits_from_table(table, val_every=2).keys(f, "val")) == 2 for f in (1, 2, 3)
+    )
+
+
+def test_fixed_partition_with_no_validation_groups_is_not_an_error():
+    cohort = Cohort.from_dict(
+        {
+            "name": "f",
+            "policy": "fixed",
+            "partition": {"train": 3, "val": 0, "test": 1},
+            "leaves": ["X/a"],
+        }
+    )
+    splits = make_splits_from_table(
+        build_cohort_table(cohort, [LeafInventory("X/a", "a", {i: 3 for i in range(4)})])
+    )
+    assert [len(splits.keys(1, s)) for s in ("train", "val", "test")] == [3, 0, 1]
+
+
+def test_query_errors_are_argument_errors():
+    splits = make_splits_from_table(small_main_table(), seed=0)
+    for call in (
+        lambda: splits.keys(0, "train"),
+        lambda: splits.keys(True, "train"),
+        lambda: splits.fold_of("x"),
+    ):
+        with pytest.raises(SplitArgumentError) as err:
+            call()
+        assert isinstance(err.value, ArgumentError) and isinstance(err.value, SplitError)
+
+
+def test_overview_and_describe_agree_with_the_summary():
+    splits = make_splits_from_table(small_main_table(), seed=0)
+    o = splits.overview()
+    assert (o["episodes"], o["groups"], o["frames"]) == (
+        27,
+        27,
+        sum(a.n_frames for a in splits.episodes.values()),
+    )
+    assert o["rows"] == splits.summary() and o["grouping"] == "episode"
+    lines = splits.describe()
+    assert lines[0] == "<splits>: cohort main (kfold)"
+    assert "3 folds, every 5th training group validates" in lines[1]
+    assert lines[3] == "" and lines[4].split()[:2] == ["fold", "split"] and len(lines) == 4 + 1 + 12

@@ -9,8 +9,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from openh_kin.errors import SplitError
+from openh_kin.errors import ArgumentError, SplitError
 from openh_kin.splitters import (
+    EvaluateOnly,
     FixedGroupPartition,
     GroupKFoldBalanced,
     shuffle_keys,
@@ -232,3 +233,30 @@ def test_fixed_partition_counts():
     assert (len(train), len(val), len(test)) == (18, 4, 4)
     with pytest.raises(SplitError, match=r"needs 26 groups .* but the table has 6"):
         FixedGroupPartition(train=18, val=4, test=4).assign({"group": list("abcdef")})
+
+
+def test_bad_arguments_are_argument_errors():
+    for call in (
+        lambda: GroupKFoldBalanced(1),
+        lambda: GroupKFoldBalanced(3, seed="0"),  # type: ignore[arg-type]
+        lambda: FixedGroupPartition(train=0, val=1, test=1),
+        lambda: FixedGroupPartition(train=2.5, val=1, test=1),  # type: ignore[arg-type]
+        lambda: GroupKFoldBalanced(2).assign({"stratum": ["x"]}),
+    ):
+        with pytest.raises(ArgumentError) as err:
+            call()
+        assert isinstance(err.value, SplitError)  # callers catching SplitError still do
+
+
+def test_evaluate_only_and_group_counts():
+    table = {"group": ["a", "a", "b", "c"], "stratum": ["x"] * 4}
+    a = EvaluateOnly().assign(table)
+    assert a.group_fold.tolist() == [1, 1, 1] and a.group_counts().tolist() == [[0, 0, 3]]
+    ((train, val, test),) = list(EvaluateOnly().split(table))
+    assert (train.tolist(), val.tolist(), test.tolist()) == ([], [], [0, 1, 2, 3])
+    g = GroupKFoldBalanced(3, seed=0, val_every=2).assign(GOLDEN_TABLE)
+    counts = g.group_counts()
+    for k in range(3):  # train + val + test = all groups; val and test from the masks
+        assert counts[k].sum() == len(g.groups)
+        assert counts[k, 2] == int((g.group_fold == k + 1).sum())
+        assert counts[k, 1] == int(g.group_val[k].sum())

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import textwrap
 import warnings
 from collections.abc import Iterable, Sequence
 from typing import Any
@@ -57,6 +58,12 @@ examples:
   openh-split cohorts --json > cohorts.json
 """
 
+
+def _para(text: str) -> str:
+    """A description wrapped for the terminal (the formatter keeps descriptions as written)."""
+    return textwrap.fill(text, width=88)
+
+
 ROOT_HELP = (
     "Open-H root: the folder that holds Surgical/ (leaf paths such as "
     "Surgical/jhu/lcsr/arcade/cholecystectomy are relative to it)"
@@ -67,7 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
     """The ``openh-split`` argument parser."""
     parser = argparse.ArgumentParser(
         prog="openh-split",
-        description=(
+        description=_para(
             "Grouped, stratified K-fold splits of an Open-H cohort, as the paper makes them: "
             "one fold tests, every fifth training group validates, train + val refits."
         ),
@@ -80,7 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
     make = sub.add_parser(
         "make",
         help="make the splits file of a cohort",
-        description=(
+        description=_para(
             "Read every episode of a cohort's leaves with the reader, keep the episodes it "
             "accepts (with the cohort's camera video), and write the splits file: per episode "
             "its group, stratum, frame count (the rows read), test fold and validation folds, "
@@ -132,7 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
     show = sub.add_parser(
         "show",
         help="table of episodes, frames and strata per fold and split",
-        description=(
+        description=_para(
             "Verify a splits file's checksum and assignment, then print its policy and, for "
             "each fold and split (train, val, test, trainval), the episodes, groups, frames "
             "and episodes per stratum. Reads only the file."
@@ -147,7 +154,7 @@ def build_parser() -> argparse.ArgumentParser:
     check = sub.add_parser(
         "check",
         help="verify checksum, coverage, leakage and that the leaves are unchanged",
-        description=(
+        description=_para(
             "Verify a splits file against the leaves it was made from: the checksum, the "
             "assignment (every episode in one test fold, no group in two partitions), and that "
             "each leaf still holds the same usable episodes with the same frame counts. Every "
@@ -164,7 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
     cohorts = sub.add_parser(
         "cohorts",
         help="list the known cohorts and their policies",
-        description=(
+        description=_para(
             "List the built-in cohorts (and any registered in this process): policy, grouping, "
             "balance, the paper's episode count and each leaf with its stratum. --json prints "
             "the full definitions, in the format of a cohort file."

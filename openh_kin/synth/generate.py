@@ -30,11 +30,12 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field, StrictFloat, StrictInt, StrictStr
 
 from openh_kin import quaternion as quat
 from openh_kin.episode import ARMS, ArmStates, Episode, Intervals
 from openh_kin.errors import FormatError, OutputExistsError
-from openh_kin.files import package_version, read_json, write_json
+from openh_kin.files import Schema, package_version, validate_model
 from openh_kin.synth.camera import PinholeCamera
 from openh_kin.synth.ground_truth import (
     EpisodeGroundTruth,
@@ -50,6 +51,7 @@ from openh_kin.synth.kinematics import (
     simulate_arm,
 )
 from openh_kin.synth.presets import CohortPreset, LeafPreset, cohort_preset
+from openh_kin.synth.quirks import apply_quirks, check_quirks, quirk_names
 from openh_kin.synth.render import ArmPose, Renderer
 
 if TYPE_CHECKING:
@@ -57,11 +59,13 @@ if TYPE_CHECKING:
 
 __all__ = [
     "GENERATOR_VERSION",
+    "MANIFEST",
     "MANIFEST_SCHEMA",
     "MANIFEST_SCHEMA_VERSION",
     "QUIRKS",
     "EpisodePlan",
     "Manifest",
+    "ManifestModel",
     "SynthConfig",
     "SynthEpisode",
     "load_manifest",
@@ -73,16 +77,13 @@ __all__ = [
 
 GENERATOR_VERSION = "1.1"
 """Bumped whenever the output for a given seed and configuration changes."""
-MANIFEST_SCHEMA = "openh_kin.synth.manifest"
-MANIFEST_SCHEMA_VERSION = 1
-QUIRKS: tuple[str, ...] = (
-    "float32_epoch",
-    "singleton_lists",
-    "missing_video",
-    "stale_splits",
-    "missing_episodes_jsonl",
-)
-"""Defects of real Open-H leaves (OPENH_FORMAT.md, "Known problems") that can be injected."""
+MANIFEST = Schema("openh_kin.synth.manifest", 1)
+"""Schema of the cohort manifest ``<out>/synth/<cohort>.manifest.json``."""
+MANIFEST_SCHEMA = MANIFEST.id
+MANIFEST_SCHEMA_VERSION = MANIFEST.version
+QUIRKS: tuple[str, ...] = quirk_names()
+"""Built-in defects of real Open-H leaves (OPENH_FORMAT.md, "Known problems") that can be
+injected (:mod:`openh_kin.synth.quirks` holds the registry)."""
 
 _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 _STREAM_PLAN, _STREAM_SCENE, _STREAM_ARM0 = 0, 1, 2
@@ -153,11 +154,7 @@ class SynthConfig:
         g0, g1 = self.gap_frames
         if not 1 <= g0 <= g1:
             raise FormatError(f"gap_frames=({g0}, {g1}) must satisfy 1 <= lo <= hi")
-        bad = [q for q in self.quirks if q not in QUIRKS]
-        if bad:
-            raise FormatError(f"unknown quirks {bad}; known: {', '.join(QUIRKS)}")
-        if "missing_episodes_jsonl" in self.quirks and self.version != "v2.1":
-            raise FormatError("quirk missing_episodes_jsonl exists only for v2.1 leaves")
+        check_quirks(self.quirks, self.version)
         if self.episode_frames is not None:
             f0, f1 = self.episode_frames
             if not 8 <= f0 <= f1:
@@ -549,9 +546,55 @@ def manifest_path(out: str | os.PathLike[str], cohort: str) -> Path:
     return Path(out) / "synth" / f"{cohort}.manifest.json"
 
 
+class _EpisodeRecord(BaseModel):
+    """One entry of a leaf's ``episodes`` (fields the readers of a manifest rely on)."""
+
+    model_config = ConfigDict(extra="allow")
+    episode_index: StrictInt = Field(ge=0)
+    key: StrictStr
+    n_frames: StrictInt = Field(ge=1)
+    offset_frames: StrictInt | StrictFloat
+    gaps: list[dict[str, Any]]
+
+
+class _LeafRecord(BaseModel):
+    """One entry of ``leaves``."""
+
+    model_config = ConfigDict(extra="allow")
+    path: StrictStr
+    stratum: StrictStr
+    camera_key: StrictStr
+    fps: StrictFloat | StrictInt = Field(gt=0)
+    n_episodes: StrictInt = Field(ge=0)
+    n_frames: StrictInt = Field(ge=0)
+    ground_truth: StrictStr
+    episodes: list[_EpisodeRecord]
+
+
+class ManifestModel(BaseModel):
+    """A synthetic cohort manifest, validated (see ``docs/synthetic.md``)."""
+
+    model_config = ConfigDict(extra="allow", populate_by_name=True)
+    schema_id: StrictStr = Field(alias="schema")
+    schema_version: StrictInt
+    generator_version: StrictStr
+    cohort: StrictStr
+    seed: StrictInt
+    leaves: list[_LeafRecord]
+    quirks: list[dict[str, Any]]
+    totals: dict[str, StrictInt]
+
+
 def load_manifest(path: str | os.PathLike[str]) -> Manifest:
-    """Read a manifest written by :func:`make_cohort` (checks schema and version)."""
-    data = read_json(path, schema=MANIFEST_SCHEMA, max_version=MANIFEST_SCHEMA_VERSION)
+    """Read a manifest written by :func:`make_cohort`.
+
+    Raises:
+        DatasetNotFoundError: no such file.
+        FormatError: not JSON, another schema, a newer version (upgrade openh-kin), or a
+            field missing or of the wrong type (named with its value).
+    """
+    data = MANIFEST.read_json(path)
+    validate_model(ManifestModel, data, where=f"synthetic manifest {path}")
     return Manifest(Path(path), data)
 
 
@@ -764,9 +807,7 @@ def make_cohort(
                 "episodes": records,
             }
         )
-    from openh_kin.synth.quirks import apply_quirks
-
-    quirk_records = apply_quirks(root, leaf_records, config)
+    quirk_records = apply_quirks(root, leaf_records, quirks=config.quirks, seed=config.seed)
     payload = {
         "generator": "openh_kin.synth",
         "generator_version": GENERATOR_VERSION,
@@ -783,16 +824,14 @@ def make_cohort(
             "frames": int(sum(lr["n_frames"] for lr in leaf_records)),
         },
     }
-    write_json(
+    MANIFEST.write_json(
         mpath,
         payload,
-        schema=MANIFEST_SCHEMA,
-        schema_version=MANIFEST_SCHEMA_VERSION,
         parameters=config.to_dict(),
         inputs={"openh_kin_version": package_version()},
         force=True,
     )
-    return Manifest(mpath, read_json(mpath))
+    return load_manifest(mpath)
 
 
 def _instrument_dict(ins: InstrumentModel) -> dict[str, float]:

@@ -18,29 +18,133 @@ exactly these defects:
 
 Each requested quirk is applied to every leaf of the cohort; which episode loses its video is
 drawn from the cohort seed.
+
+Quirks live in a registry (:func:`register_quirk`): each is a function of a
+:class:`QuirkContext` returning its manifest record, with the formats it applies to. The
+generator (:mod:`openh_kin.synth.generate`) validates names with :func:`check_quirks` and runs
+them with :func:`apply_quirks`; this module never imports the generator.
 """
 
 from __future__ import annotations
 
 import json
 import zlib
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
 
-from openh_kin.errors import FormatError
+from openh_kin.errors import ArgumentError, FormatError
 from openh_kin.files import atomic_path, atomic_write_text
 
 if TYPE_CHECKING:
-    from openh_kin.synth.generate import SynthConfig
+    import pyarrow as pa
 
-__all__ = ["apply_quirks"]
+__all__ = [
+    "Quirk",
+    "QuirkContext",
+    "apply_quirks",
+    "check_quirks",
+    "get_quirk",
+    "quirk_names",
+    "register_quirk",
+]
 
 EPOCH0_RANGE_S = (1.70e9, 1.75e9)
+VERSIONS: tuple[str, ...] = ("v2.1", "v3.0")
+
+
+@dataclass(frozen=True)
+class QuirkContext:
+    """What a quirk function sees of one written leaf.
+
+    Attributes:
+        leaf: The leaf folder.
+        record: The leaf's manifest record (``path``, ``fps``, ``episodes``, ...).
+        info: ``meta/info.json`` as read before the quirk (a quirk may edit and rewrite it).
+        rng: Generator seeded from the cohort seed, the quirk and the leaf path.
+    """
+
+    leaf: Path
+    record: Mapping[str, Any]
+    info: dict[str, Any]
+    rng: np.random.Generator
+
+
+QuirkFn = Callable[[QuirkContext], dict[str, Any]]
+"""A quirk: edits the leaf's files and returns ``{"files", "detail", ...}`` for the manifest."""
+
+
+@dataclass(frozen=True)
+class Quirk:
+    """A registered quirk: its name, function, the formats it applies to, one line on it."""
+
+    name: str
+    apply: QuirkFn
+    versions: tuple[str, ...]
+    description: str
+
+
+_REGISTRY: dict[str, Quirk] = {}
+
+
+def register_quirk(
+    name: str,
+    *,
+    versions: Sequence[str] = VERSIONS,
+    description: str = "",
+    replace: bool = False,
+) -> Callable[[QuirkFn], QuirkFn]:
+    """Decorator registering ``fn(ctx: QuirkContext) -> record`` as quirk ``name``.
+
+    Raises:
+        ArgumentError: ``name`` is taken (and ``replace`` is false) or a version is unknown.
+    """
+    bad = [v for v in versions if v not in VERSIONS]
+    if bad:
+        raise ArgumentError(f"quirk {name!r}: versions {bad} are not among {list(VERSIONS)}")
+    if name in _REGISTRY and not replace:
+        raise ArgumentError(f"quirk {name!r} is already registered; pass replace=True")
+
+    def deco(fn: QuirkFn) -> QuirkFn:
+        _REGISTRY[name] = Quirk(name, fn, tuple(versions), description)
+        return fn
+
+    return deco
+
+
+def quirk_names() -> tuple[str, ...]:
+    """Registered quirk names, in registration order (the built-in ones first)."""
+    return tuple(_REGISTRY)
+
+
+def get_quirk(name: str) -> Quirk:
+    """The registered quirk ``name``.
+
+    Raises:
+        FormatError: no such quirk (the message lists the known ones).
+    """
+    check_quirks([name], None)
+    return _REGISTRY[name]
+
+
+def check_quirks(names: Sequence[str], version: str | None) -> None:
+    """Raise when a name is not a registered quirk or the quirk does not apply to ``version``.
+
+    Raises:
+        FormatError: unknown quirks (all named, with the known ones), or a quirk that exists
+            only for other formats.
+    """
+    bad = [q for q in names if q not in _REGISTRY]
+    if bad:
+        raise FormatError(f"unknown quirks {bad}; known: {', '.join(_REGISTRY)}")
+    if version is not None:
+        for q in names:
+            versions = _REGISTRY[q].versions
+            if version not in versions:
+                raise FormatError(f"quirk {q} exists only for {', '.join(versions)} leaves")
 
 
 def _data_files(leaf: Path) -> list[Path]:
@@ -48,12 +152,19 @@ def _data_files(leaf: Path) -> list[Path]:
 
 
 def _rewrite(path: Path, table: pa.Table) -> None:
+    import pyarrow.parquet as pq
+
     with atomic_path(path, force=True) as tmp:
         pq.write_table(table, tmp, compression="snappy")
 
 
-def _float32_epoch(leaf: Path, fps: float, rng: np.random.Generator) -> dict[str, Any]:
-    epoch0 = float(rng.uniform(*EPOCH0_RANGE_S))
+@register_quirk("float32_epoch", description="timestamps as float32 Unix epoch seconds")
+def _float32_epoch(ctx: QuirkContext) -> dict[str, Any]:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    leaf, fps = ctx.leaf, float(ctx.record["fps"])
+    epoch0 = float(ctx.rng.uniform(*EPOCH0_RANGE_S))
     files = _data_files(leaf)
     n = 0
     for f in files:
@@ -75,7 +186,12 @@ def _float32_epoch(leaf: Path, fps: float, rng: np.random.Generator) -> dict[str
     }
 
 
-def _singleton_lists(leaf: Path) -> dict[str, Any]:
+@register_quirk("singleton_lists", description="timestamp and frame_index as one-element lists")
+def _singleton_lists(ctx: QuirkContext) -> dict[str, Any]:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    leaf = ctx.leaf
     files = _data_files(leaf)
     cols = ("timestamp", "frame_index")
     for f in files:
@@ -94,12 +210,10 @@ def _singleton_lists(leaf: Path) -> dict[str, Any]:
     }
 
 
-def _missing_video(
-    leaf: Path,
-    info: Mapping[str, Any],
-    episodes: Sequence[Mapping[str, Any]],
-    rng: np.random.Generator,
-) -> dict[str, Any]:
+@register_quirk("missing_video", description="one episode's video file deleted")
+def _missing_video(ctx: QuirkContext) -> dict[str, Any]:
+    leaf, info, rng = ctx.leaf, ctx.info, ctx.rng
+    episodes: Sequence[Mapping[str, Any]] = ctx.record["episodes"]
     videos = sorted((leaf / "videos").rglob("*.mp4"))
     if not videos:
         raise FormatError(f"{leaf}: no video to delete for quirk missing_video")
@@ -122,7 +236,9 @@ def _missing_video(
     }
 
 
-def _stale_splits(leaf: Path, info: dict[str, Any]) -> dict[str, Any]:
+@register_quirk("stale_splits", description="info.json splits cover fewer episodes than exist")
+def _stale_splits(ctx: QuirkContext) -> dict[str, Any]:
+    leaf, info = ctx.leaf, ctx.info
     total = int(info["total_episodes"])
     stop = max(0, total - max(1, total // 10))
     before = dict(info.get("splits") or {})
@@ -137,8 +253,11 @@ def _stale_splits(leaf: Path, info: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def _missing_episodes_jsonl(leaf: Path) -> dict[str, Any]:
-    p = leaf / "meta" / "episodes.jsonl"
+@register_quirk(
+    "missing_episodes_jsonl", versions=("v2.1",), description="meta/episodes.jsonl deleted"
+)
+def _missing_episodes_jsonl(ctx: QuirkContext) -> dict[str, Any]:
+    p = ctx.leaf / "meta" / "episodes.jsonl"
     if not p.is_file():
         raise FormatError(f"{p} does not exist; quirk missing_episodes_jsonl needs a v2.1 leaf")
     p.unlink()
@@ -146,31 +265,30 @@ def _missing_episodes_jsonl(leaf: Path) -> dict[str, Any]:
 
 
 def apply_quirks(
-    root: Path, leaves: Sequence[Mapping[str, Any]], config: SynthConfig
+    root: Path, leaves: Sequence[Mapping[str, Any]], *, quirks: Sequence[str], seed: int
 ) -> list[dict[str, Any]]:
-    """Apply ``config.quirks`` to every leaf in ``leaves`` (manifest records) under ``root``.
+    """Apply ``quirks`` (registered names, in order) to every leaf in ``leaves`` under ``root``.
+
+    Args:
+        root: The output root the leaves were written under.
+        leaves: The manifest's leaf records (``path``, ``fps``, ``episodes``, ...).
+        quirks: Quirk names (:func:`quirk_names`).
+        seed: The cohort seed; each (quirk, leaf) draws from its own generator.
 
     Returns:
         One record per (quirk, leaf): ``{"quirk", "leaf", "files", "detail", ...}``.
+
+    Raises:
+        FormatError: an unknown quirk, or a leaf the quirk cannot apply to.
     """
+    check_quirks(quirks, None)
     out: list[dict[str, Any]] = []
-    for quirk in config.quirks:
+    for quirk in quirks:
         for lf in leaves:
             leaf = root / str(lf["path"])
             info = json.loads((leaf / "meta" / "info.json").read_text(encoding="utf-8"))
             key = zlib.crc32(f"{quirk}:{lf['path']}".encode()) & 0xFFFFFFFF
-            rng = np.random.default_rng(np.random.SeedSequence(config.seed, spawn_key=(key,)))
-            if quirk == "float32_epoch":
-                rec = _float32_epoch(leaf, float(lf["fps"]), rng)
-            elif quirk == "singleton_lists":
-                rec = _singleton_lists(leaf)
-            elif quirk == "missing_video":
-                rec = _missing_video(leaf, info, lf["episodes"], rng)
-            elif quirk == "stale_splits":
-                rec = _stale_splits(leaf, info)
-            elif quirk == "missing_episodes_jsonl":
-                rec = _missing_episodes_jsonl(leaf)
-            else:  # validated earlier; kept for safety
-                raise FormatError(f"unknown quirk {quirk!r}")
+            rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(key,)))
+            rec = _REGISTRY[quirk].apply(QuirkContext(leaf, lf, info, rng))
             out.append({"quirk": quirk, "leaf": lf["path"], **rec})
     return out

@@ -226,3 +226,102 @@ def test_evaluate_only_cohort_from_manifest(synth_root: Path, tmp_path: Path, ca
     assert rc == 0, err
     rc, _, err = run([*argv, "--folds", "3", "--out", str(tmp_path / "x.json")], capsys)
     assert rc == 1 and "does not apply" in err
+
+
+def test_help_has_descriptions_examples_and_numeric_defaults(capsys):
+    texts = {}
+    for sub in ("make", "show", "check", "cohorts"):
+        with pytest.raises(SystemExit):
+            main([sub, "--help"])
+        texts[sub] = capsys.readouterr().out
+    assert "Verify a splits file's checksum" in texts["show"]
+    assert "Every episode is read again" in " ".join(texts["check"].split())
+    assert "List the built-in cohorts" in texts["cohorts"]
+    for sub, example in (
+        ("make", "openh-split make --root"),
+        ("show", "openh-split show splits/main.json"),
+        ("check", "openh-split check splits/main.json --root"),
+        ("cohorts", "openh-split cohorts --json"),
+    ):
+        assert "examples:" in texts[sub] and example in texts[sub], sub
+    make = " ".join(texts["make"].split())
+    assert "seed of the group order (default: 0)" in make
+    assert "(default: the cohort's n_folds, 3 for the built-in cohorts)" in make
+    assert "(default: None)" not in make and "--allow-empty-val" in make
+
+
+def test_make_keeps_what_the_reader_accepts_and_check_notices_changes(tmp_path: Path, capsys):
+    import pyarrow.parquet as pq
+    from factories import edit_jsonl
+
+    root = tmp_path / "root"
+    for rel in MAIN_LEAVES:
+        write_leaf(root, rel, [5, 6, 7, 8, 5, 6, 7])
+    chole = root / MAIN_LEAVES[0]
+    empty = next(chole.rglob("episode_000002.parquet"))  # zero rows: the reader rejects it
+    pq.write_table(pq.read_table(empty).slice(0, 0), empty)
+    # declared length 99, 6 rows on disk: the splits record the rows
+    edit_jsonl(
+        chole / "meta" / "episodes.jsonl",
+        lambda rows: [{**r, "length": 99} if r["episode_index"] == 1 else r for r in rows],
+    )
+    f = tmp_path / "s.json"
+    rc, out, err = run(["make", "--root", str(root), "--cohort", "main", "--out", str(f)], capsys)
+    assert rc == 0, err
+    assert "20 episodes" in out
+    obj = json.loads(f.read_text())
+    assert f"{MAIN_LEAVES[0]}/episode_000002" not in obj["episodes"]
+    assert obj["episodes"][f"{MAIN_LEAVES[0]}/episode_000001"]["n_frames"] == 6
+    assert obj["inputs"]["excluded"] == {"unreadable: no rows": 1}
+    assert obj["inputs"]["leaves"][MAIN_LEAVES[0]]["checked"] == "episodes"
+    rc, out, err = run(["check", str(f), "--root", str(root)], capsys)
+    assert rc == 0 and "every episode read again" in out, err
+    # an episode of the splits becomes unreadable: check reads it and says so
+    bad = next((root / MAIN_LEAVES[2]).rglob("episode_000003.parquet"))
+    bad.write_bytes(bad.read_bytes()[:100])
+    rc, _, err = run(["check", str(f), "--root", str(root)], capsys)
+    assert rc == 1 and err.count("\n") == 1
+    assert "cautery changed since the splits were made: 7 usable episodes then, 6 now" in err
+    assert "gone from disk: [3] (excluded now: 3: unreadable: parquet cannot be opened" in err
+
+
+def test_check_from_the_surgical_folder_hints_at_its_parent(
+    synth_root: Path, tmp_path: Path, capsys
+):
+    f = tmp_path / "s.json"
+    assert main(["make", "--root", str(synth_root), "--cohort", "main", "--out", str(f)]) == 0
+    capsys.readouterr()
+    rc, _, err = run(["check", str(f), "--root", str(synth_root / "Surgical")], capsys)
+    assert rc == 1 and "is missing under" in err
+    assert f"looks like the Surgical/ folder itself: pass its parent {synth_root}" in err
+    rc, _, err = run(
+        [
+            "make",
+            "--root",
+            str(synth_root / "Surgical"),
+            "--cohort",
+            "main",
+            "--out",
+            str(tmp_path / "x.json"),
+        ],
+        capsys,
+    )
+    assert (
+        rc == 1 and f"looks like the Surgical/ folder itself: pass its parent {synth_root}" in err
+    )
+
+
+def test_empty_validation_is_an_error_unless_allowed(tmp_path: Path, capsys):
+    root = tmp_path / "root"
+    for rel in MAIN_LEAVES:
+        write_leaf(root, rel, [4, 5])
+    f = tmp_path / "s.json"
+    argv = ["make", "--root", str(root), "--cohort", "main", "--out", str(f)]
+    rc, _, err = run(argv, capsys)
+    assert rc == 1 and err.count("\n") == 1 and not f.exists()
+    assert "is empty: fold 1 trains on 4 groups" in err and "--allow-empty-val" in err
+    rc, out, err = run([*argv, "--allow-empty-val"], capsys)
+    assert rc == 0 and "wrote" in out
+    assert err.startswith("openh-split: warning: cohort 'main': the validation set of folds")
+    rc, out, err = run(["check", str(f), "--root", str(root)], capsys)
+    assert rc == 0 and "regenerates identically" in out, err
