@@ -26,11 +26,12 @@ from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field, StrictFloat, StrictInt, StrictStr
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, StrictInt, StrictStr
+from pydantic_core import PydanticCustomError
 
 from openh_kin import quaternion as quat
 from openh_kin.episode import ARMS, ArmStates, Episode, Intervals
@@ -546,6 +547,15 @@ def manifest_path(out: str | os.PathLike[str], cohort: str) -> Path:
     return Path(out) / "synth" / f"{cohort}.manifest.json"
 
 
+def _number(value: Any) -> Any:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise PydanticCustomError("number", "{value} is not a number", {"value": repr(value)})
+    return value
+
+
+_Number = Annotated[float | int, BeforeValidator(_number)]
+
+
 class _EpisodeRecord(BaseModel):
     """One entry of a leaf's ``episodes`` (fields the readers of a manifest rely on)."""
 
@@ -553,7 +563,7 @@ class _EpisodeRecord(BaseModel):
     episode_index: StrictInt = Field(ge=0)
     key: StrictStr
     n_frames: StrictInt = Field(ge=1)
-    offset_frames: StrictInt | StrictFloat
+    offset_frames: _Number
     gaps: list[dict[str, Any]]
 
 
@@ -564,7 +574,7 @@ class _LeafRecord(BaseModel):
     path: StrictStr
     stratum: StrictStr
     camera_key: StrictStr
-    fps: StrictFloat | StrictInt = Field(gt=0)
+    fps: _Number = Field(gt=0)
     n_episodes: StrictInt = Field(ge=0)
     n_frames: StrictInt = Field(ge=0)
     ground_truth: StrictStr

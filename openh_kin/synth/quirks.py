@@ -50,6 +50,7 @@ __all__ = [
     "get_quirk",
     "quirk_names",
     "register_quirk",
+    "unregister_quirk",
 ]
 
 EPOCH0_RANGE_S = (1.70e9, 1.75e9)
@@ -113,6 +114,11 @@ def register_quirk(
         return fn
 
     return deco
+
+
+def unregister_quirk(name: str) -> None:
+    """Forget a registered quirk (no error when it is not registered)."""
+    _REGISTRY.pop(name, None)
 
 
 def quirk_names() -> tuple[str, ...]:

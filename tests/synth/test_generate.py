@@ -276,3 +276,23 @@ def test_bad_arguments_and_existing_outputs(tmp_path: Path) -> None:
     assert m.leaves[0]["n_episodes"] == 2
     with GroundTruth(tmp_path / m.leaves[0]["ground_truth"]) as gt:
         assert len(gt) == 2
+
+
+def test_manifest_files_are_validated(main_cohort: tuple[Path, Manifest], tmp_path: Path) -> None:
+    out, _ = main_cohort
+    data = json.loads(manifest_path(out, "main").read_text())
+    bad = tmp_path / "bad.json"
+    data["leaves"][0]["episodes"][0]["offset_frames"] = "3"
+    bad.write_text(json.dumps(data))
+    with pytest.raises(
+        FormatError, match=r"leaves\.0\.episodes\.0\.offset_frames: value '3'"
+    ) as err:
+        load_manifest(bad)
+    assert str(bad) in str(err.value)
+    data["leaves"][0]["episodes"][0]["offset_frames"] = 2.5  # fractional offsets are numbers
+    bad.write_text(json.dumps(data))
+    assert load_manifest(bad).offsets()[data["leaves"][0]["episodes"][0]["key"]] == 2.5
+    data["schema_version"] = 2
+    bad.write_text(json.dumps(data))
+    with pytest.raises(FormatError, match="was written by a newer openh-kin.*upgrade openh-kin"):
+        load_manifest(bad)
