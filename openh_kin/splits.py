@@ -889,9 +889,10 @@ def check_splits(
     for leaf, info in inputs.leaves.items():
         path = base / leaf
         if not (path / "meta" / "info.json").is_file():
+            held = sum(1 for k in s.episodes if parse_episode_key(k)[0] == leaf)
             raise SplitError(
-                f"{where}leaf {leaf} is missing under {base}; the splits hold "
-                f"{info.episodes} of its episodes" + root_hint(base, leaf)
+                f"{where}leaf {leaf} is missing under {base}; the splits hold {held} of its "
+                f"episodes" + root_hint(base, leaf)
             )
         with open_leaf(path, root=base, cohort=s.cohort) as reader:
             inv = LeafInventory.from_reader(

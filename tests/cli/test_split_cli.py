@@ -325,3 +325,43 @@ def test_empty_validation_is_an_error_unless_allowed(tmp_path: Path, capsys):
     assert err.startswith("openh-split: warning: cohort 'main': the validation set of folds")
     rc, out, err = run(["check", str(f), "--root", str(root)], capsys)
     assert rc == 0 and "regenerates identically" in out, err
+
+
+def test_the_docs_keep_file_example_runs_as_written(tmp_path: Path, monkeypatch, capsys):
+    """docs/splits.md's keep-file block: its synthetic set (faster video), keep file, commands."""
+    import re
+    import shlex
+
+    from openh_kin.synth import make_cohort
+
+    doc = (Path(__file__).parents[2] / "docs" / "splits.md").read_text()
+    block = next(b for b in re.findall(r"```bash\n(.*?)```", doc, re.S) if "keep.txt" in b)
+    lines = block.splitlines()
+    synth = shlex.split(next(ln for ln in lines if ln.startswith("openh-kin synth")))
+    start = next(i for i, ln in enumerate(lines) if ln.startswith("cat > keep.txt"))
+    end = lines.index("KEYS", start)
+    commands = [shlex.split(ln) for ln in lines[end + 1 :] if ln.startswith("openh-split")]
+    assert [c[1] for c in commands] == ["make", "check"]
+    monkeypatch.chdir(tmp_path)
+    opt = dict(zip(synth[2::2], synth[3::2], strict=True))
+    make_cohort(
+        opt["--out"],
+        opt["--cohort"],
+        episodes=int(opt["--episodes"]),
+        resolution=(96, 54),
+        episode_frames=(24, 32),
+        codec="mpeg4",
+    )
+    Path("keep.txt").write_text("\n".join(lines[start + 1 : end]) + "\n")
+    outs = []
+    for argv in commands:
+        rc, out, err = run(argv[1:], capsys)
+        assert rc == 0, (argv, err)
+        outs.append(out)
+    assert "9 episodes" in outs[0]
+    assert "leaves ok: 3 leaves hold the same 12 usable episodes" in outs[1]
+    assert "narrowed by manifest keep.txt" in outs[1]
+    obj = json.loads(Path("splits/keep.json").read_text())
+    assert len(obj["episodes"]) == 9
+    for fold in ("1", "2", "3"):  # every fold has validation data
+        assert any(int(fold) in e["val"] for e in obj["episodes"].values())
