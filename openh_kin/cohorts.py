@@ -32,6 +32,7 @@ files used the id ``openh-kin.cohorts`` and are read unchanged) is validated by
 
 from __future__ import annotations
 
+import fnmatch
 import importlib
 import os
 import re
@@ -223,6 +224,19 @@ class Cohort:
         if n is None:  # unreachable for a validated definition
             raise FormatError(f"cohort {self.name!r}: grouping {self.grouping!r} is invalid")
         return f"{leaf}/block_{source_order // n:05d}"
+
+    def camera_of(self, leaf: str) -> str | None:
+        """Camera key of ``leaf``: its spec's (exact path, or a wildcard spec it expands from)."""
+        parts = leaf.split("/")
+        for spec in self.leaves:
+            pat = spec.path.split("/")
+            if spec.path == leaf or (
+                spec.is_pattern
+                and len(parts) >= len(pat)
+                and all(fnmatch.fnmatchcase(a, b) for a, b in zip(parts, pat, strict=False))
+            ):
+                return spec.camera_key
+        return self.camera_key
 
     def describe(self) -> list[str]:
         """Lines for ``openh-split cohorts``: the policy, then one line per leaf."""

@@ -168,6 +168,44 @@ class LeafInventory:
         detail = self.details.get(episode_index)
         return f"{reason} ({detail})" if detail else reason
 
+    def changes_since(
+        self, indices: set[int], *, excluded: int, frames: Mapping[int, int] | None = None
+    ) -> list[str]:
+        """How this inventory differs from a recorded one, as message parts.
+
+        Args:
+            indices: The usable episode indices recorded then.
+            excluded: How many episodes were excluded then.
+            frames: The frame counts recorded then, where known (``episode_index -> n``).
+        """
+        now = set(self.lengths)
+        added, removed = sorted(now - indices), sorted(indices - now)
+        parts = []
+        if added:
+            parts.append(f"new on disk: {added[:5]}")
+        if removed:
+            gone = f"gone from disk: {removed[:5]}"
+            why = [f"{i}: {self.explain(i)}" for i in removed[:3] if i in self.excluded]
+            if why:
+                gone += f" (excluded now: {'; '.join(why)})"
+            parts.append(gone)
+        if parts:
+            return parts
+        moved = [
+            f"episode {i}: {n} then, {self.lengths[i]} now"
+            for i, n in sorted((frames or {}).items())
+            if i in self.lengths and self.lengths[i] != n
+        ]
+        if moved or len(self.excluded) == excluded:
+            return [
+                "same indices, different frame counts"
+                + (f" ({'; '.join(moved[:3])})" if moved else "")
+            ]
+        return [
+            f"same usable episodes; excluded episodes changed ({excluded} then, "
+            f"{len(self.excluded)} now)"
+        ]
+
     @classmethod
     def from_reader(
         cls,

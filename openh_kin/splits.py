@@ -19,13 +19,11 @@ the splits with an :class:`EmptyValidationWarning` and records the choice in the
 
 from __future__ import annotations
 
-import fnmatch
 import json
 import os
-import warnings
 from collections import Counter
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -33,6 +31,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from openh_kin.cohorts import SPLIT_NAMES, Cohort, FitOn, FitOnModel
+from openh_kin.episode import episode_key
 from openh_kin.errors import DatasetNotFoundError, FormatError, SplitError
 from openh_kin.files import (
     Schema,
@@ -60,11 +59,15 @@ from openh_kin.manifests import (
     read_user_file,
 )
 from openh_kin.splitters import (
+    EmptyValidationWarning,
     EvaluateOnly,
     FixedGroupPartition,
     FoldAssignment,
     GroupKFoldBalanced,
+    PolicyAssignment,
     SplitArgumentError,
+    assign_policy,
+    check_validation,
     shuffle_keys,
 )
 
@@ -97,10 +100,6 @@ reader returns, ``parameters.allow_empty_val``, ``inputs.leaves.*.checked``. Ver
 SPLITS_SCHEMA = SPLITS.id
 SPLITS_SCHEMA_VERSION = SPLITS.version
 _LEGACY_SPLITS_ID = "openh-kin.splits"
-
-
-class EmptyValidationWarning(UserWarning):
-    """Splits were made with an empty validation set in some fold (``allow_empty_val``)."""
 
 
 # --------------------------------------------------------------------------- file model
@@ -471,47 +470,6 @@ class Splits:
             "rows": self.summary(),
         }
 
-    def describe(self) -> list[str]:
-        """What ``openh-split show`` prints: the policy, totals and a table per fold and split."""
-        o = self.overview()
-        name = o["file"] or "<splits>"
-        lines = [f"{name}: cohort {self.cohort} ({self.policy})"]
-        policy = f"grouping {o['grouping']}, balance {o['balance']}, seed {self.seed}"
-        if self.policy == "kfold":
-            policy += f", {self.n_folds} folds, every {self.val_every}th training group validates"
-        lines.append(policy)
-        if self.fit_on is not None:
-            f = self.fit_on
-            lines.append(
-                f"evaluated with networks fitted on cohort {f.cohort}, fold {f.fold}, {f.split}"
-            )
-        lines.append(
-            f"{o['episodes']:,} episodes in {o['groups']:,} groups, {o['frames']:,} frames; "
-            f"{self.checksum}"
-        )
-        lines.append("")
-        strata = list(self.strata)
-        head = ["fold", "split", "episodes", "groups", "frames", *strata]
-        body = [
-            [
-                str(r["fold"]),
-                r["split"],
-                f"{r['episodes']:,}",
-                f"{r['groups']:,}",
-                f"{r['frames']:,}",
-                *(f"{r['strata'][s]:,}" for s in strata),
-            ]
-            for r in o["rows"]
-        ]
-        widths = [max(len(row[i]) for row in [head, *body]) for i in range(len(head))]
-        for row in [head, *body]:
-            cells = [
-                c.ljust(w) if i == 1 else c.rjust(w)
-                for i, (c, w) in enumerate(zip(row, widths, strict=True))
-            ]
-            lines.append("  ".join(cells).rstrip())
-        return lines
-
 
 # --------------------------------------------------------------------------- making splits
 
@@ -584,61 +542,12 @@ def _inputs(table: CohortTable) -> dict[str, Any]:
 
 def _assign(
     table: CohortTable, *, n_folds: int | None, seed: int, val_every: int | None
-) -> tuple[CohortTable, FoldAssignment, int, str]:
-    """The cohort's policy applied to ``table``: ``(table, assignment, folds, policy)``."""
-    cohort = table.cohort
-    if cohort.policy != "kfold" and n_folds is not None and n_folds != 1:
-        raise SplitArgumentError(
-            f"cohort {cohort.name!r} has policy {cohort.policy!r}; n_folds={n_folds} does not "
-            "apply (leave --folds out)"
-        )
-    if val_every is not None and cohort.policy == "kfold":
-        cohort = replace(cohort, val_every=int(val_every))
-        table = CohortTable(cohort, table.rows, table.inventories, table.manifest, table.excluded)
-    if cohort.policy == "kfold":
-        k = cohort.n_folds if n_folds is None else int(n_folds)
-        splitter = GroupKFoldBalanced(
-            k, seed=seed, val_every=cohort.val_every, balance=cohort.balance != "none"
-        )
-        return table, splitter.assign(table), k, "kfold"
-    if cohort.policy == "fixed":
-        parts = dict(cohort.partition or ())
-        if set(parts) != {"train", "val", "test"}:
-            raise SplitError(f"cohort {cohort.name!r}: a fixed cohort needs a partition")
-        fixed = FixedGroupPartition(
-            train=parts["train"], val=parts["val"], test=parts["test"], seed=seed
-        )
-        return table, fixed.assign(table), 1, "fixed"
-    if not table.rows:
-        raise SplitError(f"cohort {cohort.name!r} has no episodes to evaluate")
-    return table, EvaluateOnly().assign(table), 1, "evaluate_only"
-
-
-def _check_validation(
-    table: CohortTable, assignment: FoldAssignment, *, allow_empty_val: bool
-) -> None:
-    """An empty validation set in a k-fold split is an error (or a warning when allowed)."""
-    counts = assignment.group_counts()
-    empty = [k + 1 for k in range(counts.shape[0]) if counts[k, 1] == 0]
-    if not empty:
-        return
-    cohort = table.cohort
-    k0 = empty[0] - 1
-    n_tv = int(counts[k0, 0] + counts[k0, 1])
-    every = cohort.val_every
-    what = (
-        f"cohort {cohort.name!r}: the validation set of fold{'s' if len(empty) > 1 else ''} "
-        f"{', '.join(map(str, empty))} is empty: fold {empty[0]} trains on {n_tv} groups and "
-        f"every {every}th validates (floor({n_tv} / {every}) = 0); the cohort has "
-        f"{len(assignment.groups)} groups ({len(table.rows)} episodes) in "
-        f"{assignment.n_splits} folds"
-    )
-    if not allow_empty_val:
-        raise SplitError(
-            what + "; add episodes, lower --val-every, or pass --allow-empty-val "
-            "(allow_empty_val=True) to make the splits without validation data"
-        )
-    warnings.warn(what + "; made anyway (allow_empty_val)", EmptyValidationWarning, stacklevel=3)
+) -> tuple[CohortTable, PolicyAssignment]:
+    """The cohort's policy applied to ``table`` (the table carries a ``val_every`` override)."""
+    p = assign_policy(table.cohort, table, n_folds=n_folds, seed=seed, val_every=val_every)
+    if p.cohort is not table.cohort:
+        table = CohortTable(p.cohort, table.rows, table.inventories, table.manifest, table.excluded)
+    return table, p
 
 
 def make_splits_from_table(
@@ -666,15 +575,15 @@ def make_splits_from_table(
         SplitError: an empty validation set (the message gives the counts), and see
             :class:`GroupKFoldBalanced` and :class:`FixedGroupPartition`.
     """
-    table, assignment, k, policy = _assign(table, n_folds=n_folds, seed=seed, val_every=val_every)
-    if policy == "kfold":
-        _check_validation(table, assignment, allow_empty_val=allow_empty_val)
+    table, p = _assign(table, n_folds=n_folds, seed=seed, val_every=val_every)
+    if p.policy == "kfold":
+        check_validation(p, n_rows=len(table.rows), allow_empty_val=allow_empty_val)
     return _splits_from_assignment(
         table,
-        assignment,
-        n_folds=k,
+        p.assignment,
+        n_folds=p.n_folds,
         seed=seed,
-        policy=policy,
+        policy=p.policy,
         allow_empty_val=bool(allow_empty_val),
     )
 
@@ -795,45 +704,22 @@ class CheckReport:
 
 
 def _leaf_changed(
-    where: str,
-    leaf: str,
-    info: LeafRecordModel,
-    inv: LeafInventory,
-    s: Splits,
+    where: str, leaf: str, info: LeafRecordModel, inv: LeafInventory, s: Splits
 ) -> SplitError:
     """The error for a leaf whose inventory differs from the recorded one."""
+    frames = None
+    if s.inputs.get("manifest") is None:  # the splits hold every usable episode's frames
+        frames = {
+            i: s.episodes[episode_key(leaf, i)].n_frames
+            for a, b in info.indices
+            for i in range(a, b + 1)
+            if episode_key(leaf, i) in s.episodes
+        }
     then = {i for a, b in info.indices for i in range(a, b + 1)}
-    now = set(inv.lengths)
-    added, removed = sorted(now - then), sorted(then - now)
-    parts = []
-    if added:
-        parts.append(f"new on disk: {added[:5]}")
-    if removed:
-        gone = f"gone from disk: {removed[:5]}"
-        why = [f"{i}: {inv.explain(i)}" for i in removed[:3] if i in inv.excluded]
-        if why:
-            gone += f" (excluded now: {'; '.join(why)})"
-        parts.append(gone)
-    if not parts:
-        frames = []
-        if s.inputs.get("manifest") is None:
-            for i in sorted(now):
-                a = s.episodes.get(f"{leaf}/episode_{i:06d}")
-                if a is not None and a.n_frames != inv.lengths[i]:
-                    frames.append(f"episode {i}: {a.n_frames} then, {inv.lengths[i]} now")
-        if frames or len(inv.excluded) == info.excluded:
-            parts.append(
-                "same indices, different frame counts"
-                + (f" ({'; '.join(frames[:3])})" if frames else "")
-            )
-        else:
-            parts.append(
-                f"same usable episodes; excluded episodes changed ({info.excluded} then, "
-                f"{len(inv.excluded)} now)"
-            )
+    parts = inv.changes_since(then, excluded=info.excluded, frames=frames)
     return SplitError(
         f"{where}leaf {leaf} changed since the splits were made: {info.episodes} usable "
-        f"episodes then, {len(now)} now; "
+        f"episodes then, {len(inv.lengths)} now; "
         + "; ".join(parts)
         + "; remake the splits (openh-split make --force)"
     )
@@ -898,7 +784,7 @@ def check_splits(
             inv = LeafInventory.from_reader(
                 reader,
                 stratum=info.stratum,
-                camera_key=_camera_of(cohort, leaf),
+                camera_key=cohort.camera_of(leaf),
                 leaf=leaf,
                 progress=progress,
             )
@@ -917,7 +803,7 @@ def check_splits(
                 f"{where}leaves {new} now belong to cohort {s.cohort!r} but are not in the "
                 "splits; remake the splits (openh-split make --force)"
             )
-    on_disk = {f"{inv.leaf}/episode_{i:06d}" for inv in invs for i in inv.lengths}
+    on_disk = {episode_key(inv.leaf, i) for inv in invs for i in inv.lengths}
     missing = sorted(k for k in s.episodes if k not in on_disk)
     if missing:
         by_leaf = {inv.leaf: inv for inv in invs}
@@ -956,20 +842,6 @@ def check_splits(
     return CheckReport(tuple(lines), reproduces)
 
 
-def _camera_of(cohort: Cohort, leaf: str) -> str | None:
-    """Camera key of ``leaf``: its spec's (exact path, or a wildcard spec it expands from)."""
-    parts = leaf.split("/")
-    for spec in cohort.leaves:
-        pat = spec.path.split("/")
-        if spec.path == leaf or (
-            spec.is_pattern
-            and len(parts) >= len(pat)
-            and all(fnmatch.fnmatchcase(a, b) for a, b in zip(parts, pat, strict=False))
-        ):
-            return spec.camera_key
-    return cohort.camera_key
-
-
 def _reproduces(s: Splits, cohort: Cohort, invs: Sequence[LeafInventory]) -> bool:
     """Whether re-running the assignment on the file's own episode table gives the file."""
     rows = []
@@ -978,7 +850,7 @@ def _reproduces(s: Splits, cohort: Cohort, invs: Sequence[LeafInventory]) -> boo
         rows.append(EpisodeRow(key, leaf, idx, a.n_frames, a.stratum, 0, a.group))
     table = CohortTable(cohort, tuple(rows), tuple(invs), None, {})
     try:
-        table, assignment, k, policy = _assign(
+        table, p = _assign(
             table,
             n_folds=s.n_folds if s.policy == "kfold" else None,
             seed=s.seed,
@@ -986,5 +858,7 @@ def _reproduces(s: Splits, cohort: Cohort, invs: Sequence[LeafInventory]) -> boo
         )
     except SplitError:
         return False
-    again = _splits_from_assignment(table, assignment, n_folds=k, seed=s.seed, policy=policy)
+    again = _splits_from_assignment(
+        table, p.assignment, n_folds=p.n_folds, seed=s.seed, policy=p.policy
+    )
     return dict(again.episodes) == dict(s.episodes)

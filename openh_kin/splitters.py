@@ -37,22 +37,30 @@ Algorithm (:class:`GroupKFoldBalanced`; the golden test pins its output):
 from __future__ import annotations
 
 import hashlib
+import warnings
 from collections import defaultdict
 from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass
-from typing import Any, Protocol
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
 from openh_kin.errors import ArgumentError, SplitError
 
+if TYPE_CHECKING:
+    from openh_kin.cohorts import Cohort
+
 __all__ = [
+    "EmptyValidationWarning",
     "EvaluateOnly",
     "FixedGroupPartition",
     "FoldAssignment",
     "GroupKFoldBalanced",
+    "PolicyAssignment",
     "SplitArgumentError",
+    "assign_policy",
+    "check_validation",
     "shuffle_keys",
 ]
 
@@ -61,6 +69,10 @@ IntArray = NDArray[np.int64]
 
 class SplitArgumentError(ArgumentError, SplitError):
     """A bad argument to a splitter or a splits query (also a :class:`SplitError`, as before)."""
+
+
+class EmptyValidationWarning(UserWarning):
+    """Splits were made with an empty validation set in some fold (``allow_empty_val``)."""
 
 
 class _Row(Protocol):
@@ -416,3 +428,91 @@ class EvaluateOnly:
     def split(self, table: Any) -> Iterator[tuple[IntArray, IntArray, IntArray]]:
         """Yield the single ``(train, val, test)`` triple: train and val are empty."""
         yield self.assign(table).indices(1)
+
+
+# --------------------------------------------------------------------------- cohort policies
+
+
+@dataclass(frozen=True)
+class PolicyAssignment:
+    """A cohort's policy applied to a table.
+
+    Attributes:
+        cohort: The cohort as applied (``val_every`` overridden when asked).
+        assignment: Where every group and row goes.
+        n_folds: Folds made (1 for ``fixed`` and ``evaluate_only``).
+        policy: ``"kfold"``, ``"fixed"`` or ``"evaluate_only"``.
+    """
+
+    cohort: Cohort
+    assignment: FoldAssignment
+    n_folds: int
+    policy: str
+
+
+def assign_policy(
+    cohort: Cohort, table: Any, *, n_folds: int | None, seed: int, val_every: int | None
+) -> PolicyAssignment:
+    """Apply ``cohort``'s policy to ``table`` with the splitter it names.
+
+    ``kfold``: :class:`GroupKFoldBalanced` (``n_folds`` and ``val_every`` override the
+    cohort's; folds balance the stratum unless ``balance`` is ``none``); ``fixed``:
+    :class:`FixedGroupPartition` of the cohort's partition; ``evaluate_only``:
+    :class:`EvaluateOnly`.
+
+    Raises:
+        SplitArgumentError: ``n_folds`` given for a cohort that is not k-fold.
+        SplitError: from the splitter; an ``evaluate_only`` table with no rows.
+    """
+    if cohort.policy != "kfold" and n_folds is not None and n_folds != 1:
+        raise SplitArgumentError(
+            f"cohort {cohort.name!r} has policy {cohort.policy!r}; n_folds={n_folds} does not "
+            "apply (leave --folds out)"
+        )
+    if cohort.policy == "kfold":
+        if val_every is not None:
+            cohort = replace(cohort, val_every=int(val_every))
+        k = cohort.n_folds if n_folds is None else int(n_folds)
+        splitter = GroupKFoldBalanced(
+            k, seed=seed, val_every=cohort.val_every, balance=cohort.balance != "none"
+        )
+        return PolicyAssignment(cohort, splitter.assign(table), k, "kfold")
+    if cohort.policy == "fixed":
+        parts = dict(cohort.partition or ())
+        if set(parts) != {"train", "val", "test"}:
+            raise SplitError(f"cohort {cohort.name!r}: a fixed cohort needs a partition")
+        fixed = FixedGroupPartition(
+            train=parts["train"], val=parts["val"], test=parts["test"], seed=seed
+        )
+        return PolicyAssignment(cohort, fixed.assign(table), 1, "fixed")
+    if not len(getattr(table, "rows", table)):
+        raise SplitError(f"cohort {cohort.name!r} has no episodes to evaluate")
+    return PolicyAssignment(cohort, EvaluateOnly().assign(table), 1, "evaluate_only")
+
+
+def check_validation(p: PolicyAssignment, *, n_rows: int, allow_empty_val: bool) -> None:
+    """An empty validation set in a k-fold assignment is an error (a warning when allowed).
+
+    Raises:
+        SplitError: a fold has no validation group and ``allow_empty_val`` is false; the
+            message gives the fold, its training groups, ``val_every`` and the cohort's size.
+    """
+    counts = p.assignment.group_counts()
+    empty = [k + 1 for k in range(counts.shape[0]) if counts[k, 1] == 0]
+    if not empty:
+        return
+    k0 = empty[0] - 1
+    n_tv = int(counts[k0, 0] + counts[k0, 1])
+    every = p.cohort.val_every
+    what = (
+        f"cohort {p.cohort.name!r}: the validation set of fold{'s' if len(empty) > 1 else ''} "
+        f"{', '.join(map(str, empty))} is empty: fold {empty[0]} trains on {n_tv} groups and "
+        f"every {every}th validates (floor({n_tv} / {every}) = 0); the cohort has "
+        f"{len(p.assignment.groups)} groups ({n_rows} episodes) in {p.assignment.n_splits} folds"
+    )
+    if not allow_empty_val:
+        raise SplitError(
+            what + "; add episodes, lower --val-every, or pass --allow-empty-val "
+            "(allow_empty_val=True) to make the splits without validation data"
+        )
+    warnings.warn(what + "; made anyway (allow_empty_val)", EmptyValidationWarning, stacklevel=3)

@@ -471,7 +471,7 @@ def test_query_errors_are_argument_errors():
         assert isinstance(err.value, ArgumentError) and isinstance(err.value, SplitError)
 
 
-def test_overview_and_describe_agree_with_the_summary():
+def test_overview_agrees_with_the_summary():
     splits = make_splits_from_table(small_main_table(), seed=0)
     o = splits.overview()
     assert (o["episodes"], o["groups"], o["frames"]) == (
@@ -480,7 +480,4 @@ def test_overview_and_describe_agree_with_the_summary():
         sum(a.n_frames for a in splits.episodes.values()),
     )
     assert o["rows"] == splits.summary() and o["grouping"] == "episode"
-    lines = splits.describe()
-    assert lines[0] == "<splits>: cohort main (kfold)"
-    assert "3 folds, every 5th training group validates" in lines[1]
-    assert lines[3] == "" and lines[4].split()[:2] == ["fold", "split"] and len(lines) == 4 + 1 + 12
+    assert (o["policy"], o["n_folds"], o["val_every"], o["fit_on"]) == ("kfold", 3, 5, None)

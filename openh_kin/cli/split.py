@@ -221,15 +221,53 @@ def _make(args: argparse.Namespace) -> int:
     return 0
 
 
+def _table(o: dict[str, Any], strata: Sequence[str]) -> list[str]:
+    """The per-fold table of ``Splits.overview()``, columns aligned."""
+    head = ["fold", "split", "episodes", "groups", "frames", *strata]
+    body = [
+        [
+            str(r["fold"]),
+            r["split"],
+            f"{r['episodes']:,}",
+            f"{r['groups']:,}",
+            f"{r['frames']:,}",
+            *(f"{r['strata'][s]:,}" for s in strata),
+        ]
+        for r in o["rows"]
+    ]
+    widths = [max(len(row[i]) for row in [head, *body]) for i in range(len(head))]
+    lines = []
+    for row in [head, *body]:
+        cells = [
+            c.ljust(w) if i == 1 else c.rjust(w)
+            for i, (c, w) in enumerate(zip(row, widths, strict=True))
+        ]
+        lines.append("  ".join(cells).rstrip())
+    return lines
+
+
 def _show(args: argparse.Namespace) -> int:
     from openh_kin.splits import load_splits
 
     splits = load_splits(args.file)
+    o = splits.overview()
     if args.json:
-        json.dump(splits.overview(), sys.stdout, indent=2, sort_keys=True)
+        json.dump(o, sys.stdout, indent=2, sort_keys=True)
         sys.stdout.write("\n")
         return 0
-    for line in splits.describe():
+    print(f"{args.file}: cohort {o['cohort']} ({o['policy']})")
+    policy = f"grouping {o['grouping']}, balance {o['balance']}, seed {o['seed']}"
+    if o["policy"] == "kfold":
+        policy += f", {o['n_folds']} folds, every {o['val_every']}th training group validates"
+    print(policy)
+    if o["fit_on"] is not None:
+        f = o["fit_on"]
+        fit = f"cohort {f['cohort']}, fold {f['fold']}, {f['split']}"
+        print(f"evaluated with networks fitted on {fit}")
+    totals = f"{o['episodes']:,} episodes in {o['groups']:,} groups, {o['frames']:,} frames"
+    print(f"{totals}; {o['checksum']}")
+    print()
+    for line in _table(o, splits.strata):
         print(line)
     return 0
 
