@@ -11,7 +11,6 @@ in ``tests/test_convert_lerobot.py``.
 from __future__ import annotations
 
 import json
-from pathlib import Path
 from typing import Any
 
 import numpy as np
