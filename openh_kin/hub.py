@@ -579,7 +579,7 @@ def _hub() -> Any:
 
 
 def _offline() -> bool:
-    """``HF_HUB_OFFLINE`` as huggingface_hub reads it, checked now (not at its import)."""
+    """``HF_HUB_OFFLINE`` (read now, not only at huggingface_hub's import), or the hub's flag."""
     value = os.environ.get("HF_HUB_OFFLINE") or os.environ.get("TRANSFORMERS_OFFLINE") or ""
     if value.strip().upper() in {"1", "ON", "YES", "TRUE"}:
         return True

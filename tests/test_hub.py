@@ -12,7 +12,6 @@
 from __future__ import annotations
 
 import json
-import os
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -180,9 +179,18 @@ def repo(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return folder
 
 
+def _online(monkeypatch: pytest.MonkeyPatch) -> None:
+    """huggingface_hub reads HF_HUB_OFFLINE once, at import; other test modules set it to 1."""
+    from huggingface_hub import constants
+
+    monkeypatch.setattr(constants, "HF_HUB_OFFLINE", False)
+    monkeypatch.delenv("HF_HUB_OFFLINE", raising=False)
+
+
 @pytest.fixture
 def fake(repo: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[FakeHub]:
     pytest.importorskip("huggingface_hub")
+    _online(monkeypatch)
     server = FakeHub(repo, hub.REPO_ID, page_size=5)
     monkeypatch.setenv("HF_ENDPOINT", server.url)
     monkeypatch.delenv("HF_HUB_OFFLINE", raising=False)
@@ -329,6 +337,7 @@ def test_cli_download_then_offline_verification(fake, repo, tmp_path, capsys, mo
 
 def test_token_from_hf_token_reaches_every_request(repo, tmp_path, monkeypatch):
     pytest.importorskip("huggingface_hub")
+    _online(monkeypatch)
     server = FakeHub(repo, hub.REPO_ID, token="hf_test_token")
     monkeypatch.setenv("HF_ENDPOINT", server.url)
     monkeypatch.delenv("HF_HUB_OFFLINE", raising=False)
@@ -430,4 +439,3 @@ def test_cli_help_and_bad_arguments(capsys):
     assert exc.value.code == 2
     assert cli_main(["download", "--root", "x"]) == 1
     assert "--cohort" in capsys.readouterr().err
-    assert os.environ.get("HF_HUB_OFFLINE") in (None, "", "0")

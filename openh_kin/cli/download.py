@@ -128,8 +128,11 @@ def run(args: argparse.Namespace) -> int:
     if result.dry_run:
         for line in plan_to_text(result):
             print(line)
-        for f in result.plan.files:
+        shown = result.plan.files if len(result.plan.files) <= 40 else result.plan.files[:20]
+        for f in shown:
             print(f"  {f.size:>14,}  {f.path}")
+        if len(shown) < len(result.plan.files):
+            print(f"  ... {len(result.plan.files) - len(shown):,} more files (--json lists all)")
         return 0
     print(
         f"{result.root}: {len(result.fetched):,} files fetched ({result.bytes_fetched:,} bytes), "
