@@ -11,6 +11,7 @@ huggingface_hub's ``hf_api.py``, ``file_download.py`` and ``utils/_http.py``):
 * ``HEAD``/``GET /datasets/<repo>/resolve/<rev>/<path>``: regular files answer 200 with
   ``ETag`` (the git blob id), ``X-Repo-Commit`` and ``Content-Length``; LFS files (``.parquet``,
   ``.mp4``, as the Hub's ``.gitattributes`` makes them) answer 302 to ``/cdn/<sha256>/<path>``
+  on a second loopback host (127.0.0.2, as the Hub's CDN is another host)
   with ``X-Linked-Etag``, ``X-Linked-Size`` and ``X-Repo-Commit``, like the Hub's CDN
   redirect.
 * ``GET /cdn/<sha256>/<path>``: the bytes, with ``Range`` support.
@@ -19,7 +20,7 @@ huggingface_hub's ``hf_api.py``, ``file_download.py`` and ``utils/_http.py``):
 
 Every request is recorded (method, path, Authorization header). ``fail_after_bodies = N`` makes
 every file body after the N-th answer 500 (a server failing mid-run). The server runs in a
-daemon thread; :meth:`FakeHub.close` stops it. It never contacts anything else.
+daemon thread per host; :meth:`FakeHub.close` stops them. It never contacts anything else.
 """
 
 from __future__ import annotations
@@ -127,18 +128,28 @@ class FakeHub:
             def do_HEAD(self) -> None:
                 hub._handle(self, "HEAD")
 
-        self._server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-        self._server.daemon_threads = True
-        self._server.timeout = 5
-        self.url = f"http://127.0.0.1:{self._server.server_address[1]}"
-        self._thread = threading.Thread(target=self._server.serve_forever, daemon=True)
-        self._thread.start()
+        # the Hub on 127.0.0.1, its "CDN" on another host of the loopback range, as the real CDN
+        # is another host (huggingface_hub then stops at the redirect and reads its headers)
+        self._servers = [
+            ThreadingHTTPServer((host, 0), Handler) for host in ("127.0.0.1", "127.0.0.2")
+        ]
+        self._threads = []
+        for srv in self._servers:
+            srv.daemon_threads = True
+            srv.timeout = 5
+            t = threading.Thread(target=srv.serve_forever, daemon=True)
+            t.start()
+            self._threads.append(t)
+        self.url = f"http://127.0.0.1:{self._servers[0].server_address[1]}"
+        self.cdn_url = f"http://127.0.0.2:{self._servers[1].server_address[1]}"
 
     def close(self) -> None:
-        """Stop serving and join the thread (bounded)."""
-        self._server.shutdown()
-        self._server.server_close()
-        self._thread.join(timeout=10)
+        """Stop serving and join the threads (bounded)."""
+        for srv in self._servers:
+            srv.shutdown()
+            srv.server_close()
+        for t in self._threads:
+            t.join(timeout=10)
 
     def body_gets(self) -> list[str]:
         """Paths whose bytes were requested with GET (resolve of regular files, CDN of LFS)."""
@@ -277,7 +288,7 @@ class FakeHub:
             return
         common = {"X-Repo-Commit": self.commit}
         if f.sha256 is not None:
-            self._send(h, method, 302, b"", {**common, "Location": f"{self.url}/cdn/{f.sha256}/{quote(f.path)}",
+            self._send(h, method, 302, b"", {**common, "Location": f"{self.cdn_url}/cdn/{f.sha256}/{quote(f.path)}",
                                               "X-Linked-Etag": f'"{f.sha256}"',
                                               "X-Linked-Size": str(len(f.data))})  # fmt: skip
             return
