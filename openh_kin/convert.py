@@ -66,6 +66,7 @@ __all__ = [
     "convert",
     "convert_leaf",
     "cut_video",
+    "gap_frame_index",
     "read_record",
 ]
 

@@ -65,12 +65,16 @@ __all__ = [
     "download",
     "download_command",
     "ensure_cohort",
+    "episode_files",
+    "expand_leaves",
     "file_complete",
     "git_blob_sha1",
     "list_remote_files",
+    "local_hash",
     "manifest_path",
     "parse_episodes",
     "plan_download",
+    "plan_to_text",
     "read_manifest",
     "remote_files_from_tree",
     "resolve_commit",
@@ -733,6 +737,7 @@ class DownloadResult:
         bytes_to_fetch: For a dry run, bytes still to fetch (sizes checked, not hashes).
         free_bytes: Free space on the root's file system.
         dry_run: Nothing was fetched.
+        leaf_paths: The planned leaves' folders under ``root``.
     """
 
     plan: DownloadPlan
