@@ -115,7 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=None,
         help="number of folds of a k-fold cohort (default: the cohort's n_folds, 3 for the "
-        "built-in cohorts)",
+        "built-in k-fold cohorts)",
     )
     pol.add_argument("--seed", type=int, default=0, help="seed of the group order")
     pol.add_argument(
@@ -123,7 +123,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=None,
         help="every N-th training group validates (default: the cohort's val_every, 5 for "
-        "the built-in cohorts)",
+        "the built-in k-fold cohorts)",
     )
     pol.add_argument(
         "--allow-empty-val",

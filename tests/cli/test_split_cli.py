@@ -246,7 +246,7 @@ def test_help_has_descriptions_examples_and_numeric_defaults(capsys):
         assert "examples:" in texts[sub] and example in texts[sub], sub
     make = " ".join(texts["make"].split())
     assert "seed of the group order (default: 0)" in make
-    assert "(default: the cohort's n_folds, 3 for the built-in cohorts)" in make
+    assert "(default: the cohort's n_folds, 3 for the built-in k-fold cohorts)" in make
     assert "(default: None)" not in make and "--allow-empty-val" in make
 
 
