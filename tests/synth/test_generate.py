@@ -8,6 +8,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from openh_kin.errors import FormatError, OutputExistsError
+from openh_kin.io.inspect import summarize_leaf
 from openh_kin.io.lerobot import LeafReader
 from openh_kin.io.video import VideoReader
 from openh_kin.synth import GroundTruth, Manifest, load_manifest, make_cohort, manifest_path
@@ -152,7 +153,7 @@ def test_manifest_schema_and_contents(main_cohort: tuple[Path, Manifest]) -> Non
     assert np.all(classes > 0)  # all five classes occur
     # every leaf passes inspect with the episodes the manifest lists
     for lf in m.leaves:
-        summary = LeafReader(out / lf["path"], root=out).summary()
+        summary = summarize_leaf(LeafReader(out / lf["path"], root=out))
         assert summary["episodes"] == lf["n_episodes"]
         assert summary["frames"] == lf["n_frames"]
         assert not summary["rejected"]
@@ -207,7 +208,7 @@ def test_quirks_are_applied_recorded_and_reported(tmp_path: Path) -> None:
     ts = tbl.column("timestamp").to_pylist()
     assert isinstance(ts[0], list) and ts[0][0] > 1e9
     reader = LeafReader(leaf)
-    s = reader.summary()
+    s = summarize_leaf(reader)
     assert s["repairs"]["timestamps_broken"] == m.leaves[0]["n_frames"]
     assert s["repairs"]["singleton_list_column"] > 0
     assert s["repairs"]["episodes_table_missing"] == 1
