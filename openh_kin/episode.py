@@ -185,7 +185,9 @@ def repair_timestamps(
     """Return usable timestamps ``(T,)`` in seconds and the repair made, if any.
 
     A broken clock (:func:`timestamps_broken`) is replaced by ``frame_index / fps`` measured from
-    the episode's first frame index, so frame-index jumps still show as gaps. A sound clock is
+    the episode's first frame index, so frame-index jumps still show as gaps; the repair says
+    when ``frame_index`` has no jump, since gaps then cannot be detected at all (converter-made
+    leaves with a float32 epoch clock). A sound clock is
     returned as float64, measured from its first value.
     """
     ts = np.asarray(timestamp_s, dtype=np.float64)
@@ -194,9 +196,17 @@ def repair_timestamps(
         return (ts - ts[0]) if ts.size else ts.copy(), None
     fi = np.asarray(frame_index, dtype=np.int64)
     fixed = (fi - (fi[0] if fi.size else 0)).astype(np.float64) / float(fps)
+    jumps = int(np.sum(np.diff(fi) > 1)) if fi.size > 1 else 0
+    if jumps:
+        gaps = f"gaps are found only from the {jumps} frame_index jumps"
+    else:
+        gaps = (
+            "gaps could not be detected in this episode (frame_index runs 0..T-1 without a "
+            "jump, so a dropped run of frames is invisible)"
+        )
     return fixed, Repair(
         kind="timestamps_broken",
-        detail=f"{reason}; replaced by frame_index/fps",
+        detail=f"{reason}; replaced by frame_index/fps; {gaps}",
         count=int(ts.size),
     )
 

@@ -23,7 +23,6 @@ takes them apart. This module reads files only; it knows nothing of leaves on di
 from __future__ import annotations
 
 import itertools
-import json
 import os
 import re
 from collections import Counter
@@ -35,14 +34,16 @@ from typing import Annotated, Any
 from pydantic import BaseModel, BeforeValidator, ConfigDict
 from pydantic_core import PydanticCustomError
 
-from openh_kin.errors import DatasetNotFoundError, FormatError
+from openh_kin.errors import FormatError
 from openh_kin.files import Schema, hash_bytes, validate_model
+from openh_kin.user_files import decode_json, read_user_file
 
 __all__ = [
     "EPISODE_MANIFEST",
     "MANIFEST_SCHEMA",
     "EpisodeManifest",
     "check_schema",
+    "decode_json",
     "load_manifest",
     "parse_episode_key",
     "read_user_file",
@@ -64,45 +65,6 @@ _KEY_HELP = (
 
 
 # --------------------------------------------------------------------------- shared helpers
-
-
-def read_user_file(path: str | os.PathLike[str], *, what: str, hint: str = "") -> bytes:
-    """The bytes of a file the user named; every failure is one openh-kin error.
-
-    Args:
-        path: The file.
-        what: What it is, for the message (``"splits file"``, ``"episode manifest"``).
-        hint: Appended to the "does not exist" message (how to make the file).
-
-    Raises:
-        DatasetNotFoundError: nothing at ``path`` (a dangling or looping symlink is named so).
-        FormatError: a folder, or unreadable (permissions, I/O error); the reason is quoted.
-    """
-    p = Path(path)
-    if p.is_symlink() and not p.exists():
-        raise DatasetNotFoundError(
-            f"{what} {p} is a dangling or looping symbolic link; point it at the real file"
-        )
-    if not p.exists():
-        raise DatasetNotFoundError(f"{what} {p} does not exist{hint}")
-    if p.is_dir():
-        raise FormatError(f"{what} {p} is a folder, not a file; pass the file inside it")
-    try:
-        return p.read_bytes()
-    except OSError as exc:
-        raise FormatError(f"{what} {p} cannot be read: {exc.strerror or exc}") from exc
-
-
-def decode_json(data: bytes, *, what: str, path: str | os.PathLike[str]) -> Any:
-    """Parse UTF-8 JSON bytes; a decoding or syntax error is a :class:`FormatError`."""
-    try:
-        text = data.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise FormatError(f"{what} {path} is not UTF-8 text: {exc}") from exc
-    try:
-        return json.loads(text)
-    except (ValueError, RecursionError) as exc:
-        raise FormatError(f"{what} {path} is not valid JSON: {exc}") from exc
 
 
 def check_schema(

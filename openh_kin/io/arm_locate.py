@@ -118,6 +118,39 @@ def locate_arms(
 ) -> ArmMap:
     """Find both arms from feature names, else ``modality.json``, else a known layout.
 
+    See :func:`_locate_arms` for the arguments. When the arms cannot be located and a
+    feature's ``names`` do not match its ``shape`` (32 values, 16 names), the error says that
+    first: the names cannot be matched to the values, whatever else the search reported.
+
+    Raises:
+        FormatError: see :func:`_locate_arms`.
+    """
+    try:
+        return _locate_arms(features, modality, leaf=leaf, quat_order=quat_order)
+    except FormatError as exc:
+        bad = [
+            f"{f.name} has shape {list(f.shape)} but {len(f.flat_names or ())} names"
+            for f in _candidate_features(features)
+            if f.flat_names is not None and len(f.flat_names) != f.size
+        ]
+        if not bad:
+            raise
+        raise FormatError(
+            f"{leaf}: arms not located: {'; '.join(bad)} in info.json, so the names cannot be "
+            "matched to the values; fix the shape or the names in meta/info.json, or pass an "
+            f"arm map (--arm-map). (The search also reported: {exc})"
+        ) from exc
+
+
+def _locate_arms(
+    features: Mapping[str, FeatureSpec],
+    modality: Mapping[str, Any] | None,
+    *,
+    leaf: str,
+    quat_order: str | None = None,
+) -> ArmMap:
+    """Find both arms from feature names, else ``modality.json``, else a known layout.
+
     Args:
         features: The leaf's features.
         modality: Parsed ``meta/modality.json`` or ``None``.

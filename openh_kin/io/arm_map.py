@@ -15,7 +15,6 @@ accepted). Readers convert to scalar-last ``xyzw``. ``scale`` converts stored un
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -26,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from openh_kin.episode import ARMS
-from openh_kin.errors import DatasetNotFoundError, FormatError
+from openh_kin.errors import FormatError
 from openh_kin.files import Schema, validate_model
 from openh_kin.io.leaf_meta import FeatureSpec
 
@@ -257,13 +256,10 @@ class ArmMap:
             DatasetNotFoundError: ``path`` does not exist.
             FormatError: invalid JSON or an invalid map (see :meth:`from_dict`).
         """
+        from openh_kin.user_files import read_user_json
+
         p = Path(path)
-        if not p.is_file():
-            raise DatasetNotFoundError(f"arm map {p} does not exist")
-        try:
-            obj = json.loads(p.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as exc:
-            raise FormatError(f"{p} is not valid JSON: {exc}") from exc
+        obj = read_user_json(p, what="arm map")
         out = cls.from_dict(obj, where=str(p))
         return cls(out.psm1, out.psm2, "override")
 

@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 from openh_kin.episode import ArmStates, Intervals, Repair, repair_timestamps
 from openh_kin.errors import FormatError, RepairError
 from openh_kin.io.arm_map import ArmSource
-from openh_kin.io.columns import to_numpy
+from openh_kin.io.columns import check_declared, to_numpy
 from openh_kin.io.episode_table import EpisodeMeta
 from openh_kin.io.leaf_layout import TASK_COLUMN
 from openh_kin.io.leaf_meta import DEFAULT_FEATURES, LeafInfo
@@ -95,15 +95,24 @@ class RowDecoder:
         See :func:`openh_kin.io.columns.to_numpy`.
 
         Raises:
-            EpisodeRejectedError: a column cannot be converted (ragged lists).
+            EpisodeRejectedError: a column cannot be converted (ragged lists) or contradicts
+                its ``info.json`` declaration (:func:`openh_kin.io.columns.check_declared`).
             RepairError: ``strict`` and a repair was needed.
         """
         out: dict[str, NDArray[Any]] = {}
         repairs: list[Repair] = []
         for name in table.column_names:
             try:
-                arr, rep = to_numpy(
-                    table.column(name), name, scalar=self.is_scalar(name), where=where
+                col = table.column(name)
+                arr, rep = to_numpy(col, name, scalar=self.is_scalar(name), where=where)
+                spec = self.info.features.get(name)
+                check_declared(
+                    col,
+                    arr,
+                    name,
+                    dtype=spec.dtype if spec is not None else None,
+                    width=int(np.prod(spec.shape)) if spec is not None and spec.shape else None,
+                    where=where,
                 )
             except FormatError as exc:
                 raise EpisodeRejectedError(str(exc)) from exc
@@ -131,6 +140,14 @@ class RowDecoder:
         """
         repairs: list[Repair] = []
         ep_col = cols.get("episode_index")
+        if ep_col is None and source == "file":
+            rep = Repair(
+                "episode_index_missing",
+                f"{where}: no episode_index column; the rows are taken as episode "
+                f"{episode_index} from the episode table",
+            )
+            self.strict_check(rep, where)
+            repairs.append(rep)
         if ep_col is not None:
             ep_col = np.asarray(ep_col).reshape(n, -1)[:, 0]
             wrong = ep_col != episode_index

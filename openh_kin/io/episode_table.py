@@ -10,7 +10,6 @@ is worked around is a :class:`~openh_kin.episode.Repair`.
 from __future__ import annotations
 
 import itertools
-import json
 import os
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -18,11 +17,18 @@ from pathlib import Path
 from typing import Any
 
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from openh_kin.episode import Repair
 from openh_kin.errors import FormatError
-from openh_kin.io.leaf_meta import LeafInfo, format_template, template_regex
+from openh_kin.io.leaf_meta import LeafInfo, format_template, show_value, template_regex
+from openh_kin.user_files import (
+    is_present,
+    open_parquet,
+    read_parquet_metadata,
+    read_parquet_table,
+    read_user_jsonl,
+    why_unusable,
+)
 
 __all__ = ["EpisodeMeta", "EpisodeTable", "VideoRef", "load_episode_table", "load_tasks"]
 
@@ -76,28 +82,28 @@ class EpisodeTable:
     rejected: dict[int, str] = field(default_factory=dict)
 
 
-def _read_jsonl(path: Path) -> list[dict[str, Any]]:
-    rows: list[dict[str, Any]] = []
-    with open(path, encoding="utf-8") as fh:
-        for lineno, line in enumerate(fh, 1):
-            if not line.strip():
-                continue
-            try:
-                obj = json.loads(line)
-            except json.JSONDecodeError as exc:
-                raise FormatError(f"{path}:{lineno}: invalid JSON line: {exc}") from exc
-            if not isinstance(obj, dict):
-                raise FormatError(f"{path}:{lineno}: expected an object, found {obj!r}")
-            rows.append(obj)
-    return rows
+def _read_jsonl(path: Path, what: str = "episode table") -> list[dict[str, Any]]:
+    return read_user_jsonl(path, what=what)
 
 
-def _as_index(value: Any, where: str) -> int:
+def _as_index(value: Any, where: str, name: str = "episode_index") -> int:
     if isinstance(value, list) and len(value) == 1:
         value = value[0]
     if isinstance(value, bool) or not isinstance(value, int | float) or value != int(value):
-        raise FormatError(f"{where}: expected an integer, found {value!r}")
+        kind = " (a string)" if isinstance(value, str) else ""
+        absent = " (absent)" if value is None else ""
+        raise FormatError(
+            f"{where}: {name} must be an integer, found {show_value(value)}{kind}{absent}"
+        )
     return int(value)
+
+
+def missing_reason(path: Path) -> str:
+    """Why an episode's data file cannot be used, for its rejection."""
+    why = why_unusable(path)
+    if why is None or why == "does not exist":
+        return f"data file missing: {path}"
+    return f"data file {path} {why}"
 
 
 def _existing_files(leaf: Path, rel_paths: Iterable[str]) -> set[str]:
@@ -110,13 +116,20 @@ def _existing_files(leaf: Path, rel_paths: Iterable[str]) -> set[str]:
     for d, names in by_dir.items():
         folder = leaf / d if d else leaf
         try:
-            present = {e.name for e in os.scandir(folder) if e.is_file()}
-        except (FileNotFoundError, NotADirectoryError):
+            present = {e.name for e in os.scandir(folder) if _is_file(e)}
+        except OSError:  # missing, not a folder, looping link, no permission
             continue
         for name in names:
             if name in present:
                 found.add(f"{d}/{name}" if d else name)
     return found
+
+
+def _is_file(entry: os.DirEntry[str]) -> bool:
+    try:
+        return entry.is_file()
+    except OSError:  # a looping symbolic link
+        return False
 
 
 def _scan_templates(leaf: Path, template: str) -> list[tuple[str, dict[str, str]]]:
@@ -146,7 +159,7 @@ def _length_from_stats(stats: Any) -> int | None:
         entry = stats.get(key)
         if isinstance(entry, dict) and "count" in entry:
             try:
-                return _as_index(entry["count"], "count")
+                return _as_index(entry["count"], "stats", "count")
             except FormatError:
                 continue
     return None
@@ -156,7 +169,9 @@ def _v2_rows(leaf: Path) -> tuple[list[tuple[int, int | None, tuple[str, ...]]],
     """``(episode_index, length, tasks)`` rows of a v2 leaf and where they came from."""
     meta = leaf / "meta"
     ep_path = meta / "episodes.jsonl"
-    if ep_path.is_file():
+    stats_path = meta / "episodes_stats.jsonl"
+    why_not = f"{ep_path} is missing"
+    if is_present(ep_path):
         rows = []
         for i, obj in enumerate(_read_jsonl(ep_path), 1):
             where = f"{ep_path}:{i}"
@@ -167,35 +182,39 @@ def _v2_rows(leaf: Path) -> tuple[list[tuple[int, int | None, tuple[str, ...]]],
             rows.append(
                 (
                     _as_index(obj.get("episode_index"), where),
-                    None if length is None else _as_index(length, where),
+                    None if length is None else _as_index(length, where, "length"),
                     tuple(str(t) for t in tasks),
                 )
             )
-        return rows, "meta/episodes.jsonl", []
-    stats_path = meta / "episodes_stats.jsonl"
-    if stats_path.is_file():
+        if rows:
+            return rows, "meta/episodes.jsonl", []
+        why_not = f"{ep_path} is empty"
+    if is_present(stats_path):
         rows = []
-        for i, obj in enumerate(_read_jsonl(stats_path), 1):
+        for i, obj in enumerate(_read_jsonl(stats_path, "episode stats table"), 1):
             idx = _as_index(obj.get("episode_index"), f"{stats_path}:{i}")
             rows.append((idx, _length_from_stats(obj.get("stats")), ()))
-        return (
-            rows,
-            "meta/episodes_stats.jsonl",
-            [
-                Repair(
-                    "episodes_table_missing",
-                    f"{ep_path} is missing; episodes and lengths taken from {stats_path}",
-                )
-            ],
-        )
+        if rows:
+            return (
+                rows,
+                "meta/episodes_stats.jsonl",
+                [
+                    Repair(
+                        "episodes_table_missing",
+                        f"{why_not}; episodes and lengths taken from {stats_path}",
+                    )
+                ],
+            )
+        why_not += f" and {stats_path} is empty"
+    else:
+        why_not += f" and {stats_path} is missing"
     return (
         [],
         "data files",
         [
             Repair(
                 "episodes_table_missing",
-                f"{ep_path} and {stats_path} are missing; episodes found from the parquet files "
-                "and lengths from their footers",
+                f"{why_not}; episodes found from the parquet files and lengths from their footers",
             )
         ],
     )
@@ -228,6 +247,20 @@ def _video_refs_v2(
     return refs, flags
 
 
+def unusable_note(leaf: Path, rels: Iterable[str], what: str) -> str | None:
+    """A note naming the files of ``rels`` that are there but cannot be read as files."""
+    bad = [
+        (rel, why) for rel in rels if is_present(leaf / rel) and (why := why_unusable(leaf / rel))
+    ]
+    if not bad:
+        return None
+    rel, why = bad[0]
+    return (
+        f"{len(bad)} {what} {'file is' if len(bad) == 1 else 'files are'} present but not "
+        f"readable files (first {rel} {why}); those episodes are flagged missing_video"
+    )
+
+
 def load_episode_table(info: LeafInfo) -> EpisodeTable:
     """Build the episode table of a leaf without reading parquet data.
 
@@ -241,6 +274,16 @@ def load_episode_table(info: LeafInfo) -> EpisodeTable:
 
 def _load_v2(info: LeafInfo) -> EpisodeTable:
     leaf = info.path
+    if (
+        not is_present(leaf / "meta" / "episodes.jsonl")
+        and (leaf / "meta" / "episodes").is_dir()
+        and "{episode_index" not in info.data_path
+    ):
+        raise FormatError(
+            f"{leaf / 'meta' / 'info.json'}: codebase_version {info.codebase_version} is "
+            "declared but the leaf has the v3.0 layout (a meta/episodes/ parquet table, data "
+            f'files {info.data_path!r}); set codebase_version to "v3.0"'
+        )
     rows, source, repairs = _v2_rows(leaf)
     table = EpisodeTable([], source, repairs=list(repairs))
 
@@ -276,14 +319,43 @@ def _load_v2(info: LeafInfo) -> EpisodeTable:
     rels = {i: rel_data(i) for i in indices}
     present = _existing_files(leaf, rels.values())
     refs, flags = _video_refs_v2(info, leaf, indices)
+    missing_videos = [
+        format_template(
+            info.video_path,
+            episode_chunk=i // info.chunks_size,
+            episode_index=i,
+            video_key=k,
+            chunk_index=i // info.chunks_size,
+            file_index=0,
+        )
+        for i in indices
+        for k in info.video_keys
+        if info.video_path is not None and f"missing_video:{k}" in flags[i]
+    ]
+    if (note := unusable_note(leaf, missing_videos, "video")) is not None:
+        table.notes.append(note)
+    no_length = [r[0] for r in unique if r[1] is None]
+    if no_length and source != "data files":
+        table.repairs.append(
+            Repair(
+                "length_missing",
+                f"{leaf / source}: {len(no_length)} rows without length (episodes "
+                f"{no_length[:5]}); lengths taken from the data files' footers",
+                len(no_length),
+            )
+        )
     for idx, length, tasks in unique:
         rel = rels[idx]
         path = leaf / rel
         if rel not in present:
-            table.rejected[idx] = f"data file missing: {path}"
+            table.rejected[idx] = missing_reason(path)
             n = length or 0
         elif length is None:
-            n = pq.read_metadata(path).num_rows
+            try:
+                n = read_parquet_metadata(path, what="data file", episode=idx).num_rows
+            except FormatError as exc:
+                table.rejected[idx] = f"cannot open parquet: {exc}"
+                n = 0
         else:
             n = length
         table.episodes.append(
@@ -314,8 +386,19 @@ _V3_META_COLUMNS = (
 def _load_v3(info: LeafInfo) -> EpisodeTable:
     leaf = info.path
     ep_dir = leaf / "meta" / "episodes"
+    if is_present(ep_dir) and not ep_dir.is_dir():
+        raise FormatError(
+            f"episode table {ep_dir} {why_unusable(ep_dir)}; a v3.0 leaf keeps its episode table "
+            "as parquet files in the folder meta/episodes/"
+        )
     files = sorted(ep_dir.glob("**/*.parquet")) if ep_dir.is_dir() else []
     if not files:
+        if is_present(leaf / "meta" / "episodes.jsonl") or "{episode_index" in info.data_path:
+            raise FormatError(
+                f"{leaf / 'meta' / 'info.json'}: codebase_version {info.codebase_version} is "
+                "declared but the leaf has the v2.1 layout (meta/episodes.jsonl, one data file "
+                f'per episode: data_path {info.data_path!r}); set codebase_version to "v2.1"'
+            )
         return _load_v3_from_data(info)
     table = EpisodeTable([], "meta/episodes")
     video_cols = [
@@ -324,16 +407,49 @@ def _load_v3(info: LeafInfo) -> EpisodeTable:
         for s in ("chunk_index", "file_index", "from_timestamp", "to_timestamp")
     ]
     records: list[dict[str, Any]] = []
+    no_length = False
     for f in files:
-        pf = pq.ParquetFile(f)
-        names = set(pf.schema_arrow.names)
-        missing = [
-            c for c in ("episode_index", "dataset_from_index", "dataset_to_index") if c not in names
-        ]
-        if missing:
-            raise FormatError(f"{f}: episode table lacks columns {missing}")
-        cols = [c for c in (*_V3_META_COLUMNS, *video_cols) if c in names]
-        records.extend(pf.read(columns=cols).to_pylist())
+        pf = open_parquet(f, what="episode table")
+        try:
+            names = set(pf.schema_arrow.names)
+            missing = [
+                c
+                for c in ("episode_index", "dataset_from_index", "dataset_to_index")
+                if c not in names
+            ]
+            if missing:
+                raise FormatError(f"episode table {f} lacks columns {missing}")
+            no_length |= "length" not in names
+            cols = [c for c in (*_V3_META_COLUMNS, *video_cols) if c in names]
+            part = read_parquet_table(f, what="episode table", columns=cols).to_pylist()
+        finally:
+            pf.close()
+        for i, r in enumerate(part):
+            where = f"episode table {f} row {i}"
+            r["episode_index"] = _as_index(r["episode_index"], where)
+            for c in ("dataset_from_index", "dataset_to_index"):
+                r[c] = _as_index(r[c], where, c)
+            if r.get("length") is None:
+                no_length = True
+            else:
+                r["length"] = _as_index(r["length"], where, "length")
+        records.extend(part)
+    if not records:
+        table = _load_v3_from_data(info)
+        table.repairs[0] = Repair(
+            "episodes_table_missing",
+            f"the episode table under {ep_dir} has no rows; episodes found from the data files' "
+            "episode_index column",
+        )
+        return table
+    if no_length:
+        table.repairs.append(
+            Repair(
+                "length_missing",
+                f"episode table under {ep_dir}: rows without length; lengths taken from "
+                "dataset_from_index/dataset_to_index",
+            )
+        )
     records.sort(key=lambda r: int(r["episode_index"]))
     # first global index of each data file: from row-group statistics of `index`, else the
     # smallest dataset_from_index of the episodes stored in it
@@ -359,6 +475,9 @@ def _load_v3(info: LeafInfo) -> EpisodeTable:
                 info.video_path, video_key=key, chunk_index=int(ci), file_index=int(fi)
             )
     present_videos = _existing_files(leaf, set(wanted_videos.values()))
+    note = unusable_note(leaf, sorted(set(wanted_videos.values()) - present_videos), "video")
+    if note is not None:
+        table.notes.append(note)
     seen: set[int] = set()
     for r in records:
         idx = int(r["episode_index"])
@@ -383,7 +502,7 @@ def _load_v3(info: LeafInfo) -> EpisodeTable:
                 continue
             videos[key] = VideoRef(leaf / vrel, float(t0), None if t1 is None else float(t1))
         if rel not in present:
-            table.rejected[idx] = f"data file missing: {leaf / rel}"
+            table.rejected[idx] = missing_reason(leaf / rel)
         tasks = r.get("tasks") or []
         table.episodes.append(
             EpisodeMeta(
@@ -412,7 +531,10 @@ def _v3_data_rel(info: LeafInfo, r: Mapping[str, Any]) -> str:
 
 
 def _first_index_from_footer(path: Path) -> int | None:
-    md = pq.read_metadata(path)
+    try:
+        md = read_parquet_metadata(path, what="data file")
+    except FormatError:
+        return None  # the episodes in it are rejected when their rows are read
     if md.num_row_groups == 0:
         return None
     names = md.schema.to_arrow_schema().names
@@ -441,8 +563,13 @@ def _load_v3_from_data(info: LeafInfo) -> EpisodeTable:
     spans: dict[int, tuple[Path, int, int]] = {}
     for rel, _fields in _scan_templates(leaf, info.data_path):
         path = leaf / rel
-        pf = pq.ParquetFile(path)
-        ep = pf.read(columns=["episode_index"]).column(0)
+        tbl = read_parquet_table(path, what="data file")
+        if "episode_index" not in tbl.column_names:
+            raise FormatError(
+                f"data file {path} has no episode_index column, so its episodes cannot be found "
+                "without the episode table meta/episodes/"
+            )
+        ep = tbl.column("episode_index")
         values = ep.combine_chunks()
         if pa.types.is_list(values.type) or pa.types.is_fixed_size_list(values.type):
             values = values.flatten()
@@ -486,21 +613,23 @@ def load_tasks(info: LeafInfo) -> dict[int, str]:
     meta = info.path / "meta"
     out: dict[int, str] = {}
     jsonl = meta / "tasks.jsonl"
-    if jsonl.is_file():
-        for i, obj in enumerate(_read_jsonl(jsonl), 1):
-            out[_as_index(obj.get("task_index"), f"{jsonl}:{i}")] = str(obj.get("task", ""))
+    if is_present(jsonl):
+        for i, obj in enumerate(_read_jsonl(jsonl, "task table"), 1):
+            out[_as_index(obj.get("task_index"), f"task table {jsonl}:{i}", "task_index")] = str(
+                obj.get("task", "")
+            )
         return out
     pq_path = meta / "tasks.parquet"
-    if pq_path.is_file():
-        tbl = pq.read_table(pq_path)
+    if is_present(pq_path):
+        tbl = read_parquet_table(pq_path, what="task table")
         names = tbl.column_names
         text_col = next((c for c in ("task", "__index_level_0__") if c in names), None)
         if text_col is None or "task_index" not in names:
             raise FormatError(
                 f"{pq_path}: expected columns task_index and task (pandas index), found {names}"
             )
-        for ti, task in zip(
-            tbl.column("task_index").to_pylist(), tbl.column(text_col).to_pylist(), strict=True
+        for i, (ti, task) in enumerate(
+            zip(tbl.column("task_index").to_pylist(), tbl.column(text_col).to_pylist(), strict=True)
         ):
-            out[int(ti)] = str(task)
+            out[_as_index(ti, f"task table {pq_path} row {i}", "task_index")] = str(task)
     return out

@@ -344,7 +344,16 @@ def format_summary(s: Mapping[str, Any]) -> str:
             lines.append(f"  videos    {n} frame-count mismatches in {len(vm)} episodes:")
             for idx, cams_bad in list(vm.items())[:10]:
                 for cam, d in cams_bad.items():
-                    lines.append(
-                        f"    episode {idx} {cam}: {d['video_frames']} frames, {d['rows']} rows"
-                    )
+                    if d.get("unreadable") or d["video_frames"] == -1:
+                        detail = d["message"].split(": ", 1)[-1]
+                        lines.append(f"    episode {idx} {cam}: unreadable ({detail})")
+                    elif d["video_frames"] == d["rows"]:
+                        lines.append(
+                            f"    episode {idx} {cam}: {d['video_frames']} frames and "
+                            f"{d['rows']} rows, but {d['message'].split('; ', 1)[-1]}"
+                        )
+                    else:
+                        lines.append(
+                            f"    episode {idx} {cam}: {d['video_frames']} frames, {d['rows']} rows"
+                        )
     return "\n".join(lines)

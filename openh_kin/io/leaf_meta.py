@@ -14,7 +14,6 @@ stay hand-written because most of them repair or note (a non-integer or float ``
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import re
@@ -26,6 +25,7 @@ from typing import Any
 
 from openh_kin.episode import Repair
 from openh_kin.errors import DatasetNotFoundError, FormatError
+from openh_kin.user_files import decode_json, is_present, read_user_file
 
 __all__ = [
     "DEFAULT_FEATURES",
@@ -156,14 +156,36 @@ class LeafInfo:
         return self.codebase_version.startswith("v3")
 
 
+MAX_FPS = 10_000.0
+"""The largest ``fps`` accepted in ``info.json`` (no camera or robot log of a leaf runs faster)."""
+
+
+def show_value(value: Any, limit: int = 60) -> str:
+    """``repr(value)`` for a message, shortened: huge integers by their digit count."""
+    if isinstance(value, int) and not isinstance(value, bool) and abs(value) >= 10**15:
+        return f"a {len(str(abs(value)))}-digit integer"
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit] + "..."
+
+
+def _chunks_size(raw: Mapping[str, Any], path: Path) -> int:
+    n = _int_field(raw, "chunks_size", path, 1000)
+    if n < 1:
+        raise FormatError(
+            f"{path}: chunks_size must be >= 1 (episodes per chunk folder), found {n}; "
+            "LeRobot writes 1000"
+        )
+    return n
+
+
 def _int_field(raw: Mapping[str, Any], key: str, path: Path, default: int | None) -> int:
     value = raw.get(key, default)
     if isinstance(value, bool) or not isinstance(value, int | float) or value != int(value):
         if value is None and default is not None:
             return default
-        raise FormatError(f"{path}: {key} must be an integer, found {value!r}")
+        raise FormatError(f"{path}: {key} must be an integer, found {show_value(value)}")
     if value < 0:
-        raise FormatError(f"{path}: {key} must be >= 0, found {value!r}")
+        raise FormatError(f"{path}: {key} must be >= 0, found {show_value(value)}")
     return int(value)
 
 
@@ -179,17 +201,18 @@ def read_info(leaf: Path) -> tuple[LeafInfo, list[Repair], list[str]]:
             required key (``codebase_version``, ``fps``, ``features``, ``data_path``).
     """
     path = leaf / "meta" / "info.json"
-    if not path.is_file():
+    if not is_present(path):
         raise DatasetNotFoundError(
             f"{leaf} is not a LeRobot leaf: {path} does not exist (a leaf is a folder with "
             "meta/info.json)"
         )
+    data = read_user_file(path, what="")
     try:
-        raw = json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raw = decode_json(data, what="", path=path)
+    except FormatError as exc:
         raise FormatError(
-            f"{path} is not valid JSON: {exc}; restore it from the dataset source (re-download "
-            "the leaf's meta/ folder) or remove the leaf"
+            f"{exc}; restore it from the dataset source (re-download the leaf's meta/ folder) "
+            "or remove the leaf"
         ) from exc
     if not isinstance(raw, dict):
         raise FormatError(
@@ -210,10 +233,16 @@ def read_info(leaf: Path) -> tuple[LeafInfo, list[Repair], list[str]]:
 
     fps_raw = raw.get("fps")
     if isinstance(fps_raw, bool) or not isinstance(fps_raw, int | float):
-        raise FormatError(f"{path}: fps must be a number, found {fps_raw!r}")
-    fps = float(fps_raw)
-    if not math.isfinite(fps) or fps <= 0:
-        raise FormatError(f"{path}: fps must be finite and > 0, found {fps_raw!r}")
+        raise FormatError(f"{path}: fps must be a number, found {show_value(fps_raw)}")
+    try:
+        fps = float(fps_raw)
+    except OverflowError:
+        fps = math.inf
+    if not math.isfinite(fps) or fps <= 0 or fps > MAX_FPS:
+        raise FormatError(
+            f"{path}: fps must be a finite number in (0, {MAX_FPS:g}], found "
+            f"{show_value(fps_raw)}; set the recording rate of the leaf (e.g. 30)"
+        )
     if fps != round(fps):
         repairs.append(
             Repair(
@@ -237,6 +266,12 @@ def read_info(leaf: Path) -> tuple[LeafInfo, list[Repair], list[str]]:
             isinstance(s, int) and not isinstance(s, bool) for s in shape_raw
         ):
             raise FormatError(f"{path}: feature {name!r} has shape {shape_raw!r}, expected ints")
+        names_raw = spec.get("names")
+        if names_raw is not None and not isinstance(names_raw, list | dict):
+            raise FormatError(
+                f"{path}: feature {name!r} has names {show_value(names_raw)}; expected a list "
+                "(or nested lists, or an object of lists) of strings, or null"
+            )
         info_block = spec.get("info", spec.get("video_info"))
         features[name] = FeatureSpec(
             name=name,
@@ -271,7 +306,7 @@ def read_info(leaf: Path) -> tuple[LeafInfo, list[Repair], list[str]]:
         total_episodes=_int_field(raw, "total_episodes", path, 0),
         total_frames=_int_field(raw, "total_frames", path, 0),
         total_tasks=_int_field(raw, "total_tasks", path, 0),
-        chunks_size=max(_int_field(raw, "chunks_size", path, 1000), 1),
+        chunks_size=_chunks_size(raw, path),
         data_path=data_path,
         video_path=video_path,
         features=features,
@@ -292,6 +327,14 @@ def _check_template(template: str, path: Path, key: str) -> None:
             f"{path}: {key} {template!r} uses unknown fields {sorted(unknown)}; known are "
             f"{sorted(_TEMPLATE_FIELDS)}"
         )
+    sample = {f: ("key" if f == "video_key" else 0) for f in _TEMPLATE_FIELDS}
+    try:
+        template.format(**sample)
+    except (ValueError, KeyError, IndexError, TypeError) as exc:
+        raise FormatError(
+            f"{path}: {key} {template!r} is not a usable format template ({exc}); LeRobot "
+            "writes e.g. 'data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet'"
+        ) from exc
 
 
 def format_template(template: str, **fields: Any) -> str:
@@ -326,12 +369,12 @@ def find_leaves(path: str | os.PathLike[str]) -> list[Path]:
     root = Path(path).expanduser()
     if not root.exists():
         raise DatasetNotFoundError(f"{root} does not exist")
-    if (root / "meta" / "info.json").is_file():
+    if is_present(root / "meta" / "info.json"):
         return [root]
     out: list[Path] = []
     for dirpath, dirs, _files in os.walk(root):
         d = Path(dirpath)
-        if (d / "meta" / "info.json").is_file():
+        if is_present(d / "meta" / "info.json"):
             out.append(d)
             dirs[:] = []
             continue

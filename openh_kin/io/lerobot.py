@@ -23,7 +23,6 @@ Conventions:
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import warnings
@@ -44,7 +43,13 @@ from openh_kin.episode import (
     Repair,
     episode_key,
 )
-from openh_kin.errors import ArgumentError, DatasetNotFoundError, FormatError, RepairError
+from openh_kin.errors import (
+    ArgumentError,
+    DatasetNotFoundError,
+    FormatError,
+    OpenHError,
+    RepairError,
+)
 from openh_kin.io._errors import LeafArgumentError
 from openh_kin.io.arm_locate import locate_arms
 from openh_kin.io.arm_map import ArmMap, ArmSource, FieldRef
@@ -64,6 +69,7 @@ from openh_kin.io.parquet_rows import (
     where_of,
 )
 from openh_kin.quaternion import ZERO_NORM_TOL
+from openh_kin.user_files import is_present, read_user_json
 
 if TYPE_CHECKING:
     from openh_kin.io.video import VideoReader
@@ -244,14 +250,14 @@ class LeafReader:
     # -- metadata ---------------------------------------------------------------------------
     def _read_modality(self) -> Mapping[str, Any] | None:
         p = self.path / "meta" / "modality.json"
-        if not p.is_file():
+        if not is_present(p):
             return None
         try:
-            obj = json.loads(p.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as exc:
+            obj = read_user_json(p, what="modality file")
+        except OpenHError as exc:
             raise FormatError(
-                f"{p} is not valid JSON: {exc}; restore it from the dataset source, or remove "
-                "it and pass an arm map (--arm-map)"
+                f"{exc}; restore it from the dataset source, or remove it and pass an arm map "
+                "(--arm-map)"
             ) from exc
         return obj if isinstance(obj, dict) else None
 
@@ -659,6 +665,7 @@ class LeafReader:
                         "video_frames": -1 if bad else res.n_frames,
                         "window": -1 if bad else res.n_window,
                         "rows": rows,
+                        "unreadable": bad,
                         "message": res.message,
                     }
         return out
