@@ -16,6 +16,7 @@ Conventions (stated once here, tested in ``tests/test_episode.py``):
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -23,7 +24,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from openh_kin.errors import FormatError
+from openh_kin.errors import ArgumentError, FormatError
 
 if TYPE_CHECKING:
     from openh_kin.trajectory import Trajectory
@@ -36,6 +37,7 @@ __all__ = [
     "Episode",
     "Intervals",
     "Repair",
+    "check_gap_factor",
     "episode_key",
     "find_runs",
     "repair_timestamps",
@@ -179,6 +181,25 @@ def timestamps_broken(timestamp_s: NDArray[Any], fps: float) -> str | None:
     return None
 
 
+def check_gap_factor(gap_factor: object) -> float:
+    """``gap_factor`` as a float when it is a finite number > 1, else :class:`ArgumentError`.
+
+    A step above ``gap_factor / fps`` is a recording gap; 1 or less would make every step a
+    gap and NaN none (or all), so both are refused.
+    """
+    if (
+        isinstance(gap_factor, bool)
+        or not isinstance(gap_factor, (int, float, np.number))
+        or not math.isfinite(float(gap_factor))
+        or float(gap_factor) <= 1.0
+    ):
+        raise ArgumentError(
+            f"gap_factor={gap_factor!r} must be a finite number > 1 (a factor of the frame "
+            f"period 1/fps; the default is {DEFAULT_GAP_FACTOR:g})"
+        )
+    return float(gap_factor)
+
+
 def repair_timestamps(
     timestamp_s: NDArray[Any], frame_index: NDArray[Any], fps: float
 ) -> tuple[FloatArray, Repair | None]:
@@ -284,8 +305,7 @@ class Intervals:
             frame_index: Optional ``(T,)`` int frame indices.
             gap_factor: Threshold in frame periods (> 1).
         """
-        if gap_factor <= 1.0:
-            raise ValueError(f"gap_factor={gap_factor} must be > 1 (a factor of 1/fps)")
+        check_gap_factor(gap_factor)
         ts = np.asarray(timestamp_s, dtype=np.float64)
         if ts.size < 2:
             return cls.single(ts.size)

@@ -36,8 +36,9 @@ examples:
 
 A leaf is any folder with meta/info.json (LeRobot v2.1 or v3.0). A leaf that cannot be read
 (e.g. a broken info.json) is reported as unreadable with its reason and the others are still
-inspected. Exit status 1 when PATH holds no leaf, when any leaf is unreadable, or with --strict
-when a leaf needs a repair (--strict stops at that leaf).
+inspected. Exit status 1 when PATH holds no leaf, when any leaf is unreadable, when a
+synthetic leaf has no cohort manifest (its synth run was stopped), or with --strict when a leaf
+needs a repair (--strict stops at that leaf).
 """
 
 
@@ -168,6 +169,15 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"openh-kin: error: {len(bad)} of {len(summaries)} leaves unreadable: "
             + ", ".join(s["leaf"] for s in bad),
+            file=sys.stderr,
+        )
+        return 1
+    partial = [s for s in good if s.get("incomplete")]
+    if partial:
+        print(
+            f"openh-kin: error: {len(partial)} synthetic "
+            f"{'leaf is' if len(partial) == 1 else 'leaves are'} incomplete (no cohort "
+            "manifest; rerun openh-kin synth --force): " + ", ".join(s["leaf"] for s in partial),
             file=sys.stderr,
         )
         return 1

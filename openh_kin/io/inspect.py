@@ -16,7 +16,7 @@ from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any, Protocol, TypeVar
 
-from openh_kin.episode import DEFAULT_GAP_FACTOR
+from openh_kin.episode import DEFAULT_GAP_FACTOR, check_gap_factor
 from openh_kin.errors import DatasetNotFoundError, OpenHError, RepairError
 from openh_kin.io._text import index_runs
 from openh_kin.io.episode_table import EpisodeMeta
@@ -24,7 +24,13 @@ from openh_kin.io.leaf_meta import find_leaves
 from openh_kin.io.lerobot import LeafReader
 from openh_kin.io.parquet_rows import EpisodeRejectedError
 
-__all__ = ["ProgressBar", "format_summary", "inspect_path", "summarize_leaf"]
+__all__ = [
+    "ProgressBar",
+    "format_summary",
+    "inspect_path",
+    "summarize_leaf",
+    "synthetic_incomplete",
+]
 
 T = TypeVar("T")
 
@@ -171,7 +177,8 @@ def inspect_path(
 
     A leaf whose reading raises an :class:`~openh_kin.errors.OpenHError` (other than the
     :class:`~openh_kin.errors.RepairError` of ``strict``) gives ``{"leaf": name, "path": str,
-    "error": message}`` in its place; the other leaves are still read.
+    "error": message}`` in its place; the other leaves are still read. A synthetic leaf whose
+    cohort manifest is missing gets ``"incomplete"`` (:func:`synthetic_incomplete`).
 
     Args:
         path: A leaf, or a folder holding leaves (searched with
@@ -187,10 +194,12 @@ def inspect_path(
             ``None``: no bar.
 
     Raises:
+        ArgumentError: ``gap_factor`` is not a finite number > 1 (before any leaf is read).
         DatasetNotFoundError: ``path`` does not exist or holds no leaf.
         RepairError: ``strict`` and a leaf needs a repair (the message names the leaf).
     """
     root = Path(path).expanduser()
+    check_gap_factor(gap_factor)
     leaves = find_leaves(root)
     if not leaves:
         raise DatasetNotFoundError(
@@ -209,14 +218,16 @@ def inspect_path(
                 quat_order=quat_order,
                 arm_map=arm_map,
             ) as reader:
-                out.append(
-                    summarize_leaf(
-                        reader,
-                        check_videos=check_videos,
-                        read_data=read_data,
-                        progress=_episode_bar(bar, reader.leaf, len(reader.episodes)),
-                    )
+                summary = summarize_leaf(
+                    reader,
+                    check_videos=check_videos,
+                    read_data=read_data,
+                    progress=_episode_bar(bar, reader.leaf, len(reader.episodes)),
                 )
+                incomplete = synthetic_incomplete(leaf)
+                if incomplete is not None:
+                    summary["incomplete"] = incomplete
+                out.append(summary)
         except RepairError as exc:
             if strict:
                 label = _leaf_label(leaf, root)
@@ -225,6 +236,35 @@ def inspect_path(
         except OpenHError as exc:
             out.append(_unreadable(leaf, root, exc))
     return out
+
+
+def synthetic_incomplete(leaf: str | os.PathLike[str]) -> str | None:
+    """Why a synthetic leaf's cohort is incomplete, or ``None`` (also for leaves not synthetic).
+
+    A leaf written by ``openh-kin synth`` has ``synth/ground_truth.h5``; its cohort is complete
+    only once ``<root>/synth/<cohort>.manifest.json`` names it (the manifest is written last,
+    so a run killed before the end leaves none).
+    """
+    from openh_kin.io.lerobot import open_h_root
+
+    p = Path(leaf).resolve()
+    if not (p / "synth" / "ground_truth.h5").exists():
+        return None
+    root = open_h_root(p)
+    if root is None:
+        return None
+    rel = p.relative_to(root).as_posix()
+    for m in sorted((root / "synth").glob("*.manifest.json")):
+        try:
+            if f'"{rel}"' in m.read_text(encoding="utf-8"):
+                return None
+        except (OSError, UnicodeDecodeError):
+            continue
+    return (
+        f"synthetic leaf without a cohort manifest: no {root / 'synth'}/<cohort>.manifest.json "
+        f"names {rel} (the synth run was stopped before it finished); rerun openh-kin synth "
+        "with --force"
+    )
 
 
 def _no_bar(items: Iterable[T], *, total: int, desc: str) -> Iterable[T]:
@@ -267,6 +307,8 @@ def format_summary(s: Mapping[str, Any]) -> str:
     if "error" in s:
         return f"{s['leaf']}  unreadable: {s['error']}"
     lines = [f"{s['leaf']}  [LeRobot {s['format_version']}, robot {s['robot_type']}]  {s['path']}"]
+    if s.get("incomplete"):
+        lines.append(f"  INCOMPLETE {s['incomplete']}")
     fps = s["fps"]
     fps_text = f"{int(fps)}" if float(fps).is_integer() else f"{fps:g}"
     lines.append(

@@ -39,7 +39,8 @@ import pyarrow.parquet as pq
 from numpy.typing import NDArray
 
 from openh_kin.episode import ARMS, Episode
-from openh_kin.errors import ArgumentError, FormatError, OutputExistsError
+from openh_kin.errors import ArgumentError, FormatError, OutputError, OutputExistsError
+from openh_kin.files import current_umask, glob_escape
 from openh_kin.io._errors import LeafArgumentError
 from openh_kin.io.columns import to_numpy
 from openh_kin.io.leaf_layout import (
@@ -210,10 +211,7 @@ class LeafWriter:
         self.video_path = video_path or (V30_VIDEO_PATH if v3 else V21_VIDEO_PATH)
         self.data_files_size_in_mb = int(data_files_size_in_mb)
         self.video_files_size_in_mb = int(video_files_size_in_mb)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._stage = Path(
-            tempfile.mkdtemp(prefix=f".{self.path.name}.writing-", dir=self.path.parent)
-        )
+        self._stage = _make_stage(self.path, "writing")
         self._episodes: list[dict[str, Any]] = []
         self._tasks: dict[str, int] = {}
         self._n_frames = 0
@@ -624,7 +622,7 @@ class LeafWriter:
             if not self.force:
                 shutil.rmtree(self._stage, ignore_errors=True)
                 raise OutputExistsError(f"{self.path} already exists; pass force=True")
-            old = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.old-", dir=self.path.parent))
+            old = _make_stage(self.path, "old")
             os.replace(self.path, old / "leaf")
             os.replace(self._stage, self.path)
             shutil.rmtree(old, ignore_errors=True)
@@ -697,3 +695,56 @@ class LeafWriter:
             modality = modality_json(self.layout, self.cameras)
             self._write_text("meta/modality.json", _json_text(modality))
         self._write_text("meta/info.json", _json_text(info))
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # another user's process: alive
+        return True
+    return True
+
+
+def stale_stages(path: Path) -> list[Path]:
+    """Staging folders of ``path`` left by writers that are no longer running.
+
+    A :class:`LeafWriter` stages into ``.<name>.writing-<pid>-<random>`` (and moves a replaced
+    leaf aside into ``.<name>.old-<pid>-<random>``) next to the leaf; a killed run leaves them
+    behind. Those whose process id is not running on this machine (or that carry no process
+    id: older versions) are stale.
+    """
+    out = []
+    for kind in ("writing", "old"):
+        for d in path.parent.glob(f".{glob_escape(path.name)}.{kind}-*"):
+            pid_text = d.name.rsplit(f".{kind}-", 1)[-1].split("-", 1)[0]
+            if pid_text.isdigit() and _pid_alive(int(pid_text)):
+                continue  # a writer still running (or this process)
+            out.append(d)
+    return sorted(out)
+
+
+def _make_stage(path: Path, kind: str) -> Path:
+    """A fresh staging folder next to ``path`` with the mode ``mkdir`` would give (umask).
+
+    Stale staging folders of ``path`` (:func:`stale_stages`) are removed first.
+
+    Raises:
+        OutputError: the parent folder cannot be created or written (read-only, permissions,
+            a file in the way).
+    """
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if kind == "writing":
+            for d in stale_stages(path):
+                shutil.rmtree(d, ignore_errors=True)
+        stage = Path(
+            tempfile.mkdtemp(prefix=f".{path.name}.{kind}-{os.getpid()}-", dir=path.parent)
+        )
+        os.chmod(stage, 0o777 & ~current_umask())
+    except OSError as exc:
+        raise OutputError(
+            f"cannot write {path}: {exc.strerror or exc} (choose a writable folder)"
+        ) from None
+    return stage

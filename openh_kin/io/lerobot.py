@@ -41,6 +41,7 @@ from openh_kin.episode import (
     ArmStates,
     Episode,
     Repair,
+    check_gap_factor,
     episode_key,
 )
 from openh_kin.errors import (
@@ -91,6 +92,7 @@ __all__ = [
     "VideoSpec",
     "find_leaves",
     "flatten_names",
+    "open_h_root",
 ]
 
 QUAT_NORM_TOL = 1e-3
@@ -110,7 +112,9 @@ class LeafReader:
         gap_factor: A timestamp step above ``gap_factor / fps`` is a recording gap.
         arm_map: Explicit column mapping (:class:`ArmMap`, its JSON ``dict`` form, or a path
             to a JSON file) for leaves whose names say nothing.
-        root: Open-H root; ``leaf`` is then the path relative to it.
+        root: Open-H root; ``leaf`` is then the path relative to it. Without it, a leaf below
+            a ``Surgical`` folder is named relative to that folder's parent (the Open-H root,
+            :func:`open_h_root`), so keys match splits and manifests whatever folder is opened.
         cohort: Cohort name stamped on every episode.
         quat_order: Stored quaternion order (``"xyzw"`` or ``"wxyz"``) to use where the names
             locate the quaternion but do not say its order.
@@ -126,7 +130,8 @@ class LeafReader:
 
     Attributes:
         info: Validated ``info.json``.
-        leaf: Leaf name (relative to ``root``, posix), else the folder name.
+        leaf: Leaf name (relative to ``root``, posix); without ``root``, relative to the Open-H
+            root above the leaf (:func:`open_h_root`), else the folder name.
         episodes: Episode table sorted by ``episode_index`` (may be non-contiguous), including
             episodes rejected so far.
         repairs: Leaf-level repairs (fps, splits, missing episode table, duplicates).
@@ -150,15 +155,7 @@ class LeafReader:
         quat_order: str | None = None,
         quat_norm_tol: float = QUAT_NORM_TOL,
     ) -> None:
-        if (
-            isinstance(gap_factor, bool)
-            or not isinstance(gap_factor, (int, float, np.number))
-            or not math.isfinite(gap_factor)
-            or gap_factor <= 1.0
-        ):
-            raise ArgumentError(
-                f"gap_factor={gap_factor!r} must be a finite number > 1 (a factor of 1/fps)"
-            )
+        check_gap_factor(gap_factor)
         if (
             isinstance(quat_norm_tol, bool)
             or not isinstance(quat_norm_tol, (int, float, np.number))
@@ -235,7 +232,11 @@ class LeafReader:
                 rel = None
             if rel is not None and rel.parts:
                 return rel.as_posix()
-        return self.path.resolve().name
+        resolved = self.path.resolve()
+        found = open_h_root(resolved)
+        if found is not None:
+            return resolved.relative_to(found).as_posix()
+        return resolved.name
 
     def episode_key(self, episode_index: int) -> str:
         """``f"{leaf}/episode_{episode_index:06d}"`` (:func:`openh_kin.episode.episode_key`)."""
@@ -693,6 +694,19 @@ class LeafReader:
         return summarize_leaf(
             self, check_videos=check_videos, read_data=read_data, progress=progress
         )
+
+
+def open_h_root(path: str | os.PathLike[str]) -> Path | None:
+    """The Open-H root above ``path`` (the parent of its ``Surgical`` folder), else ``None``.
+
+    Used so that a leaf opened by its own path keys its episodes as a reader opened from the
+    root does (``Surgical/jhu/.../episode_000012``), whatever folder the user opened.
+    """
+    p = Path(path)
+    for parent in (p, *p.parents):
+        if parent.name == "Surgical" and parent != p:
+            return parent.parent
+    return None
 
 
 def _coerce_arm_map(arm_map: ArmMap | Mapping[str, Any] | str | os.PathLike[str]) -> ArmMap:

@@ -213,3 +213,12 @@ def test_case_table_is_large_and_declared() -> None:
     for case in CASES:
         assert case.expect and all(case.expect.values()), case.name
     assert {v for c in CASES for v in c.expect} == set(VERSIONS)
+
+
+@pytest.mark.parametrize("value", ["1", "0.5", "nan", "inf", "-3"])
+def test_bad_gap_factor_is_one_line_exit_1(value: str, base_leaves: dict[str, Path]) -> None:
+    """``--gap-factor`` <= 1 or not finite: one ArgumentError line, before any leaf is read."""
+    rc, out, err = run_cli(["inspect", str(base_leaves["v2.1"]), f"--gap-factor={value}"])
+    assert rc == 1
+    assert out == ""
+    assert err.count("\n") == 1 and "gap_factor=" in err and "finite number > 1" in err

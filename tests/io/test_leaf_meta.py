@@ -28,7 +28,12 @@ def test_find_leaves_and_leaf_names(make_leaf, tmp_path):
     r = LeafReader(leaves[0], root=root / "Surgical")
     assert r.leaf == "jhu/lcsr/arcade/cautery"
     assert r.read_episode(0).key == "jhu/lcsr/arcade/cautery/episode_000000"
-    assert LeafReader(leaves[1]).leaf == "knot_tying"
+    # opened below the Open-H root, a leaf keys as from the root (the parent of Surgical/)
+    assert LeafReader(leaves[1]).leaf == "Surgical/knot_tying"
+    assert LeafReader(leaves[0]).leaf == LeafReader(leaves[0], root=root).leaf
+    assert LeafReader(leaves[0]).episode_key(0) == "Surgical/jhu/lcsr/arcade/cautery/episode_000000"
+    outside = make_leaf(n_episodes=1, name="loose")
+    assert LeafReader(outside.path).leaf == "loose"  # not under Surgical/: the folder name
     assert find_leaves(root / "Surgical/knot_tying") == [root / "Surgical/knot_tying"]
     with pytest.raises(DatasetNotFoundError):
         find_leaves(tmp_path / "absent")
