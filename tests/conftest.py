@@ -2,16 +2,57 @@
 
 Import helpers with ``from factories import ...`` (never ``from conftest import ...``, which
 breaks as soon as another test folder has its own ``conftest.py``).
+
+``OPENH_REQUIRE_LEROBOT=1`` (set by ``.ci/lerobot-envs``) makes the lerobot interop runs unable
+to pass by skipping: lerobot that cannot be found stops the session at once, and a lerobot test
+module (file name containing ``lerobot``) skipped as a whole, e.g. by its
+``pytest.importorskip("lerobot...")``, is reported as a collection error. Single cases may still
+skip with their reason (the other lerobot version's format, torchcodec without system FFmpeg).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import importlib.util
+import os
+import sys
+from collections.abc import Callable, Generator
 from pathlib import Path
 from typing import Any
 
 import pytest
 from factories import BuiltLeaf, write_leaf
+
+REQUIRE_LEROBOT = os.environ.get("OPENH_REQUIRE_LEROBOT", "") == "1"
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """With ``OPENH_REQUIRE_LEROBOT=1``, stop at once when lerobot is not installed."""
+    if REQUIRE_LEROBOT and importlib.util.find_spec("lerobot") is None:
+        raise pytest.UsageError(
+            f"OPENH_REQUIRE_LEROBOT=1 but lerobot is not installed in {sys.executable}; run in "
+            "a lerobot venv (bash .ci/lerobot-envs, docs/lerobot.md) or unset OPENH_REQUIRE_LEROBOT"
+        )
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_make_collect_report(
+    collector: pytest.Collector,
+) -> Generator[None, pytest.CollectReport, pytest.CollectReport]:
+    """With ``OPENH_REQUIRE_LEROBOT=1``, a lerobot test module skipped as a whole is an error."""
+    report = yield
+    if (
+        REQUIRE_LEROBOT
+        and report.skipped
+        and isinstance(collector, pytest.Module)
+        and "lerobot" in collector.path.name
+    ):
+        why = report.longrepr[2] if isinstance(report.longrepr, tuple) else str(report.longrepr)
+        report.outcome = "failed"
+        report.longrepr = (
+            f"OPENH_REQUIRE_LEROBOT=1: {collector.path.name} was skipped as a whole ({why}); "
+            "lerobot must import in this venv"
+        )
+    return report
 
 
 @pytest.fixture
