@@ -5,13 +5,17 @@ breaks as soon as another test folder has its own ``conftest.py``).
 
 ``OPENH_REQUIRE_LEROBOT=1`` (set by ``.ci/lerobot-envs``) makes the lerobot interop runs unable
 to pass by skipping: lerobot that cannot be found stops the session at once, and a lerobot test
-module (file name containing ``lerobot``) skipped as a whole, e.g. by its
-``pytest.importorskip("lerobot...")``, is reported as a collection error. Single cases may still
-skip with their reason (the other lerobot version's format, torchcodec without system FFmpeg).
+module (file name containing ``lerobot``) skipped as a whole while ``LeRobotDataset`` cannot be
+imported (its ``pytest.importorskip("lerobot...")`` failed) is reported as a collection error.
+Skips with lerobot working keep their reason: single cases (the other lerobot version's format,
+torchcodec without system FFmpeg) and modules meant for the other version
+(``tests/test_convert_lerobot.py`` under lerobot 0.3.3).
 """
 
 from __future__ import annotations
 
+import functools
+import importlib
 import importlib.util
 import os
 import sys
@@ -34,23 +38,36 @@ def pytest_configure(config: pytest.Config) -> None:
         )
 
 
+@functools.cache
+def _lerobot_import_error() -> str | None:
+    """Why ``lerobot.datasets.lerobot_dataset`` does not import here, or None when it does."""
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")  # as the lerobot test modules do
+    try:
+        importlib.import_module("lerobot.datasets.lerobot_dataset")
+    except Exception as exc:  # any failure: the point is to report it
+        return f"{type(exc).__name__}: {exc}"
+    return None
+
+
 @pytest.hookimpl(wrapper=True)
 def pytest_make_collect_report(
     collector: pytest.Collector,
 ) -> Generator[None, pytest.CollectReport, pytest.CollectReport]:
-    """With ``OPENH_REQUIRE_LEROBOT=1``, a lerobot test module skipped as a whole is an error."""
+    """With ``OPENH_REQUIRE_LEROBOT=1``, a lerobot test module skipped as a whole because
+    lerobot does not import is an error."""
     report = yield
     if (
         REQUIRE_LEROBOT
         and report.skipped
         and isinstance(collector, pytest.Module)
         and "lerobot" in collector.path.name
+        and (error := _lerobot_import_error()) is not None
     ):
         why = report.longrepr[2] if isinstance(report.longrepr, tuple) else str(report.longrepr)
         report.outcome = "failed"
         report.longrepr = (
-            f"OPENH_REQUIRE_LEROBOT=1: {collector.path.name} was skipped as a whole ({why}); "
-            "lerobot must import in this venv"
+            f"OPENH_REQUIRE_LEROBOT=1: {collector.path.name} was skipped as a whole ({why}) "
+            f"and lerobot.datasets.lerobot_dataset does not import ({error}); it must in this venv"
         )
     return report
 
