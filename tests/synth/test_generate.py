@@ -8,6 +8,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from openh_kin.errors import FormatError, OutputExistsError
+from openh_kin.io.inspect import summarize_leaf
 from openh_kin.io.lerobot import LeafReader
 from openh_kin.io.video import VideoReader
 from openh_kin.synth import GroundTruth, Manifest, load_manifest, make_cohort, manifest_path
@@ -152,7 +153,7 @@ def test_manifest_schema_and_contents(main_cohort: tuple[Path, Manifest]) -> Non
     assert np.all(classes > 0)  # all five classes occur
     # every leaf passes inspect with the episodes the manifest lists
     for lf in m.leaves:
-        summary = LeafReader(out / lf["path"], root=out).summary()
+        summary = summarize_leaf(LeafReader(out / lf["path"], root=out))
         assert summary["episodes"] == lf["n_episodes"]
         assert summary["frames"] == lf["n_frames"]
         assert not summary["rejected"]
@@ -207,7 +208,7 @@ def test_quirks_are_applied_recorded_and_reported(tmp_path: Path) -> None:
     ts = tbl.column("timestamp").to_pylist()
     assert isinstance(ts[0], list) and ts[0][0] > 1e9
     reader = LeafReader(leaf)
-    s = reader.summary()
+    s = summarize_leaf(reader)
     assert s["repairs"]["timestamps_broken"] == m.leaves[0]["n_frames"]
     assert s["repairs"]["singleton_list_column"] > 0
     assert s["repairs"]["episodes_table_missing"] == 1
@@ -276,3 +277,23 @@ def test_bad_arguments_and_existing_outputs(tmp_path: Path) -> None:
     assert m.leaves[0]["n_episodes"] == 2
     with GroundTruth(tmp_path / m.leaves[0]["ground_truth"]) as gt:
         assert len(gt) == 2
+
+
+def test_manifest_files_are_validated(main_cohort: tuple[Path, Manifest], tmp_path: Path) -> None:
+    out, _ = main_cohort
+    data = json.loads(manifest_path(out, "main").read_text())
+    bad = tmp_path / "bad.json"
+    data["leaves"][0]["episodes"][0]["offset_frames"] = "3"
+    bad.write_text(json.dumps(data))
+    with pytest.raises(
+        FormatError, match=r"leaves\.0\.episodes\.0\.offset_frames: value '3'"
+    ) as err:
+        load_manifest(bad)
+    assert str(bad) in str(err.value)
+    data["leaves"][0]["episodes"][0]["offset_frames"] = 2.5  # fractional offsets are numbers
+    bad.write_text(json.dumps(data))
+    assert load_manifest(bad).offsets()[data["leaves"][0]["episodes"][0]["key"]] == 2.5
+    data["schema_version"] = 2
+    bad.write_text(json.dumps(data))
+    with pytest.raises(FormatError, match="was written by a newer openh-kin.*upgrade openh-kin"):
+        load_manifest(bad)
