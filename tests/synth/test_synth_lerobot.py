@@ -1,7 +1,7 @@
 """Synthetic leaves load in the real lerobot (skipped without it; see docs/lerobot.md).
 
-Run in the lerobot venv, e.g. ``/work/venvs/lerobot06/bin/python -m pytest -m lerobot
-tests/synth/test_synth_lerobot.py``. lerobot >= 0.4 reads v3.0; 0.3.3 reads v2.1.
+Run in the lerobot venvs with ``bash .ci/lerobot-envs`` (docs/lerobot.md), or by hand with a
+lerobot venv's python: ``python -m pytest -m lerobot tests/synth/test_synth_lerobot.py``. lerobot >= 0.4 reads v3.0; 0.3.3 reads v2.1.
 """
 
 from __future__ import annotations
