@@ -38,6 +38,7 @@ from openh_kin.episode import ARMS, ArmStates, Episode, Intervals
 from openh_kin.errors import FormatError, OutputExistsError
 from openh_kin.files import Schema, package_version, validate_model
 from openh_kin.synth.camera import PinholeCamera
+from openh_kin.synth.card import write_dataset_card
 from openh_kin.synth.ground_truth import (
     EpisodeGroundTruth,
     GroundTruthWriter,
@@ -818,6 +819,14 @@ def make_cohort(
             }
         )
     quirk_records = apply_quirks(root, leaf_records, quirks=config.quirks, seed=config.seed)
+    for lr in leaf_records:
+        write_dataset_card(
+            root / lr["path"],
+            lr,
+            config.to_dict(),
+            quirks=[q for q in quirk_records if q["leaf"] == lr["path"]],
+            force=True,
+        )
     payload = {
         "generator": "openh_kin.synth",
         "generator_version": GENERATOR_VERSION,
