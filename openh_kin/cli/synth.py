@@ -124,6 +124,13 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
         help="frames dropped per gap",
     )
     real.add_argument(
+        "--gap-encoding",
+        choices=("timestamp", "frame_index"),
+        default="timestamp",
+        help="how a gap shows: only as a timestamp jump with frame_index 0..T-1 (as Open-H's "
+        "dVRK converter writes), or as a jump of frame_index and timestamp",
+    )
+    real.add_argument(
         "--offset-range",
         type=int,
         nargs=2,
@@ -181,6 +188,7 @@ def run(args: argparse.Namespace) -> int:
             codec=args.codec,
             gap_share=args.gap_share,
             gap_frames=tuple(args.gap_frames),
+            gap_encoding=args.gap_encoding,
             offset_range=tuple(args.offset_range),
             quirks=args.quirks,
             episode_frames=tuple(args.episode_frames) if args.episode_frames else None,

@@ -6,10 +6,13 @@ Conventions (stated once here, tested in ``tests/synth/test_generate.py``):
   recorded at row ``t + k``. Every episode is cut from a longer underlying trajectory sampled at
   the leaf's frame rate (``margin`` samples before and after), so the state shown by a video frame
   is defined even when ``t + k`` falls outside the episode.
-* Recording gaps drop a run of rows *and* the matching video frames: ``frame_index`` and
-  ``timestamp = frame_index / fps`` jump, and row ``i`` still pairs with video frame ``i``, as in
-  the Open-H converters. The ground truth stores, per video frame, the frame index of the state
-  it shows (``frame_index[t] + k``).
+* Recording gaps drop a run of rows *and* the matching video frames, and row ``i`` still pairs
+  with video frame ``i``, as in the Open-H converters. Rows sit on a *recording clock*
+  ``c[t]`` (frame periods since the first row, jumping by ``n + 1`` over a gap of ``n`` dropped
+  frames) and ``timestamp = c / fps``. ``gap_encoding="timestamp"`` (the default, as Open-H's
+  dVRK converter writes) stores ``frame_index = 0..T-1``, so a gap shows only as a timestamp
+  jump; ``gap_encoding="frame_index"`` stores ``frame_index = c`` (both jump). The ground truth
+  stores, per video frame, the recording-clock index of the state it shows (``c[t] + k``).
 * Randomness: every episode draws from generators seeded by
   ``SeedSequence(seed, spawn_key=(crc32(cohort), crc32(leaf path), episode, stream))``, so
   changing ``episodes`` never changes the episodes that both runs write, and ``workers`` never
@@ -60,6 +63,7 @@ if TYPE_CHECKING:
     from openh_kin.io.leaf_videos import EncodedVideo, VideoSpec
 
 __all__ = [
+    "GAP_ENCODINGS",
     "GENERATOR_VERSION",
     "MANIFEST",
     "MANIFEST_SCHEMA",
@@ -77,7 +81,7 @@ __all__ = [
     "synthesize_episode",
 ]
 
-GENERATOR_VERSION = "1.1"
+GENERATOR_VERSION = "1.2"
 """Bumped whenever the output for a given seed and configuration changes."""
 MANIFEST = Schema("openh_kin.synth.manifest", 1)
 """Schema of the cohort manifest ``<out>/synth/<cohort>.manifest.json``."""
@@ -86,6 +90,10 @@ MANIFEST_SCHEMA_VERSION = MANIFEST.version
 QUIRKS: tuple[str, ...] = quirk_names()
 """Built-in defects of real Open-H leaves (OPENH_FORMAT.md, "Known problems") that can be
 injected (:mod:`openh_kin.synth.quirks` holds the registry)."""
+
+GAP_ENCODINGS: tuple[str, ...] = ("timestamp", "frame_index")
+"""How a recording gap shows in a leaf: only as a ``timestamp`` jump (Open-H's dVRK converter,
+the default) or as a jump of ``frame_index`` and ``timestamp`` (generator 1.1 and earlier)."""
 
 _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 _STREAM_PLAN, _STREAM_SCENE, _STREAM_ARM0 = 0, 1, 2
@@ -107,6 +115,8 @@ class SynthConfig:
         codec: Video encoder (``libsvtav1``: AV1 as lerobot 0.3.3 writes; ``libx264`` works).
         gap_share: Share of episodes with recording gaps, in ``[0, 1]``.
         gap_frames: ``(lo, hi)`` frames dropped per gap.
+        gap_encoding: ``"timestamp"`` (``frame_index`` always ``0..T-1``, a gap is only a
+            timestamp jump, as Open-H's converter writes) or ``"frame_index"`` (both jump).
         offset_range: ``(lo, hi)`` inclusive range of the video-to-kinematics offset ``k``.
         quirks: Defects to inject after writing (:data:`QUIRKS`).
         episode_frames: Override of every leaf's ``(lo, hi)`` episode length (quick runs, tests).
@@ -127,6 +137,7 @@ class SynthConfig:
     quirks: tuple[str, ...] = ()
     episode_frames: tuple[int, int] | None = None
     workers: int = 1
+    gap_encoding: str = "timestamp"
 
     def validate(self) -> None:
         """Raise :class:`ValueError` (``FormatError``) naming the first invalid setting."""
@@ -156,6 +167,10 @@ class SynthConfig:
         g0, g1 = self.gap_frames
         if not 1 <= g0 <= g1:
             raise FormatError(f"gap_frames=({g0}, {g1}) must satisfy 1 <= lo <= hi")
+        if self.gap_encoding not in GAP_ENCODINGS:
+            raise FormatError(
+                f"gap_encoding={self.gap_encoding!r}: expected one of {', '.join(GAP_ENCODINGS)}"
+            )
         check_quirks(self.quirks, self.version)
         if self.episode_frames is not None:
             f0, f1 = self.episode_frames
@@ -177,6 +192,7 @@ class SynthConfig:
             "codec": self.codec,
             "gap_share": self.gap_share,
             "gap_frames": list(self.gap_frames),
+            "gap_encoding": self.gap_encoding,
             "offset_range": list(self.offset_range),
             "quirks": list(self.quirks),
             "episode_frames": list(self.episode_frames) if self.episode_frames else None,
@@ -201,6 +217,7 @@ class EpisodePlan:
         task: Task string.
         source_block: Source block index (episodes sharing scene and setup), or ``None``.
         scene_key: Spawn-key tail of the scene stream (the episode, or its source block).
+        gap_encoding: How gaps show in the written ``frame_index`` (:data:`GAP_ENCODINGS`).
     """
 
     cohort: str
@@ -215,6 +232,7 @@ class EpisodePlan:
     task: str
     source_block: int | None
     scene_key: tuple[int, ...]
+    gap_encoding: str = "timestamp"
 
     @property
     def n_dropped(self) -> int:
@@ -222,22 +240,41 @@ class EpisodePlan:
         return sum(n for _, n in self.gaps)
 
     @property
-    def frame_index(self) -> NDArray[np.int64]:
-        """``(T,)`` frame indices of the written rows (jumping at gaps)."""
-        fi = np.arange(self.n_frames, dtype=np.int64)
+    def clock_index(self) -> NDArray[np.int64]:
+        """``(T,)`` recording-clock index of the written rows (``timestamp = clock / fps``).
+
+        Frame periods since row 0; jumps by ``n + 1`` over a gap of ``n`` dropped frames.
+        """
+        c = np.arange(self.n_frames, dtype=np.int64)
         for after, n in self.gaps:
-            fi[after + 1 :] += n
-        return fi
+            c[after + 1 :] += n
+        return c
+
+    @property
+    def frame_index(self) -> NDArray[np.int64]:
+        """``(T,)`` ``frame_index`` column as written.
+
+        ``0..T-1`` under the ``"timestamp"`` encoding, :attr:`clock_index` under ``"frame_index"``.
+        """
+        if self.gap_encoding == "frame_index":
+            return self.clock_index
+        return np.arange(self.n_frames, dtype=np.int64)
 
     def gap_records(self, fps: float) -> list[dict[str, Any]]:
-        """The gaps as manifest records."""
-        fi = self.frame_index
+        """The gaps as manifest records.
+
+        ``frame_index_*`` hold the written column, ``clock_index_*`` the recording clock (which
+        jumps under both encodings).
+        """
+        fi, c = self.frame_index, self.clock_index
         return [
             {
                 "after_row": after,
                 "dropped_frames": n,
                 "frame_index_before": int(fi[after]),
                 "frame_index_after": int(fi[after + 1]),
+                "clock_index_before": int(c[after]),
+                "clock_index_after": int(c[after + 1]),
                 "timestamp_jump_s": (n + 1) / fps,
             }
             for after, n in self.gaps
@@ -349,6 +386,7 @@ def plan_leaf(
                 task=task,
                 source_block=block,
                 scene_key=scene_key,
+                gap_encoding=config.gap_encoding,
             )
         )
     return plans
@@ -384,8 +422,8 @@ def synthesize_episode(
     lk = plan.leaf_seed_key
     e = plan.episode_index
     m = ctx.margin
-    fi = plan.frame_index
-    n_rows_total = int(fi[-1]) + 1
+    clock = plan.clock_index
+    n_rows_total = int(clock[-1]) + 1
     n_samples = n_rows_total + 2 * m
     scene_rng = _rng(ctx.seed, ck, lk, *plan.scene_key, _STREAM_SCENE)
     # the setup (RCMs, base frames) belongs to the scene: shared by a source block
@@ -416,7 +454,7 @@ def synthesize_episode(
         for a in range(2)
     ]
     plan_rng = _rng(ctx.seed, ck, lk, e, _STREAM_PLAN + 100)
-    u_rows = m + fi
+    u_rows = m + clock
     u_vid = u_rows + plan.offset_frames
     u_act = u_rows + plan.lag_frames
     arms: dict[str, ArmStates] = {}
@@ -435,7 +473,8 @@ def synthesize_episode(
         action[:, 8 * a + 7] = jaw_sp
         pv, qv = _to_base(tr, u_vid, cam_to_base[a])
         video_state[:, a] = np.concatenate([pv, qv, tr.jaw_rad[u_vid][:, None]], axis=1)
-    ts = fi.astype(np.float64) / fps
+    ts = clock.astype(np.float64) / fps
+    fi = plan.frame_index
     key = f"{plan.leaf}/episode_{e:06d}"
     episode = Episode(
         key=key,
@@ -480,7 +519,7 @@ def synthesize_episode(
     gt = EpisodeGroundTruth(
         episode_index=e,
         offset_frames=plan.offset_frames,
-        video_frame_index=(fi + plan.offset_frames).astype(np.int64),
+        video_frame_index=(clock + plan.offset_frames).astype(np.int64),
         landmarks_px=px,
         landmarks_cam_m=lm,
         in_view=inview,
@@ -682,6 +721,7 @@ def make_cohort(
     quirks: Sequence[str] = (),
     episode_frames: tuple[int, int] | None = None,
     workers: int = 1,
+    gap_encoding: str = "timestamp",
     force: bool = False,
     on_episode: Callable[[str], None] | None = None,
 ) -> Manifest:
@@ -714,6 +754,7 @@ def make_cohort(
         quirks=tuple(dict.fromkeys(quirks)),
         episode_frames=episode_frames,
         workers=workers,
+        gap_encoding=gap_encoding,
     )
     config.validate()
     preset: CohortPreset = cohort_preset(cohort)
@@ -833,8 +874,9 @@ def make_cohort(
         "cohort": cohort,
         "seed": config.seed,
         "offset_convention": (
-            "video frame t shows the state recorded at frame index frame_index[t] + "
-            "offset_frames (row t + offset_frames when no recording gap lies between)"
+            "video frame t shows the state recorded offset_frames frame periods later on the "
+            "recording clock, at clock index c[t] + offset_frames with c = round(timestamp * "
+            "fps) (row t + offset_frames when no recording gap lies between)"
         ),
         "leaves": leaf_records,
         "quirks": quirk_records,

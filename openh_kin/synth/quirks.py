@@ -5,9 +5,10 @@ that :class:`~openh_kin.io.lerobot.LeafWriter` wrote, and each change is returne
 (leaf, files, episodes, what was done) for the manifest, so a reader can be checked to report
 exactly these defects:
 
-* ``float32_epoch``: every ``timestamp`` of the leaf becomes ``float32(epoch0 + frame_index /
-  fps)`` with ``epoch0`` near 1.7e9 s (Unix epoch seconds; float32 resolution there is 128 s, so
-  most frames share one value). Problem 1.
+* ``float32_epoch``: every ``timestamp`` of the leaf becomes ``float32(epoch0 + timestamp)``
+  with ``epoch0`` near 1.7e9 s (Unix epoch seconds; float32 resolution there is 128 s, so most
+  frames share one value), as Open-H's converter stores wall-clock nanoseconds. Problem 1. Where
+  gaps show only in ``timestamp`` (the default gap encoding) they are lost with the clock.
 * ``singleton_lists``: the scalar columns ``timestamp`` and ``frame_index`` become one-element
   lists (``list<item>``). Problem 5.
 * ``missing_video``: one episode's video file is deleted (v2.1; in v3.0 the one concatenated
@@ -175,8 +176,8 @@ def _float32_epoch(ctx: QuirkContext) -> dict[str, Any]:
     n = 0
     for f in files:
         tbl = pq.read_table(f)
-        fi = np.asarray(tbl.column("frame_index").to_numpy(), dtype=np.float64)
-        ts = (epoch0 + fi / fps).astype(np.float32)
+        ts0 = np.asarray(tbl.column("timestamp").to_numpy(), dtype=np.float64)
+        ts = (epoch0 + ts0).astype(np.float32)
         i = tbl.schema.get_field_index("timestamp")
         tbl = tbl.set_column(i, pa.field("timestamp", pa.float32()), pa.array(ts))
         _rewrite(f, tbl)
@@ -184,8 +185,8 @@ def _float32_epoch(ctx: QuirkContext) -> dict[str, Any]:
     return {
         "files": [p.relative_to(leaf).as_posix() for p in files],
         "detail": (
-            f"timestamp = float32({epoch0:.3f} + frame_index / {fps:g}) in every data file "
-            f"({n} rows)"
+            f"timestamp = float32({epoch0:.3f} + timestamp) in every data file ({n} rows, "
+            f"{fps:g} fps)"
         ),
         "epoch0_s": epoch0,
         "rows": n,

@@ -20,11 +20,15 @@ FAST = {"resolution": (96, 54), "episode_frames": (24, 32), "codec": "mpeg4"}
 
 @pytest.fixture(scope="module")
 def main_cohort(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Manifest]:
-    """Main cohort: 4 episodes (2/1/1 over the leaves), gaps in about half of them."""
+    """Main cohort: 4 episodes (2/1/1 over the leaves), gaps in about half of them.
+
+    Written with the old gap encoding (``frame_index`` jumps); ``test_gap_encodings.py`` checks
+    every consumer under both encodings.
+    """
     out = tmp_path_factory.mktemp("synth_main")
     m = make_cohort(
         out, "main", episodes=4, seed=11, gap_share=0.5, resolution=(96, 54),
-        episode_frames=(30, 44), codec="mpeg4",
+        episode_frames=(30, 44), codec="mpeg4", gap_encoding="frame_index",
     )  # fmt: skip
     return out, m
 
