@@ -38,14 +38,18 @@ class VideoRef:
     """Where one episode's frames of one camera are.
 
     Attributes:
-        path: The mp4 file.
+        path: The mp4 file, or with ``images`` the episode's PNG folder.
         from_timestamp_s: Start of the episode inside the file (0 for v2.1), seconds.
         to_timestamp_s: End (exclusive) inside the file, or ``None`` for a whole v2.1 file.
+        images: The mp4 is missing and the frames are PNG files left by the converter
+            (``images/<video_key>/episode_<index:06d>/frame_<n:06d>.png``); the episode carries
+            the flag ``video_from_images:<key>``.
     """
 
     path: Path
     from_timestamp_s: float = 0.0
     to_timestamp_s: float | None = None
+    images: bool = False
 
 
 @dataclass(frozen=True)
@@ -242,9 +246,28 @@ def _video_refs_v2(
     for (i, key), rel in wanted.items():
         if rel in present:
             refs[i][key] = VideoRef(leaf / rel)
+        elif (folder := image_folder(leaf, key, i)) is not None:
+            refs[i][key] = VideoRef(folder, images=True)
+            flags[i].append(f"video_from_images:{key}")
         else:
             flags[i].append(f"missing_video:{key}")
     return refs, flags
+
+
+IMAGES_TEMPLATE = "images/{video_key}/episode_{episode_index:06d}"
+"""Where the converter leaves the PNG frames of an episode whose mp4 was never encoded
+(lerobot's image-writer layout as we assume it; see docs/formats.md)."""
+
+
+def image_folder(leaf: Path, key: str, episode_index: int) -> Path | None:
+    """The episode's PNG folder under ``images/`` when it holds a ``frame_*.png``, else None."""
+    folder = leaf / IMAGES_TEMPLATE.format(video_key=key, episode_index=episode_index)
+    try:
+        if not folder.is_dir():
+            return None
+        return folder if any(folder.glob("frame_*.png")) else None
+    except OSError:
+        return None
 
 
 def unusable_note(leaf: Path, rels: Iterable[str], what: str) -> str | None:

@@ -52,6 +52,7 @@ from openh_kin.errors import (
     RepairError,
 )
 from openh_kin.io._errors import LeafArgumentError
+from openh_kin.io._text import index_runs
 from openh_kin.io.arm_locate import locate_arms
 from openh_kin.io.arm_map import ArmMap, ArmSource, FieldRef
 from openh_kin.io.episode_rows import EpisodeClock, RowDecoder, first_str
@@ -594,10 +595,15 @@ class LeafReader:
     def open_video(self, episode_index: int, key: str | None = None) -> VideoReader:
         """A :class:`~openh_kin.io.video.VideoReader` over one episode's frames of one camera.
 
+        Where the mp4 is missing but the converter left the frames as PNG files under
+        ``images/`` (flag ``video_from_images:<key>``), an
+        :class:`~openh_kin.io.video.reader.ImageSequenceReader` over them.
+
         Raises:
             DatasetNotFoundError: no such episode, camera, or video file (``missing_video``).
         """
         from openh_kin.io.video import VideoReader
+        from openh_kin.io.video.reader import ImageSequenceReader
 
         meta = self.meta(episode_index)
         cam = key or self.default_camera()
@@ -611,6 +617,8 @@ class LeafReader:
                 f"{self.episode_key(meta.episode_index)}: video of {cam} is missing "
                 f"(flag missing_video:{cam})"
             )
+        if ref.images:
+            return ImageSequenceReader(ref.path, fps=self.info.fps)
         return VideoReader(
             ref.path,
             fps=self.info.fps,
@@ -651,6 +659,9 @@ class LeafReader:
             except (OSError, pa.ArrowException):
                 continue
             for cam, ref in meta.videos.items():
+                if ref.images:
+                    self._check_images(out, meta.episode_index, cam, ref, rows)
+                    continue
                 res = check_frame_count(
                     ref.path,
                     rows,
@@ -670,6 +681,38 @@ class LeafReader:
                         "message": res.message,
                     }
         return out
+
+    def _check_images(
+        self,
+        out: dict[int, dict[str, dict[str, Any]]],
+        idx: int,
+        cam: str,
+        ref: VideoRef,
+        rows: int,
+    ) -> None:
+        """The frame-count check of a PNG folder (files counted, the first decoded)."""
+        from openh_kin.errors import OpenHError
+        from openh_kin.io.video.reader import ImageSequenceReader
+
+        try:
+            with ImageSequenceReader(ref.path, fps=self.info.fps) as r:
+                n, found, missing = len(r), r.n_found, r.missing
+        except OpenHError as exc:
+            out.setdefault(idx, {})[cam] = {
+                "video_frames": -1, "window": -1, "rows": rows, "unreadable": True,
+                "message": f"{self.episode_key(idx)}: {cam} images unreadable: {exc}",
+            }  # fmt: skip
+            return
+        if found == n == rows:
+            return
+        gaps = f"; frames {index_runs(missing)} have no file" if missing else ""
+        out.setdefault(idx, {})[cam] = {
+            "video_frames": found, "window": n, "rows": rows, "unreadable": False,
+            "message": (
+                f"{self.episode_key(idx)}: {cam} has {found} PNG frames under {ref.path} for "
+                f"{rows} parquet rows{gaps}"
+            ),
+        }  # fmt: skip
 
     # -- summary (deprecated) -----------------------------------------------------------------
     def summary(

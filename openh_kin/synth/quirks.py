@@ -13,6 +13,14 @@ exactly these defects:
   lists (``list<item>``). Problem 5.
 * ``missing_video``: one episode's video file is deleted (v2.1; in v3.0 the one concatenated
   mp4 of the camera goes, so every episode loses its video). Problem 2.
+* ``missing_video_batch``: the converter's variant of ``missing_video`` (v2.1 only). Open-H's
+  dVRK converter encodes videos in batches of :data:`VIDEO_BATCH` episodes and leaves the last
+  partial batch without an mp4, its frames left as PNG files under
+  ``images/<video_key>/episode_<index:06d>/frame_<n:06d>.png`` while ``total_videos`` still
+  counts them (cautery: 22 episodes, 12 videos). Episodes ``12 * (N // 12)`` to ``N - 1`` get
+  their mp4 decoded to such PNGs and deleted; a leaf whose episode count is a multiple of 12
+  is left alone (recorded as such). The folder layout is our assumption (lerobot's image
+  writer), not documented in the format reference.
 * ``stale_splits``: ``info.json`` ``splits`` becomes ``{"train": "0:M"}`` with ``M`` below
   ``total_episodes``. Problem 4.
 * ``missing_episodes_jsonl``: ``meta/episodes.jsonl`` is deleted (v2.1 only). Problem 3.
@@ -55,6 +63,10 @@ __all__ = [
 ]
 
 EPOCH0_RANGE_S = (1.70e9, 1.75e9)
+VIDEO_BATCH = 12
+"""Episodes per video-encoding batch of Open-H's dVRK converter."""
+IMAGES_DIR = "images/{video_key}/episode_{episode_index:06d}"
+FRAME_FILE = "frame_{frame_index:06d}.png"
 VERSIONS: tuple[str, ...] = ("v2.1", "v3.0")
 
 
@@ -269,6 +281,61 @@ def _missing_episodes_jsonl(ctx: QuirkContext) -> dict[str, Any]:
         raise FormatError(f"{p} does not exist; quirk missing_episodes_jsonl needs a v2.1 leaf")
     p.unlink()
     return {"files": ["meta/episodes.jsonl"], "detail": "deleted meta/episodes.jsonl"}
+
+
+def _encode_png(rgb: np.ndarray) -> bytes:
+    """One ``(H, W, 3)`` uint8 RGB frame as PNG bytes (PyAV's PNG encoder, lossless)."""
+    import av
+
+    ctx = av.CodecContext.create("png", "w")
+    ctx.width, ctx.height, ctx.pix_fmt = int(rgb.shape[1]), int(rgb.shape[0]), "rgb24"
+    frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(rgb), format="rgb24")
+    data = b"".join(bytes(p) for p in ctx.encode(frame))
+    data += b"".join(bytes(p) for p in ctx.encode(None))
+    return data
+
+
+@register_quirk(
+    "missing_video_batch",
+    versions=("v2.1",),
+    description="last partial batch of 12 episodes left as PNG frames under images/, no mp4",
+)
+def _missing_video_batch(ctx: QuirkContext) -> dict[str, Any]:
+    from openh_kin.files import atomic_write_bytes
+    from openh_kin.io.video import VideoReader
+
+    leaf, info = ctx.leaf, ctx.info
+    n = len(ctx.record["episodes"])
+    first = VIDEO_BATCH * (n // VIDEO_BATCH)
+    affected = list(range(first, n))
+    files: list[str] = []
+    frames = 0
+    video_keys = [k for k, f in info["features"].items() if f.get("dtype") == "video"]
+    for e in affected:
+        for key in video_keys:
+            rel = str(info["video_path"]).format(
+                episode_chunk=e // int(info["chunks_size"]), episode_index=e, video_key=key
+            )
+            mp4 = leaf / rel
+            if not mp4.is_file():
+                raise FormatError(f"{leaf}: episode {e} has no video {rel} to turn into images")
+            folder = leaf / IMAGES_DIR.format(video_key=key, episode_index=e)
+            folder.mkdir(parents=True, exist_ok=True)
+            with VideoReader(mp4, fps=float(ctx.record["fps"])) as vr:
+                for i, rgb in enumerate(vr):
+                    atomic_write_bytes(
+                        folder / FRAME_FILE.format(frame_index=i), _encode_png(rgb), force=True
+                    )
+                    frames += 1
+            mp4.unlink()
+            files += [rel, folder.relative_to(leaf).as_posix()]
+    detail = (
+        f"episodes {first}..{n - 1} (the last partial batch of {VIDEO_BATCH}) left as "
+        f"{frames} PNG frames under images/, their mp4 deleted; total_videos unchanged"
+        if affected
+        else f"{n} episodes fill whole batches of {VIDEO_BATCH}: every episode keeps its mp4"
+    )
+    return {"files": files, "episodes": affected, "png_frames": frames, "detail": detail}
 
 
 def apply_quirks(

@@ -279,6 +279,26 @@ def _video_fewer_frames(leaf: Path, v: str) -> None:
     encode_video(p, synthetic_frames(10, (32, 48)), fps=30, codec="mpeg4", force=True)
 
 
+def _to_images(drop: Callable[[list[Path]], None] | None = None) -> Corrupt:
+    """The converter's last partial batch: episode 1's mp4 left as PNG frames under images/."""
+
+    def corrupt(leaf: Path, v: str) -> None:
+        from openh_kin.io.video import VideoReader
+        from openh_kin.synth.quirks import _encode_png
+
+        mp4 = video_file(leaf, v)
+        folder = leaf / f"images/{CAM}/episode_000001"
+        folder.mkdir(parents=True)
+        with VideoReader(mp4, fps=30) as vr:
+            for i, rgb in enumerate(vr):
+                (folder / f"frame_{i:06d}.png").write_bytes(_encode_png(rgb))
+        mp4.unlink()
+        if drop is not None:
+            drop(sorted(folder.iterdir()))
+
+    return corrupt
+
+
 def _info_v30_on_v21(leaf: Path, v: str) -> None:
     other = "v3.0" if v == "v2.1" else "v2.1"
 
@@ -790,6 +810,32 @@ CASES: list[Case] = [
         same(Flagged(r"missing_video"), Noted(r"video files? .*folder")),
     ),
     Case("video_missing", 4, _remove(video_file), same(Flagged(r"missing_video"))),
+    # the converter's missing_video variant: PNG frames under images/ instead of the mp4
+    Case("video_as_images", 4, _to_images(), only("v2.1", Flagged(r"video_from_images:"))),
+    Case(
+        "video_as_images_fewer",
+        4,
+        _to_images(lambda fs: [f.unlink() for f in fs[-3:]]),
+        only("v2.1", Flagged(r"video_from_images:"), VideoMismatch(r"PNG frames .* parquet rows")),
+    ),
+    Case(
+        "video_as_images_hole",
+        4,
+        _to_images(lambda fs: fs[2].unlink()),
+        only("v2.1", Flagged(r"video_from_images:"), VideoMismatch(r"frames 2 have no file")),
+    ),
+    Case(
+        "video_as_images_garbage",
+        1,
+        _to_images(lambda fs: garbage(fs[0])),
+        only("v2.1", Flagged(r"video_from_images:"), VideoMismatch(r"images unreadable.*PNG")),
+    ),
+    Case(
+        "video_as_images_empty_folder",
+        4,
+        _to_images(lambda fs: [f.unlink() for f in fs]),
+        only("v2.1", Flagged(r"missing_video:")),
+    ),
     # ---- class 2: values against info.json -------------------------------------------------
     Case(
         "state_strings",

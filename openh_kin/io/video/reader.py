@@ -31,7 +31,7 @@ if TYPE_CHECKING:
     from av.container import InputContainer
     from av.video.stream import VideoStream
 
-__all__ = ["VideoReader"]
+__all__ = ["IMAGE_FRAME_PATTERN", "ImageSequenceReader", "VideoReader"]
 
 _SCAN_MARGIN_S = 1.0
 """Seconds before a window's start from which its packets are scanned (> any B-frame delay)."""
@@ -549,3 +549,153 @@ class VideoReader:
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
+
+
+IMAGE_FRAME_PATTERN = "frame_{frame_index:06d}.png"
+"""File name of frame ``n`` in an episode's image folder (see :class:`ImageSequenceReader`)."""
+
+
+class ImageSequenceReader(VideoReader):
+    """Frames of one episode stored as PNG files instead of an mp4.
+
+    Open-H's dVRK converter encodes videos in batches of 12 episodes and leaves the last partial
+    batch without an mp4: its frames stay as ``images/<video_key>/episode_<index:06d>/
+    frame_<n:06d>.png`` (that layout is lerobot's image-writer layout as we assume it; it is not
+    documented in the format reference). This reader serves such a folder with the interface of
+    :class:`VideoReader`: frame ``n`` is ``frame_<n:06d>.png``, ``len`` is one past the highest
+    ``n``, and numbers without a file are :attr:`missing`. PNGs are decoded with PyAV, one file
+    per frame, and never cached.
+
+    Args:
+        folder: The episode's image folder.
+        fps: The leaf's frame rate (frames per second); :attr:`timestamps_s` is ``n / fps``.
+
+    Raises:
+        DatasetNotFoundError: ``folder`` is not a folder.
+        VideoError: no ``frame_<n>.png`` in it, or the first frame cannot be decoded.
+    """
+
+    def __init__(self, folder: str | os.PathLike[str], *, fps: float) -> None:
+        from openh_kin.errors import DatasetNotFoundError
+
+        self.path = Path(folder)
+        self.fps = check_fps(fps, f"ImageSequenceReader({self.path})")
+        self.from_timestamp_s = 0.0
+        self.to_timestamp_s = None
+        self.tolerance_s = 0.5 / self.fps
+        self.threads = 1
+        self.codec = "png"
+        if not self.path.is_dir():
+            raise DatasetNotFoundError(f"{self.path}: no image folder there")
+        numbers: dict[int, Path] = {}
+        try:
+            entries = list(self.path.iterdir())
+        except OSError as exc:
+            raise VideoError(f"{self.path}: cannot list the image folder ({exc})") from None
+        for p in entries:
+            stem = p.name
+            if stem.startswith("frame_") and stem.endswith(".png") and stem[6:-4].isdigit():
+                numbers[int(stem[6:-4])] = p
+        if not numbers:
+            raise VideoError(
+                f"{self.path}: no frame_<n>.png files in the image folder; the episode's video "
+                "is missing"
+            )
+        n = max(numbers) + 1
+        self._files: list[Path | None] = [numbers.get(i) for i in range(n)]
+        first = self._decode_png(next(p for p in self._files if p is not None), -1)
+        self.height, self.width = int(first.shape[0]), int(first.shape[1])
+
+    def _decode_png(self, path: Path, index: int) -> np.ndarray:
+        try:
+            with av.open(str(path)) as c:
+                frame = next(iter(c.decode(video=0)))
+                rgb = frame.to_ndarray(format="rgb24")
+        except (OSError, av.FFmpegError, StopIteration, ValueError) as exc:
+            where = f"episode frame {index} " if index >= 0 else ""
+            raise VideoError(f"{path}: {where}cannot be decoded as PNG ({exc})") from None
+        return np.ascontiguousarray(rgb, dtype=np.uint8)
+
+    def __len__(self) -> int:
+        """One past the highest frame number found."""
+        return len(self._files)
+
+    @property
+    def n_found(self) -> int:
+        """Frame files present."""
+        return sum(p is not None for p in self._files)
+
+    @property
+    def missing(self) -> tuple[int, ...]:
+        """Frame numbers below ``len`` without a file (sorted)."""
+        return tuple(i for i, p in enumerate(self._files) if p is None)
+
+    @property
+    def timestamps_s(self) -> np.ndarray:
+        """``(len,)`` float64 ``n / fps``, NaN where the file is missing."""
+        out = np.arange(len(self), dtype=np.float64) / self.fps
+        out[list(self.missing)] = np.nan
+        return out
+
+    def __repr__(self) -> str:
+        return (
+            f"ImageSequenceReader({str(self.path)!r}, fps={self.fps:g}, len={len(self)}, "
+            f"size={self.width}x{self.height})"
+        )
+
+    def read(self, indices: Sequence[int] | np.ndarray) -> np.ndarray:
+        """Frames by episode frame index, in the order asked: ``(N, H, W, 3)`` uint8 RGB.
+
+        Raises:
+            ArgumentError: an index out of range or not an integer (also a ``VideoError``).
+            VideoError: a frame file is missing, cannot be decoded or has another size.
+        """
+        idx = np.asarray(indices)
+        if idx.size == 0:
+            return np.empty((0, *self.shape), dtype=np.uint8)
+        if idx.ndim != 1 or idx.dtype.kind not in "iu":
+            raise VideoArgumentError(
+                f"{self.path}: indices must be a 1-D sequence of integers, got {idx.dtype} "
+                f"array of shape {idx.shape}"
+            )
+        bad = idx[(idx < 0) | (idx >= len(self))]
+        if bad.size:
+            raise VideoArgumentError(
+                f"{self.path}: episode frame index {int(bad[0])} is out of range; valid "
+                f"indices are 0..{len(self) - 1}"
+            )
+        out = np.empty((idx.size, *self.shape), dtype=np.uint8)
+        for k, i in enumerate(idx):
+            out[k] = self._frame(int(i))
+        return out
+
+    def _frame(self, i: int) -> np.ndarray:
+        p = self._files[i]
+        if p is None:
+            name = IMAGE_FRAME_PATTERN.format(frame_index=i)
+            raise VideoError(
+                f"{self.path}: episode frame {i} has no file {name}"
+                f" ({self.n_found} of {len(self)} frames present; missing: "
+                f"{index_runs(self.missing)}); frames are not silently skipped"
+            )
+        rgb = self._decode_png(p, i)
+        if rgb.shape != self.shape:
+            raise VideoError(
+                f"{p}: episode frame {i} is {rgb.shape[1]}x{rgb.shape[0]}, the folder's first "
+                f"frame {self.width}x{self.height}; all frames must have one size"
+            )
+        return rgb
+
+    def __iter__(self) -> Iterator[np.ndarray]:
+        """Frames 0, 1, ..., ``len - 1`` (raises at the first missing or bad file)."""
+        for i in range(len(self)):
+            yield self._frame(i)
+
+    def close(self) -> None:
+        """Nothing to release (each PNG is opened and closed when read)."""
+
+    def __enter__(self) -> ImageSequenceReader:
+        return self
+
+    def __getstate__(self) -> dict[str, Any]:
+        return dict(self.__dict__)
