@@ -148,6 +148,8 @@ def run(args: argparse.Namespace) -> int:
         quat_order=args.quat_order,
         arm_map=args.arm_map,
     )
+    from openh_kin.io.inspect import plural
+
     bad = [s for s in summaries if "error" in s]
     good = [s for s in summaries if "error" not in s]
     if args.json:
@@ -162,7 +164,8 @@ def run(args: argparse.Namespace) -> int:
             rej = sum(len(s["rejected"]) for s in good)
             tail = f", {len(bad)} unreadable" if bad else ""
             print(
-                f"\n{len(summaries)} leaves, {eps} episodes, {frames} frames, {rej} rejected{tail}"
+                f"\n{plural(len(summaries), 'leaf', 'leaves')}, {plural(eps, 'episode')}, "
+                f"{plural(frames, 'frame')}, {rej} rejected{tail}"
             )
         sys.stdout.flush()
     if bad:

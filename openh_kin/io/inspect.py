@@ -299,6 +299,20 @@ def _duration(seconds: float) -> str:
     return f"{h}h{m:02d}m{sec:02d}s" if h else f"{m}m{sec:02d}s"
 
 
+def plural(n: int, word: str, many: str | None = None) -> str:
+    """``"1 episode"``, ``"2 episodes"`` (``many`` for irregular plurals)."""
+    return f"{n} {word if n == 1 else (many or word + 's')}"
+
+
+ARM_SOURCES: dict[str, str] = {
+    "names": "located from the feature names in info.json",
+    "modality.json": "located from the slices in meta/modality.json",
+    "layout": "a known layout whose quaternion order was given (--quat-order)",
+    "override": "given by an arm map (--arm-map)",
+}
+"""What the ``(source)`` marker of the ``arms`` lines means, per :attr:`ArmMap.source`."""
+
+
 def format_summary(s: Mapping[str, Any]) -> str:
     """The text block ``openh-kin inspect`` prints for one leaf summary.
 
@@ -313,7 +327,7 @@ def format_summary(s: Mapping[str, Any]) -> str:
     fps_text = f"{int(fps)}" if float(fps).is_integer() else f"{fps:g}"
     lines.append(
         f"  episodes  {s['episodes']} (declared {s['declared_episodes']}; table "
-        f"{s['episode_table']}), {s['frames']} frames, {fps_text} fps, "
+        f"{s['episode_table']}), {plural(s['frames'], 'frame')}, {fps_text} fps, "
         f"{_duration(s['duration_s'])}"
     )
     cams = s["cameras"]
@@ -322,7 +336,8 @@ def format_summary(s: Mapping[str, Any]) -> str:
             head = "  cameras   " if i == 0 else "            "
             lines.append(
                 f"{head}{key}: {c['codec'] or '?'} {c['width']}x{c['height']} "
-                f"{c['pix_fmt'] or ''}, {c['files_present']}/{s['episodes']} episodes with a file"
+                f"{c['pix_fmt'] or ''}, {c['files_present']}/{plural(s['episodes'], 'episode')} "
+                "with a file"
             )
     else:
         lines.append("  cameras   none")
@@ -330,21 +345,25 @@ def format_summary(s: Mapping[str, Any]) -> str:
     if "error" in arms:
         lines.append(f"  arms      NOT FOUND: {arms['error']}")
     else:
+        marker = f"({arms['source']}) "
         for i, (arm, text) in enumerate(arms["fields"].items()):
-            head = (
-                f"  arms      ({arms['source']}) " if i == 0 else " " * (13 + len(arms["source"]))
-            )
+            head = "  arms      " + (marker if i == 0 else " " * len(marker))
             lines.append(f"{head}{arm}: {text}")
+        meaning = ARM_SOURCES.get(str(arms["source"]), "where the arm fields were found")
+        lines.append(f"            {marker.strip()}: {meaning}")
     if s["gaps"] is None:
         lines.append("  gaps      not read (--metadata-only)")
     else:
         g = s["gaps"]
-        lines.append(f"  gaps      {g['total']} gaps in {g['episodes_with_gaps']} episodes")
+        lines.append(
+            f"  gaps      {plural(g['total'], 'gap')} in "
+            f"{plural(g['episodes_with_gaps'], 'episode')}"
+        )
     reps = s["repairs"]  # counts are in each kind's own unit (rows, columns, quaternions)
     if reps:
         per_ep = s.get("repaired_episodes", {})
         parts = [
-            f"{k}: {v}" + (f" in {per_ep[k]} episodes" if k in per_ep else " (leaf)")
+            f"{k}: {v}" + (f" in {plural(per_ep[k], 'episode')}" if k in per_ep else " (leaf)")
             for k, v in sorted(reps.items())
         ]
         lines.append("  repairs   " + "; ".join(parts))
@@ -367,7 +386,7 @@ def format_summary(s: Mapping[str, Any]) -> str:
             by_flag.setdefault(f, []).append(int(idx))
     lines.append(f"  flagged   {len(flagged)}" + (":" if flagged else ""))
     for f, idxs in sorted(by_flag.items()):
-        lines.append(f"    {f}: {len(idxs)} episodes ({index_runs(idxs)})")
+        lines.append(f"    {f}: {plural(len(idxs), 'episode')} ({index_runs(idxs)})")
     if "video_mismatches" in s:
         vm = s["video_mismatches"]
         if not cams:
@@ -383,7 +402,10 @@ def format_summary(s: Mapping[str, Any]) -> str:
                 )
         else:
             n = sum(len(v) for v in vm.values())
-            lines.append(f"  videos    {n} frame-count mismatches in {len(vm)} episodes:")
+            lines.append(
+                f"  videos    {plural(n, 'frame-count mismatch', 'frame-count mismatches')} in "
+                f"{plural(len(vm), 'episode')}:"
+            )
             for idx, cams_bad in list(vm.items())[:10]:
                 for cam, d in cams_bad.items():
                     if d.get("unreadable") or d["video_frames"] == -1:

@@ -34,6 +34,12 @@ def test_text_output(make_leaf, capsys):
     assert "cameras   none" in out
     assert "psm1: position observation.state[0:3], quaternion observation.state[3:7] (xyzw)" in out
     assert "gaps      3 gaps in 2 episodes" in out
+    # the arm lines start in one column, and a legend line explains the (names) marker
+    arm_lines = [ln for ln in lines if "psm1: position" in ln or "psm2: position" in ln]
+    assert len(arm_lines) == 2
+    assert arm_lines[0].startswith("  arms      (names) psm1: ")
+    assert arm_lines[0].index("psm1:") == arm_lines[1].index("psm2:")
+    assert "            (names): located from the feature names in info.json" in out
     assert "repairs   none" in out
     assert "rejected  1:" in out
     assert "episode 3: data file missing" in out
@@ -57,7 +63,7 @@ def test_json_output_and_repairs(make_leaf, capsys):
     assert leaf["rejected"] == {}
     rc, out, _ = run(capsys, built.path)
     assert "fps_non_integer: 1 (leaf)" in out
-    assert f"missing_video:{built.camera}: 1 episodes (1)" in out
+    assert f"missing_video:{built.camera}: 1 episode (1)" in out
 
 
 def test_check_videos_and_many_leaves(make_leaf, capsys):
@@ -76,7 +82,7 @@ def test_check_videos_and_many_leaves(make_leaf, capsys):
     )
     rc, out, _ = run(capsys, a.path.parent, "--check-videos")
     assert rc == 0
-    assert "videos    1 frame-count mismatches in 1 episodes:" in out
+    assert "videos    1 frame-count mismatch in 1 episode:" in out
     assert f"episode 1 {cam}: 29 frames, 30 rows" in out
     assert "videos    no camera to check" in out  # leaf b
     assert out.rstrip().endswith("2 leaves, 3 episodes, 78 frames, 0 rejected")
@@ -299,3 +305,18 @@ def test_old_private_modules_are_deprecated_shims():
     )
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "ok"
+
+
+def test_plurals() -> None:
+    from openh_kin.io.inspect import plural
+
+    assert [plural(n, "episode") for n in (0, 1, 2)] == ["0 episodes", "1 episode", "2 episodes"]
+    assert plural(1, "leaf", "leaves") == "1 leaf" and plural(3, "leaf", "leaves") == "3 leaves"
+
+
+def test_singular_counts_in_the_text(make_leaf, capsys):
+    built = make_leaf(n_episodes=1, gaps={0: (10,)}, name="one")
+    rc, out, err = run(capsys, built.path)
+    assert rc == 0, err
+    assert "gaps      1 gap in 1 episode" in out
+    assert "1 episodes" not in out and "1 gaps" not in out
