@@ -31,6 +31,17 @@ The same arguments give byte-identical parquet, HDF5 and manifest files. See doc
 """
 
 
+QUIRK_NAMES = (
+    "float32_epoch",
+    "singleton_lists",
+    "missing_video",
+    "stale_splits",
+    "missing_episodes_jsonl",
+    "missing_video_batch",
+)
+"""The built-in quirks (``openh_kin.synth.QUIRKS``; kept here so ``--help`` imports nothing)."""
+
+
 def _resolution(text: str) -> tuple[int, int]:
     try:
         w, h = (int(v) for v in text.lower().split("x"))
@@ -66,7 +77,7 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
         epilog=EPILOG,
         formatter_class=Formatter,
     )
-    what = p.add_argument_group("what to write")
+    what = p.add_argument_group("what to synthesise")
     what.add_argument(
         "--cohort", required=True, choices=("main", "cao", "hamlyn"), help="cohort to synthesise"
     )
@@ -74,6 +85,7 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     size.add_argument(
         "--episodes",
         type=int,
+        metavar="N",
         help="total episodes, spread over the cohort's leaves like the paper's counts",
     )
     size.add_argument(
@@ -81,16 +93,20 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
         choices=("paper",),
         help="the paper's episode counts (930 main, 783 CAO, 1,019 Hamlyn)",
     )
-    what.add_argument("--out", required=True, help="output Open-H root")
-    what.add_argument("--seed", type=int, default=0, help="cohort seed")
+    what.add_argument("--seed", type=int, default=0, metavar="N", help="cohort seed")
     fmt = p.add_argument_group("format")
     fmt.add_argument(
-        "--resolution", type=_resolution, default=(320, 180), help="video WIDTHxHEIGHT"
+        "--resolution",
+        type=_resolution,
+        default="320x180",
+        metavar="WxH",
+        help="video width and height",
     )
     fmt.add_argument(
         "--fps",
         type=float,
         default=None,
+        metavar="HZ",
         help="frame rate of every leaf (default: 30, Hamlyn tissue_lifting 15)",
     )
     fmt.add_argument("--version", choices=("v2.1", "v3.0"), default="v2.1", help="LeRobot format")
@@ -112,8 +128,9 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
         "--gap-share",
         type=float,
         default=0.2,
-        help="share of episodes with recording gaps (use 0 for leaves meant for lerobot, which "
-        "cannot serve episodes with timestamp gaps)",
+        metavar="SHARE",
+        help="share of episodes with recording gaps, 0 to 1 (use 0 for leaves meant for "
+        "lerobot, which cannot serve episodes with timestamp gaps)",
     )
     real.add_argument(
         "--gap-frames",
@@ -142,62 +159,47 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
         "--quirks",
         type=_quirks,
         default=(),
-        help="comma-separated defects to inject: float32_epoch, singleton_lists, "
-        "missing_video, stale_splits, missing_episodes_jsonl",
+        metavar="NAMES",
+        help="comma-separated defects to inject: " + ", ".join(QUIRK_NAMES),
     )
+    out = p.add_argument_group("output")
+    out.add_argument("--out", required=True, metavar="DIR", help="output Open-H root")
+    add_force(out)  # type: ignore[arg-type]
     run_g = p.add_argument_group("running")
     run_g.add_argument(
-        "--workers", type=int, default=1, help="processes rendering and encoding episodes"
+        "--workers", type=int, default=1, metavar="N", help="processes rendering and encoding"
     )
-    run_g.add_argument("--quiet", action="store_true", help="no progress bar or summary")
-    add_force(run_g)  # type: ignore[arg-type]
+    run_g.add_argument(
+        "--quiet", action="store_true", help="no progress (bar or log lines) and no summary"
+    )
     p.set_defaults(func=run)
     return p
 
 
 def run(args: argparse.Namespace) -> int:
     """Run ``openh-kin synth``; returns the exit status."""
-    from tqdm import tqdm
-
     from openh_kin.synth import make_cohort
-    from openh_kin.synth.presets import cohort_preset
 
-    preset = cohort_preset(args.cohort)
-    total = preset.paper_episodes if args.scale else int(args.episodes)
-    bar = tqdm(
-        total=total,
-        desc=f"synth {args.cohort}",
-        unit="ep",
-        disable=args.quiet or not sys.stderr.isatty(),
-        leave=False,
+    manifest = make_cohort(
+        args.out,
+        args.cohort,
+        episodes=args.episodes,
+        scale=args.scale,
+        seed=args.seed,
+        resolution=args.resolution,
+        fps=args.fps,
+        version=args.version,
+        codec=args.codec,
+        gap_share=args.gap_share,
+        gap_frames=tuple(args.gap_frames),
+        gap_encoding=args.gap_encoding,
+        offset_range=tuple(args.offset_range),
+        quirks=args.quirks,
+        episode_frames=tuple(args.episode_frames) if args.episode_frames else None,
+        workers=args.workers,
+        force=args.force,
+        progress=not args.quiet,
     )
-
-    def tick(_key: str) -> None:
-        bar.update(1)
-
-    try:
-        manifest = make_cohort(
-            args.out,
-            args.cohort,
-            episodes=args.episodes,
-            scale=args.scale,
-            seed=args.seed,
-            resolution=args.resolution,
-            fps=args.fps,
-            version=args.version,
-            codec=args.codec,
-            gap_share=args.gap_share,
-            gap_frames=tuple(args.gap_frames),
-            gap_encoding=args.gap_encoding,
-            offset_range=tuple(args.offset_range),
-            quirks=args.quirks,
-            episode_frames=tuple(args.episode_frames) if args.episode_frames else None,
-            workers=args.workers,
-            force=args.force,
-            on_episode=tick,
-        )
-    finally:
-        bar.close()
     if not args.quiet:
         tot = manifest.data["totals"]
         print(

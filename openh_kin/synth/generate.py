@@ -56,6 +56,7 @@ from openh_kin.synth.kinematics import (
     simulate_arm,
 )
 from openh_kin.synth.presets import CohortPreset, LeafPreset, cohort_preset
+from openh_kin.synth.progress import CohortProgress, ProgressArg
 from openh_kin.synth.quirks import apply_quirks, check_quirks, quirk_names
 from openh_kin.synth.render import ArmPose, Renderer
 
@@ -724,13 +725,16 @@ def make_cohort(
     gap_encoding: str = "timestamp",
     force: bool = False,
     on_episode: Callable[[str], None] | None = None,
+    progress: ProgressArg = None,
 ) -> Manifest:
     """Write a synthetic cohort under ``out`` (an Open-H root) and return its manifest.
 
     Leaves go to their registry paths (``out/Surgical/jhu/lcsr/arcade/cholecystectomy``, ...),
     each with ``synth/ground_truth.h5``; the manifest goes to
     ``out/synth/<cohort>.manifest.json``. Parameters are those of :class:`SynthConfig`;
-    ``on_episode`` is called with each episode key once it is written (progress bars).
+    ``on_episode`` is called with each episode key once it is written. ``progress=True`` shows
+    a bar on stderr when it is a terminal, else a log line at every tenth of the cohort; a
+    callable is called as ``fn(done, total, key)`` (:mod:`openh_kin.synth.progress`).
 
     Raises:
         FormatError: an invalid parameter (the message names it).
@@ -775,6 +779,7 @@ def make_cohort(
     width, height = config.resolution
     margin = max(16, max(abs(v) for v in config.offset_range) + 4)
     leaf_records: list[dict[str, Any]] = []
+    tracker = CohortProgress(progress, sum(counts), f"synth {cohort}")
     for (path, camera_key, lp), n_eps in zip(preset.leaves, counts, strict=True):
         leaf_fps = float(config.fps if config.fps is not None else lp.fps)
         camera = PinholeCamera.from_fov(width, height, lp.hfov_deg)
@@ -836,9 +841,11 @@ def make_cohort(
                     records.append(_episode_record(res, leaf_fps))
                     if on_episode is not None:
                         on_episode(res.episode.key)
+                    tracker(res.episode.key)
             gtw.close()
         except BaseException:
             gtw.abort()
+            tracker.close()
             raise
         gt_file = _gt_path(leaf_dir)
         gt_file.parent.mkdir(parents=True, exist_ok=True)
@@ -859,6 +866,7 @@ def make_cohort(
                 "episodes": records,
             }
         )
+    tracker.close()
     quirk_records = apply_quirks(root, leaf_records, quirks=config.quirks, seed=config.seed)
     for lr in leaf_records:
         write_dataset_card(

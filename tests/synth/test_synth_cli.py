@@ -30,6 +30,41 @@ def test_help_lists_examples(capsys: pytest.CaptureFixture[str]) -> None:
     assert "--scale" in text and "--quirks" in text and "manifest" in text
 
 
+def test_help_wording(capsys: pytest.CaptureFixture[str]) -> None:
+    from openh_kin.synth import QUIRKS
+
+    with pytest.raises(SystemExit):
+        _main(["synth", "--help"])
+    text = capsys.readouterr().out
+    assert "(default: 320x180)" in text  # in the form --resolution accepts
+    assert "(default: 0.2)" in text and "(default: 2 15)" in text and "(default: -10 10)" in text
+    assert "GAP_SHARE" not in text and "WORKERS" not in text  # short numeric metavars
+    # input options (what, format, realism) before output options
+    groups = [text.index(g) for g in ("what to synthesise:", "format:", "Open-H realism:",
+                                      "output:", "running:")]  # fmt: skip
+    assert groups == sorted(groups)
+    assert text.index("--cohort {") < text.index("--gap-share") < text.index("--out DIR")
+    assert text.index("--out DIR") < text.index("--force")
+    assert synth_cli.QUIRK_NAMES == QUIRKS  # every quirk is listed
+    assert ", ".join(QUIRKS) in " ".join(text.split())
+
+
+def test_progress_lines_when_stderr_is_not_a_terminal(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = ["synth", "--cohort", "cao", "--episodes", "3", "--out", str(tmp_path),
+            "--resolution", "64x36", "--episode-frames", "12", "16", "--codec", "mpeg4"]  # fmt: skip
+    assert _main(argv) == 0
+    err = capsys.readouterr().err.splitlines()
+    assert [ln.split(",")[0] for ln in err] == [
+        "synth cao: 1/3 episodes (33%)",
+        "synth cao: 2/3 episodes (66%)",
+        "synth cao: 3/3 episodes (100%)",
+    ]
+    assert _main([*argv, "--force", "--quiet"]) == 0
+    assert capsys.readouterr().err == ""
+
+
 def test_cli_writes_a_cohort_and_refuses_to_overwrite(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
