@@ -34,6 +34,10 @@ _LAZY = {
     "get_cohort": "openh_kin.cohorts",
     "load_splits": "openh_kin.splits",
     "make_splits": "openh_kin.splits",
+    "Prediction": "openh_kin.predictions",
+    "read_predictions": "openh_kin.predictions",
+    "write_predictions": "openh_kin.predictions",
+    "evaluate_fold": "openh_kin.evaluate",
 }
 """Public names imported on first use, so ``import openh_kin`` stays fast and torch-free."""
 

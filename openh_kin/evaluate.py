@@ -1,293 +1,120 @@
 """Evaluate reconstructions against recorded states: the paper's Tables 2 and 5, tidy results.
 
-This is the library behind ``openh-kin evaluate``. It takes reference trajectories (recorded
-states, e.g. :meth:`~openh_kin.metrics.Trajectory.from_episode`) and, per method, predicted
-states on the same frames; it computes every state metric and motion indicator of
-:mod:`openh_kin.metrics` and, given a trained :class:`~openh_kin.segmentation.MotionSegmenter`,
-the motion-segmentation scores; and it renders them as a tidy per-episode table (CSV) and as
-Markdown in the layout of the paper's Tables 2 (``tab:main``) and 5 (``tab:downstream``), with
-per-group results (``n=``) and the worst group.
+This is the library behind ``openh-kin evaluate``. :func:`evaluate` takes reference
+trajectories (recorded states, :meth:`~openh_kin.trajectory.Trajectory.from_episode`) and, per
+method, predicted states on the same frames; it computes every state metric and motion
+indicator of :mod:`openh_kin.metrics` and, given a trained
+:class:`~openh_kin.models.mstcn.MotionSegmenter`, the motion-segmentation scores, into an
+:class:`EvaluationReport` (per method, per episode, per group with ``n=`` and the worst group).
+:func:`evaluate_fold` does the whole ``openh-kin evaluate`` job for one fold of a splits file:
+episode selection, manifest restriction, reading references and predictions files, thresholds
+and classifier from the fold's training episodes.
 
-Predictions file (HDF5, schema ``openh_kin.predictions`` version 1), one per method:
-
-* root attributes: ``schema``, ``schema_version``, ``method`` (display name),
-  ``openh_kin_version``, ``arms = "psm1,psm2"``, ``quaternion_order = "xyzw"``;
-* group ``episodes/<i>`` (``i`` = ``000000``, ``000001``, ... in key order) per episode, with
-  attribute ``key`` (the episode key) and datasets ``timestamp_s (T,)`` seconds,
-  ``position_m (A, T, 3)`` metres, ``quat_xyzw (A, T, 4)`` and ``jaw_rad (A, T)`` radians,
-  arms in ``ARMS`` order. ``NaN`` marks a frame the method did not predict; where the
-  reference is usable that is an error unless ``allow_missing`` (see :func:`evaluate`).
-
-Predictions use the reference's frames: the same ``T`` and timestamps (checked, within
-``time_tol_s``); the reference's intervals apply to both.
+Related modules: :mod:`openh_kin.predictions` (the HDF5 predictions file),
+:mod:`openh_kin.report` (Markdown and CSV), :mod:`openh_kin.plots` (Fig. 4). Their public names
+are re-exported here. Importing this module does not import torch (only training or loading a
+classifier does).
 """
 
 from __future__ import annotations
 
-import csv
-import io
+import functools
 import math
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from openh_kin.episode import ARMS
-from openh_kin.errors import DatasetNotFoundError, FormatError
+from openh_kin.episode import ARMS, Episode, Intervals
+from openh_kin.errors import ArgumentError, FormatError, SplitError
+from openh_kin.files import Schema, check_output, hash_file, validate_model
 from openh_kin.metrics import (
     CALIBRATION_S,
+    DEFAULT_HYSTERESIS_RAD,
+    IGNORE,
     LDJ_MIN_FRAMES,
     MotionErrors,
+    SegmentationScores,
     StateErrors,
-    Trajectory,
-    calibration_masks,
+    check_no_missing_predictions,
+    f1_at_overlaps,
+    jaw_threshold_from_trajectories,
     motion_errors,
+    segmentation_scores,
     state_errors,
+    temporal_map,
+    trajectory_classes,
 )
+from openh_kin.plots import plot_paired_errors, plot_trajectory
+from openh_kin.predictions import (
+    PREDICTIONS,
+    PREDICTIONS_SCHEMA,
+    PREDICTIONS_SCHEMA_VERSION,
+    Prediction,
+    align_predictions,
+    read_predictions,
+    write_predictions,
+)
+from openh_kin.report import (
+    DOWNSTREAM_COLUMNS,
+    STATE_COLUMNS,
+    render_markdown,
+    write_summary_csv,
+    write_tidy_csv,
+)
+from openh_kin.trajectory import Trajectory
+
+if TYPE_CHECKING:
+    from openh_kin.cohorts import Cohort, EpisodeManifest
+    from openh_kin.models.mstcn import MotionSegmenter, MSTCNConfig
+    from openh_kin.splits import Splits
 
 __all__ = [
+    "DOWNSTREAM_COLUMNS",
+    "EVALUATION",
+    "EVALUATION_SCHEMA",
+    "OUTPUT_FILES",
+    "PREDICTIONS",
     "PREDICTIONS_SCHEMA",
+    "STATE_COLUMNS",
     "EvaluationReport",
+    "FoldEvaluation",
     "MethodResult",
     "Prediction",
     "align_predictions",
     "evaluate",
+    "evaluate_fold",
     "plot_paired_errors",
     "plot_trajectory",
     "read_predictions",
+    "read_summary",
     "render_markdown",
     "restrict_trajectory",
+    "retained_rows",
     "write_predictions",
+    "write_summary_csv",
+    "write_tidy_csv",
 ]
 
-PREDICTIONS_SCHEMA = "openh_kin.predictions"
-PREDICTIONS_SCHEMA_VERSION = 1
-EVALUATION_SCHEMA = "openh_kin.evaluation"
-EVALUATION_SCHEMA_VERSION = 1
+EVALUATION = Schema("openh_kin.evaluation", 1)
+"""Schema of ``summary.json`` (:meth:`FoldEvaluation.write`, :func:`read_summary`)."""
+EVALUATION_SCHEMA = EVALUATION.id
+EVALUATION_SCHEMA_VERSION = EVALUATION.version
+
+OUTPUT_FILES: tuple[str, ...] = ("tables.md", "episodes.csv", "summary.csv", "summary.json")
+"""What :meth:`FoldEvaluation.write` puts in its output folder."""
 
 FloatArray = NDArray[np.float64]
-
-STATE_COLUMNS: tuple[tuple[str, str, str, int], ...] = (
-    ("rigid_cm", "Rigid", "cm", 4),
-    ("calibrated_cm", "Calibrated", "cm", 4),
-    ("orientation_deg", "Orientation", "deg", 2),
-    ("jaw_deg", "Jaw", "deg", 2),
-    ("path_cm", "Path", "cm", 4),
-)
-"""Table 2 columns: metric name, header, unit, decimals."""
-
-DOWNSTREAM_COLUMNS: tuple[tuple[str, str, str, int], ...] = (
-    ("speed_cm_s", "Mean speed", "cm/s", 4),
-    ("ldj", "LDJ", "", 3),
-    ("closures", "Closures", "count", 4),
-    ("map", "mAP", "%", 2),
-)
-"""Table 5 columns; ``map`` is higher-is-better, the rest are errors."""
+BoolArray = NDArray[np.bool_]
+_ = PREDICTIONS_SCHEMA_VERSION  # re-exported for callers of the old module
 
 
 # ---------------------------------------------------------------------------------------------
-# predictions files
-# ---------------------------------------------------------------------------------------------
-@dataclass(frozen=True, eq=False)
-class Prediction:
-    """One method's predicted states of one episode (see the module docstring for shapes)."""
-
-    key: str
-    timestamp_s: FloatArray
-    position_m: FloatArray
-    quat_xyzw: FloatArray
-    jaw_rad: FloatArray
-
-    def __post_init__(self) -> None:
-        ts = np.asarray(self.timestamp_s, dtype=np.float64)
-        t = ts.shape[0]
-        a = len(ARMS)
-        p = np.asarray(self.position_m, dtype=np.float64)
-        q = np.asarray(self.quat_xyzw, dtype=np.float64)
-        j = np.asarray(self.jaw_rad, dtype=np.float64)
-        if ts.ndim != 1 or p.shape != (a, t, 3) or q.shape != (a, t, 4) or j.shape != (a, t):
-            raise FormatError(
-                f"prediction {self.key}: expected timestamp (T,), position (2,T,3), quat "
-                f"(2,T,4), jaw (2,T); got {ts.shape}, {p.shape}, {q.shape}, {j.shape}"
-            )
-        for name, v in (("timestamp_s", ts), ("position_m", p), ("quat_xyzw", q), ("jaw_rad", j)):
-            object.__setattr__(self, name, v)
-
-    @classmethod
-    def from_trajectory(cls, tr: Trajectory) -> Prediction:
-        """The states of a :class:`~openh_kin.metrics.Trajectory` (invalid frames as NaN)."""
-        v = tr.valid
-        return cls(
-            tr.key,
-            tr.timestamp_s,
-            np.where(v[..., None], tr.position_m, np.nan),
-            np.where(v[..., None], tr.quat_xyzw, np.nan),
-            np.where(v, tr.jaw_rad, np.nan),
-        )
-
-
-def write_predictions(
-    path: str | os.PathLike[str],
-    predictions: Sequence[Prediction] | Mapping[str, Prediction],
-    *,
-    method: str,
-    force: bool = False,
-) -> Path:
-    """Write one method's predictions to an HDF5 file (atomic; ``force`` to overwrite).
-
-    Raises:
-        OutputExistsError: ``path`` exists and ``force`` is false.
-        FormatError: Two predictions share a key.
-    """
-    import h5py
-
-    from openh_kin.files import atomic_path, package_version
-
-    preds = list(predictions.values()) if isinstance(predictions, Mapping) else list(predictions)
-    keys = [p.key for p in preds]
-    if len(set(keys)) != len(keys):
-        raise FormatError(f"{path}: duplicate episode keys in predictions")
-    with atomic_path(path, force=force) as tmp, h5py.File(tmp, "w") as f:
-        f.attrs["schema"] = PREDICTIONS_SCHEMA
-        f.attrs["schema_version"] = PREDICTIONS_SCHEMA_VERSION
-        f.attrs["method"] = method
-        f.attrs["openh_kin_version"] = package_version()
-        f.attrs["arms"] = ",".join(ARMS)
-        f.attrs["quaternion_order"] = "xyzw"
-        eps = f.create_group("episodes")
-        for i, p in enumerate(sorted(preds, key=lambda x: x.key)):
-            g = eps.create_group(f"{i:06d}")
-            g.attrs["key"] = p.key
-            g.create_dataset("timestamp_s", data=p.timestamp_s)
-            g.create_dataset("position_m", data=p.position_m)
-            g.create_dataset("quat_xyzw", data=p.quat_xyzw)
-            g.create_dataset("jaw_rad", data=p.jaw_rad)
-    return Path(path)
-
-
-def read_predictions(path: str | os.PathLike[str]) -> tuple[str, dict[str, Prediction]]:
-    """Read a predictions file: ``(method, {key: Prediction})``.
-
-    Raises:
-        DatasetNotFoundError: No such file.
-        FormatError: Not a predictions file, a newer schema, or a malformed episode.
-    """
-    import h5py
-
-    p = Path(path)
-    if not p.is_file():
-        raise DatasetNotFoundError(f"predictions file {p} does not exist")
-    try:
-        f = h5py.File(p, "r")
-    except OSError as exc:
-        raise FormatError(f"{p} is not an HDF5 predictions file: {exc}") from exc
-    with f:
-        if f.attrs.get("schema") != PREDICTIONS_SCHEMA:
-            raise FormatError(
-                f"{p}: schema is {f.attrs.get('schema')!r}, expected {PREDICTIONS_SCHEMA!r}"
-            )
-        ver = int(f.attrs.get("schema_version", -1))
-        if not 1 <= ver <= PREDICTIONS_SCHEMA_VERSION:
-            raise FormatError(
-                f"{p}: schema_version {ver} is not supported (this openh-kin reads up to "
-                f"{PREDICTIONS_SCHEMA_VERSION}); upgrade openh-kin"
-            )
-        if str(f.attrs.get("quaternion_order", "xyzw")) != "xyzw":
-            raise FormatError(f"{p}: quaternion_order must be 'xyzw'")
-        method = str(f.attrs.get("method", p.stem))
-        out: dict[str, Prediction] = {}
-        for name in sorted(f.get("episodes", {})):
-            g = f["episodes"][name]
-            key = str(g.attrs.get("key", name))
-            try:
-                out[key] = Prediction(
-                    key,
-                    g["timestamp_s"][()],
-                    g["position_m"][()],
-                    g["quat_xyzw"][()],
-                    g["jaw_rad"][()],
-                )
-            except KeyError as exc:
-                raise FormatError(f"{p}: episode {key} lacks dataset {exc}") from exc
-        return method, out
-
-
-def restrict_trajectory(tr: Trajectory, keep: NDArray[np.bool_]) -> Trajectory:
-    """The frames of ``tr`` where ``keep (T,)`` is true; dropped frames open gaps."""
-    from openh_kin.episode import Intervals
-
-    k = np.asarray(keep, dtype=bool)
-    if k.shape != (tr.n_frames,):
-        raise FormatError(f"{tr.key}: keep mask {k.shape}, expected ({tr.n_frames},)")
-    iv = Intervals(tr.interval_id).select(k)
-    return Trajectory(
-        tr.key,
-        tr.timestamp_s[k],
-        tr.position_m[:, k],
-        tr.quat_xyzw[:, k],
-        tr.jaw_rad[:, k],
-        iv.interval_id,
-        tr.valid[:, k],
-    )
-
-
-def align_predictions(
-    predictions: Mapping[str, Prediction],
-    references: Sequence[Trajectory],
-    *,
-    time_tol_s: float = 1e-4,
-    full_frames: Mapping[str, NDArray[np.bool_]] | None = None,
-) -> list[Trajectory]:
-    """Predicted trajectories on the references' frames, in reference order.
-
-    Args:
-        predictions: ``{key: Prediction}`` of one method.
-        references: Reference trajectories.
-        time_tol_s: Largest accepted timestamp difference, seconds.
-        full_frames: Optional ``{key: keep (T_full,)}`` when references were restricted with
-            :func:`restrict_trajectory`: a prediction over all ``T_full`` frames is restricted
-            the same way.
-
-    Raises:
-        FormatError: A reference episode has no prediction, or frame counts or timestamps
-            differ (the message names the episode and the values).
-    """
-    missing = [r.key for r in references if r.key not in predictions]
-    if missing:
-        raise FormatError(
-            f"{len(missing)} of {len(references)} episodes have no prediction, e.g. "
-            f"{missing[:3]}; predict every test episode of the fold"
-        )
-    out = []
-    for r in references:
-        p = predictions[r.key]
-        ts, pos, q, j = p.timestamp_s, p.position_m, p.quat_xyzw, p.jaw_rad
-        keep = None if full_frames is None else full_frames.get(r.key)
-        if keep is not None and ts.shape[0] == keep.shape[0] and ts.shape[0] != r.n_frames:
-            ts, pos, q, j = ts[keep], pos[:, keep], q[:, keep], j[:, keep]
-        if ts.shape[0] != r.n_frames:
-            raise FormatError(
-                f"{r.key}: prediction has {ts.shape[0]} frames, the reference {r.n_frames}"
-            )
-        if r.n_frames:
-            dt = float(np.max(np.abs(ts - r.timestamp_s)))
-            if not dt <= time_tol_s:
-                i = int(np.argmax(np.abs(ts - r.timestamp_s)))
-                raise FormatError(
-                    f"{r.key}: prediction timestamp {ts[i]:.6f} s differs from the reference's "
-                    f"{r.timestamp_s[i]:.6f} s at frame {i} (tolerance {time_tol_s} s); "
-                    "predictions must use the reference timestamps"
-                )
-        out.append(Trajectory(r.key, r.timestamp_s, pos, q, j, r.interval_id))
-    return out
-
-
-# ---------------------------------------------------------------------------------------------
-# evaluation
+# results
 # ---------------------------------------------------------------------------------------------
 @dataclass
 class MethodResult:
@@ -296,7 +123,7 @@ class MethodResult:
     name: str
     state: StateErrors
     motion: MotionErrors
-    segmentation: Any = None  # SegmentationScores | None
+    segmentation: SegmentationScores | None = None
     episode_f1_25: FloatArray | None = None  # (E,) micro F1@25 over both arms, percent
     group_map: dict[str, float] = field(default_factory=dict)
 
@@ -355,7 +182,7 @@ class EvaluationReport:
     groups: tuple[str, ...]
     methods: dict[str, MethodResult]
     parameters: dict[str, Any]
-    classifier_ceiling: Any = None  # SegmentationScores on recorded test kinematics
+    classifier_ceiling: SegmentationScores | None = None  # on the recorded test kinematics
 
     def tidy_rows(self) -> list[dict[str, Any]]:
         """One row per (method, episode, arm, metric): the tidy table written as CSV.
@@ -499,7 +326,7 @@ def evaluate(
     methods: Mapping[str, Sequence[Trajectory]],
     jaw_threshold_rad: float,
     *,
-    segmenter: Any = None,
+    segmenter: MotionSegmenter | None = None,
     groups: Sequence[str] | None = None,
     hysteresis_rad: float | None = None,
     calibration_s: float = CALIBRATION_S,
@@ -524,7 +351,7 @@ def evaluate(
             (:func:`align_predictions`).
         jaw_threshold_rad: Training-derived closure threshold (use the segmenter's thresholds
             when there is one, so closures and classes share it).
-        segmenter: Optional trained :class:`~openh_kin.segmentation.MotionSegmenter`; without
+        segmenter: Optional trained :class:`~openh_kin.models.mstcn.MotionSegmenter`; without
             it, segmentation scores are not computed.
         groups: Optional ``(E,)`` group (setting, task or leaf) of each episode; default "all".
         hysteresis_rad: Closure hysteresis; default the segmenter's, else the metrics default.
@@ -542,8 +369,6 @@ def evaluate(
         FormatError: A method is missing frames and ``allow_missing`` is false (the message
             names the method and file, the episode, the arm and the frame count).
     """
-    from openh_kin.metrics import check_no_missing_predictions
-
     if not allow_missing:
         for name, preds in methods.items():
             src = (sources or {}).get(name)
@@ -553,9 +378,7 @@ def evaluate(
     keys = tuple(r.key for r in references)
     grp = tuple(groups) if groups is not None else tuple("all" for _ in keys)
     if len(grp) != len(keys):
-        raise FormatError(f"{len(grp)} groups for {len(keys)} episodes")
-    from openh_kin.metrics import DEFAULT_HYSTERESIS_RAD
-
+        raise ArgumentError(f"{len(grp)} groups for {len(keys)} episodes")
     hyst = hysteresis_rad
     if hyst is None:
         hyst = (
@@ -564,8 +387,6 @@ def evaluate(
     ref_labels = None
     ceiling = None
     if segmenter is not None:
-        from openh_kin.segmentation import segmentation_scores, trajectory_classes
-
         ref_labels = [trajectory_classes(r, segmenter.thresholds) for r in references]
         rec = segmenter.predict(list(references))
         rp, rr, riv = _seq_lists(rec, ref_labels, references)
@@ -584,8 +405,6 @@ def evaluate(
         )
         res = MethodResult(name, st, mo)
         if segmenter is not None and ref_labels is not None:
-            from openh_kin.segmentation import f1_at_overlaps, segmentation_scores, temporal_map
-
             # identical frames for every method: the reference's usable frames
             seg_in = [
                 Trajectory(
@@ -605,7 +424,7 @@ def evaluate(
             f1 = np.full(len(keys), np.nan)
             for i in range(len(keys)):
                 sl = slice(2 * i, 2 * i + 2)
-                if any(np.any(x != -1) for x in r[sl]):
+                if any(np.any(x != IGNORE) for x in r[sl]):
                     f1[i] = f1_at_overlaps(
                         [x[0] for x in p[sl]], r[sl], (0.25,), interval_ids=iv[sl]
                     )[0.25]
@@ -645,336 +464,457 @@ def _seq_lists(
 
 
 # ---------------------------------------------------------------------------------------------
-# rendering
+# references restricted to retained frames
 # ---------------------------------------------------------------------------------------------
-def _fmt(v: float, decimals: int) -> str:
-    return f"{v:.{decimals}f}" if math.isfinite(v) else "n/a"
+def restrict_trajectory(tr: Trajectory, keep: NDArray[np.bool_]) -> Trajectory:
+    """The frames of ``tr`` where ``keep (T,)`` is true; dropped frames open gaps.
 
-
-def _table(
-    report: EvaluationReport, columns: Sequence[tuple[str, str, str, int]], first: str
-) -> list[str]:
-    vals = {n: m.summary() for n, m in report.methods.items()}
-    # a value that covers less than the reference defines (missing predictions) is marked and
-    # never ranked, so a method cannot win a column by skipping frames
-    partial = {
-        n: {metric for metric, *_ in columns if m.incomplete(metric)}
-        for n, m in report.methods.items()
-    }
-    best: dict[str, float] = {}
-    for metric, *_ in columns:
-        finite = [
-            v[metric]
-            for n, v in vals.items()
-            if math.isfinite(v[metric]) and metric not in partial[n]
-        ]
-        if finite:
-            best[metric] = max(finite) if metric == "map" else min(finite)
-    head = [first] + [f"{h} {'↑' if m == 'map' else '↓'}" for m, h, _, _ in columns]
-    units = [""] + [u for _, _, u, _ in columns]
-    lines = [
-        "| " + " | ".join(head) + " |",
-        "| " + " | ".join(units) + " |",
-        "|" + "---|" + "---:|" * len(columns),
-    ]
-    for name, v in vals.items():
-        cells = [name]
-        for metric, _, _, dec in columns:
-            s = _fmt(v[metric], dec)
-            if metric in partial[name]:
-                s += " †"
-            elif (
-                metric in best
-                and math.isfinite(v[metric])
-                and round(v[metric], dec) == round(best[metric], dec)
-                and len(vals) > 1
-            ):
-                s = f"**{s}**"
-            cells.append(s)
-        lines.append("| " + " | ".join(cells) + " |")
-    return lines
-
-
-def render_markdown(report: EvaluationReport, *, title: str = "") -> str:
-    """Markdown: Table 2 (state reconstruction), Table 5 (downstream), groups and counts."""
-    n = len(report.keys)
-    out: list[str] = []
-    if title:
-        out += [f"# {title}", ""]
-    out += [f"## Instrument-state reconstruction ({n} episodes)", ""]
-    out += _table(report, STATE_COLUMNS, "Method")
-    out += [""]
-    has_seg = any(m.segmentation is not None for m in report.methods.values())
-    cols = DOWNSTREAM_COLUMNS if has_seg else DOWNSTREAM_COLUMNS[:3]
-    out += ["## Downstream analysis", ""]
-    out += _table(report, cols, "Reconstruction")
-    out += [""]
-    notes = []
-    for name, m in report.methods.items():
-        if m.state.n_excluded:
-            notes.append(
-                f"{name}: {m.state.n_excluded} of {n} episodes excluded from the state metrics "
-                "(empty calibration or scoring interval)."
-            )
-        rig = m.state.reference_defined["rigid_cm"]
-        short = int((m.state.reference_defined["calibrated_cm"] & ~rig).sum())
-        if short:
-            notes.append(
-                f"{name}: {short} episode arms have fewer than 3 scoring frames and are left out "
-                "of the rigid metric (degenerate Kabsch fit)."
-            )
-        for metric, header, *_ in (*STATE_COLUMNS, *DOWNSTREAM_COLUMNS[:3]):
-            if m.incomplete(metric):
-                c = m.coverage(metric)
-                notes.append(
-                    f"† {name}, {header}: scored on {c['n_scored']} of "
-                    f"{c['n_reference_defined']} reference-defined episodes "
-                    f"({c['n_prediction_undefined']} left out: prediction undefined); "
-                    f"{c['frames_missing']} reference frames excluded (prediction missing, "
-                    "--allow-missing). Not ranked."
-                )
-        rd = {k: int(v.sum()) for k, v in m.motion.reference_defined.items()}
-        pu = {k: int(v.sum()) for k, v in m.motion.prediction_undefined.items()}
-        notes.append(
-            f"{name}: LDJ over {rd['ldj']} reference-defined episodes"
-            + (f" ({pu['ldj']} undefined for this method, left out)" if pu["ldj"] else "")
-            + f"; path over {rd['path_cm']}, speed over {rd['speed_cm_s']}, closures over "
-            f"{rd['closures']}."
-        )
-    if report.classifier_ceiling is not None:
-        c = report.classifier_ceiling
-        notes.append(
-            f"The MS-TCN classifier on the recorded test kinematics: mAP {c.map:.2f}%, "
-            f"accuracy {c.accuracy:.2f}%, F1@25 {c.f1[0.25]:.2f}%, edit {c.edit:.2f}."
-        )
-    out += [f"- {s}" for s in notes] + [""]
-    if has_seg:
-        out += ["## Motion segmentation details", ""]
-        out += [
-            "| Reconstruction | mAP % | F1@10 | F1@25 | F1@50 | Edit | Acc. % |",
-            "|---|---:|---:|---:|---:|---:|---:|",
-        ]
-        for name, m in report.methods.items():
-            s = m.segmentation
-            if s is None:
-                continue
-            out.append(
-                f"| {name} | {s.map:.2f} | {s.f1[0.1]:.2f} | {s.f1[0.25]:.2f} | "
-                f"{s.f1[0.5]:.2f} | {s.edit:.2f} | {s.accuracy:.2f} |"
-            )
-        out += [""]
-    groups = sorted(set(report.groups))
-    if len(groups) > 1:
-        out += ["## Per group", ""]
-        metrics = [c for c in (*STATE_COLUMNS, *DOWNSTREAM_COLUMNS)]
-        for name in report.methods:
-            table = report.group_table(name)
-            out += [f"### {name}", ""]
-            shown = [c for c in metrics if any(c[0] in d for d in table.values())]
-            out.append(
-                "| Group | n | "
-                + " | ".join(f"{h} ({u})" if u else h for _, h, u, _ in shown)
-                + " |"
-            )
-            out.append("|---|---:|" + "---:|" * len(shown))
-            for g in groups:
-                d = table[g]
-                n_g = int(sum(1 for x in report.groups if x == g))
-                cells = [_fmt(d[m][0], dec) if m in d else "n/a" for m, _, _, dec in shown]
-                out.append(f"| {g} | {n_g} | " + " | ".join(cells) + " |")
-            worst = report.worst_group(name)
-            out.append(
-                "| **worst group** | | "
-                + " | ".join(
-                    f"{worst[m][0]}: {_fmt(worst[m][1], dec)}" if m in worst else "n/a"
-                    for m, _, _, dec in shown
-                )
-                + " |"
-            )
-            out.append("")
-    return "\n".join(out)
-
-
-def write_tidy_csv(
-    report: EvaluationReport, path: str | os.PathLike[str], *, force: bool = False
-) -> Path:
-    """Write :meth:`EvaluationReport.tidy_rows` as CSV (atomic)."""
-    from openh_kin.files import atomic_write_text
-
-    buf = io.StringIO()
-    w = csv.DictWriter(
-        buf,
-        fieldnames=["method", "episode", "group", "arm", "metric", "value"],
-        lineterminator="\n",
-    )
-    w.writeheader()
-    for row in report.tidy_rows():
-        row = dict(row)
-        row["value"] = "" if not math.isfinite(row["value"]) else repr(row["value"])
-        w.writerow(row)
-    return atomic_write_text(path, buf.getvalue(), force=force)
-
-
-def write_summary_csv(
-    report: EvaluationReport, path: str | os.PathLike[str], *, force: bool = False
-) -> Path:
-    """Write one row per method with every table value (atomic).
-
-    After the values: ``n_scored_<metric>`` (episodes scored) and ``frames_missing_<metric>``
-    (reference frames excluded for missing predictions) per error column.
+    Raises:
+        ArgumentError: ``keep`` is not a ``(T,)`` mask of ``tr``'s frames.
     """
-    from openh_kin.files import atomic_write_text
-
-    cols = [c[0] for c in (*STATE_COLUMNS, *DOWNSTREAM_COLUMNS)]
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    counted = [c for c in cols if c != "map"]
-    w.writerow(
-        [
-            "method",
-            "n_episodes",
-            *cols,
-            *(f"n_scored_{c}" for c in counted),
-            *(f"frames_missing_{c}" for c in counted),
-        ]
+    k = np.asarray(keep, dtype=bool)
+    if k.shape != (tr.n_frames,):
+        raise ArgumentError(f"{tr.key}: keep mask {k.shape}, expected ({tr.n_frames},)")
+    iv = Intervals(tr.interval_id).select(k)
+    return Trajectory(
+        tr.key,
+        tr.timestamp_s[k],
+        tr.position_m[:, k],
+        tr.quat_xyzw[:, k],
+        tr.jaw_rad[:, k],
+        iv.interval_id,
+        tr.valid[:, k],
     )
-    for name, m in report.methods.items():
-        s = m.summary()
-        w.writerow(
-            [
-                name,
-                len(report.keys),
-                *("" if not math.isfinite(s[c]) else repr(s[c]) for c in cols),
-                *(m.coverage(c)["n_scored"] for c in counted),
-                *(m.coverage(c)["frames_missing"] for c in counted),
-            ]
+
+
+def retained_rows(episode: Episode, intervals: Sequence[tuple[int, int]]) -> BoolArray:
+    """``(T,)`` rows of ``episode`` whose frame index lies in a retained interval.
+
+    An interval manifest (:func:`openh_kin.cohorts.load_manifest`) gives half-open
+    ``[start, stop)`` intervals in **frame indices** (``episode.frame_index``), not row
+    positions: after a recording gap the two differ (the frame index jumps over the dropped
+    frames, the rows do not).
+    """
+    fi = episode.frame_index
+    keep = np.zeros(fi.shape[0], dtype=bool)
+    for start, stop in intervals:
+        keep |= (fi >= start) & (fi < stop)
+    return keep
+
+
+# ---------------------------------------------------------------------------------------------
+# one fold of a splits file: what ``openh-kin evaluate`` runs
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class FoldEvaluation:
+    """Everything :func:`evaluate_fold` computed for one fold, ready to be written.
+
+    Attributes:
+        report: The per-method results.
+        cohort: Cohort name.
+        fold: The test fold.
+        references: Recorded test trajectories (restricted to retained frames).
+        methods: ``{method: trajectories aligned with references}``.
+        segmenter: The motion classifier used (trained or loaded), or ``None``.
+        trained_segmenter: Whether ``segmenter`` was trained here (else loaded or absent).
+        parameters: What ``summary.json`` records as parameters.
+        inputs: What ``summary.json`` records as inputs (paths and hashes).
+    """
+
+    report: EvaluationReport
+    cohort: str
+    fold: int
+    references: list[Trajectory]
+    methods: dict[str, list[Trajectory]]
+    segmenter: MotionSegmenter | None
+    trained_segmenter: bool
+    parameters: dict[str, Any]
+    inputs: dict[str, Any]
+
+    @property
+    def title(self) -> str:
+        """``"<cohort>, fold <k>"``, the title of the tables."""
+        return f"{self.cohort}, fold {self.fold}"
+
+    def markdown(self) -> str:
+        """The tables (:func:`~openh_kin.report.render_markdown`) under :attr:`title`."""
+        return render_markdown(self.report, title=self.title)
+
+    def write(self, out: str | os.PathLike[str], *, force: bool = False) -> dict[str, Path]:
+        """Write :data:`OUTPUT_FILES` into folder ``out`` (created); each file atomically.
+
+        ``tables.md`` (Markdown), ``episodes.csv`` (tidy), ``summary.csv`` (one row per method)
+        and ``summary.json`` (schema :data:`EVALUATION`, with :attr:`parameters` and
+        :attr:`inputs`). Nothing is written when one of them exists and ``force`` is false.
+
+        Raises:
+            OutputExistsError: An output exists and ``force`` is false.
+        """
+        from openh_kin.files import atomic_write_text
+
+        folder = Path(out)
+        paths = {name: check_output(folder / name, force) for name in OUTPUT_FILES}
+        folder.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(paths["tables.md"], self.markdown() + "\n", force=force)
+        write_tidy_csv(self.report, paths["episodes.csv"], force=force)
+        write_summary_csv(self.report, paths["summary.csv"], force=force)
+        EVALUATION.write_json(
+            paths["summary.json"],
+            self.report.to_dict(),
+            parameters=self.parameters,
+            inputs=self.inputs,
+            force=force,
         )
-    return atomic_write_text(path, buf.getvalue(), force=force)
+        return paths
+
+    def write_plots(
+        self,
+        folder: str | os.PathLike[str],
+        *,
+        baseline: str | None = None,
+        force: bool = False,
+    ) -> list[Path]:
+        """PNG plots (needs matplotlib): paired errors and the traces of one episode.
+
+        With two or more methods, ``paired_<metric>.png`` for the calibrated, orientation and
+        path errors (``baseline``, default the second method, on x; the first other method on
+        y); always ``trajectory.png``, the traces of the test episode with the longest recorded
+        path.
+
+        Raises:
+            ArgumentError: ``baseline`` is not a method.
+            MissingDependencyError: matplotlib is not installed.
+        """
+        names = list(self.methods)
+        out = Path(folder)
+        written: list[Path] = []
+        if baseline is not None and baseline not in self.methods:
+            raise ArgumentError(f"baseline {baseline!r} is not one of the methods {names}")
+        out.mkdir(parents=True, exist_ok=True)
+        if len(names) >= 2:
+            base = baseline or names[1]
+            ours = next(n for n in names if n != base)
+            for metric in ("calibrated_cm", "orientation_deg", "path_cm"):
+                written.append(
+                    plot_paired_errors(
+                        self.report, metric, base, ours, out / f"paired_{metric}.png", force=force
+                    )
+                )
+        if self.references and names:
+            ref_path = self.report.methods[names[0]].motion.reference.path_m
+            path = np.array([np.nansum(r) for r in ref_path])
+            i = int(np.argmax(path)) if path.size else 0
+            written.append(
+                plot_trajectory(
+                    self.references[i],
+                    {n: self.methods[n][i] for n in names},
+                    out / "trajectory.png",
+                    force=force,
+                )
+            )
+        return written
 
 
-# ---------------------------------------------------------------------------------------------
-# plots (matplotlib, optional)
-# ---------------------------------------------------------------------------------------------
-def _pyplot() -> Any:
-    try:
-        import matplotlib
+def _resolve_fold_cohort(
+    cohort: str | os.PathLike[str] | Cohort | None, splits: Splits, where: str
+) -> Cohort:
+    """The cohort to evaluate: the given one (checked against the splits), else the splits'."""
+    from openh_kin.cohorts import Cohort, resolve_cohort
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError as exc:  # pragma: no cover - depends on the environment
+    if cohort is None:
+        if splits.cohort_definition:
+            return Cohort.from_dict(
+                splits.cohort_definition, source=f"{where} (its cohort_definition)"
+            )
+        return resolve_cohort(splits.cohort)
+    c = resolve_cohort(cohort)
+    if splits.cohort != c.name:
+        raise SplitError(
+            f"{where}: splits of cohort {splits.cohort!r}, not {c.name!r}; pass the splits file "
+            "made for this cohort (or leave the cohort out to use the splits file's)"
+        )
+    return c
+
+
+def _read_episodes(
+    root: Path,
+    cohort: Cohort,
+    manifest: EpisodeManifest | None,
+    keys: set[str],
+    progress: bool,
+) -> dict[str, Episode]:
+    """The usable episodes with these keys, read from the cohort's leaves (``LeafReader``)."""
+    from tqdm import tqdm
+
+    from openh_kin.cohorts import open_leaf, resolve_leaves
+
+    found: dict[str, Episode] = {}
+    leaves = resolve_leaves(root, cohort, manifest)
+    for _, path in tqdm(leaves, desc="leaves", disable=None if progress else True, leave=False):
+        reader = open_leaf(path, root=root, cohort=cohort.name)
+        for meta in reader.episodes:
+            key = reader.episode_key(meta.episode_index)
+            if key in keys and meta.episode_index not in reader.rejected:
+                found[key] = reader.read_episode(meta.episode_index)
+    return found
+
+
+def evaluate_fold(
+    root: str | os.PathLike[str],
+    predictions: Sequence[str | os.PathLike[str]] | Mapping[str, Mapping[str, Trajectory]],
+    *,
+    splits: str | os.PathLike[str] | Splits,
+    fold: int,
+    cohort: str | os.PathLike[str] | Cohort | None = None,
+    segmenter: str | os.PathLike[str] | MotionSegmenter | None = None,
+    segmentation: bool = True,
+    config: MSTCNConfig | None = None,
+    allow_foreign_segmenter: bool = False,
+    allow_missing: bool = False,
+    time_tol_s: float = 1e-4,
+    progress: bool = True,
+    log: Callable[[str], None] | None = None,
+) -> FoldEvaluation:
+    """Evaluate methods on one fold's test episodes, as ``openh-kin evaluate`` does.
+
+    1. The fold's test keys (``splits.keys(fold, "test")``) and training keys
+       (``"trainval"``: every training episode of the fold) come from the splits file; the
+       cohort from ``cohort`` or, when it is ``None``, from the splits file itself.
+    2. Those episodes are read from the cohort's leaves under ``root`` (``LeafReader``). With an
+       interval manifest, only frames whose **frame index** lies in a retained interval are
+       kept (:func:`retained_rows`); dropped frames open gaps.
+    3. Each method's predictions (a file, or an in-memory mapping) are put on the references'
+       frames (:func:`~openh_kin.predictions.align_predictions`; a prediction may cover the
+       retained or all frames).
+    4. The jaw and motion thresholds and the MS-TCN classifier come from the training
+       episodes: the classifier is trained (``config``) unless ``segmenter`` is given, which
+       must record this cohort, fold, splits checksum and training set
+       (:meth:`~openh_kin.models.mstcn.MotionSegmenter.check_provenance`) unless
+       ``allow_foreign_segmenter``. ``segmentation=False`` skips the classifier and mAP.
+    5. :func:`evaluate` scores every method; groups are the splits' strata.
+
+    Args:
+        root: Open-H root (the folder that holds ``Surgical/``).
+        predictions: Predictions files (one method each; :func:`~openh_kin.predictions.
+            write_predictions`), or ``{method: {key: Prediction}}``.
+        splits: A splits file (``openh-split make``) or a loaded :class:`~openh_kin.splits.Splits`.
+        fold: The test fold, ``1..K``.
+        cohort: Cohort name or definition file; default the splits file's cohort.
+        segmenter: A classifier file or object to use instead of training one.
+        segmentation: Compute motion-segmentation scores.
+        config: MS-TCN settings for training (default :class:`~openh_kin.models.mstcn.MSTCNConfig`).
+        allow_foreign_segmenter: Use ``segmenter`` without checking its provenance.
+        allow_missing: Score predictions with missing frames on their predicted frames.
+        time_tol_s: Timestamp tolerance between predictions and references, seconds.
+        progress: Show progress bars (leaves, training epochs) when stderr is a terminal.
+        log: Called with one line of text per notable step (training, a foreign classifier).
+
+    Returns:
+        :class:`FoldEvaluation` (write it with :meth:`FoldEvaluation.write`).
+
+    Raises:
+        SplitError: The splits file is for another cohort, the fold is not one of its folds, it
+            has no test episode, no training episode is readable, or a loaded classifier was
+            trained for another fold.
+        FormatError: A test episode cannot be read, or a prediction is missing, misaligned or
+            (without ``allow_missing``) lacks frames.
+        DatasetNotFoundError: The root, a leaf or an input file does not exist.
+    """
+    from openh_kin.cohorts import load_manifest
+    from openh_kin.splits import Splits, load_splits
+
+    say = log or (lambda _msg: None)
+    sp = splits if isinstance(splits, Splits) else load_splits(splits)
+    where = str(sp.path if sp.path is not None else splits)
+    c = _resolve_fold_cohort(cohort, sp, where)
+    test_keys = sp.keys(fold, "test")
+    train_keys = sp.keys(fold, "trainval")
+    if not test_keys:
+        raise SplitError(f"fold {fold} of {where} has no test episodes")
+    manifest = load_manifest(c.episode_manifest) if c.episode_manifest else None
+    base = Path(root).expanduser()
+    episodes = _read_episodes(base, c, manifest, set(test_keys) | set(train_keys), progress)
+    missing = [k for k in test_keys if k not in episodes]
+    if missing:
         raise FormatError(
-            "plots need matplotlib: pip install 'openh-kin[vision]' (or matplotlib)"
-        ) from exc
-    return plt
+            f"{len(missing)} test episodes of fold {fold} cannot be read under {base}, e.g. "
+            f"{missing[:3]}; check the root and the splits file"
+        )
+    retained = manifest.intervals if manifest is not None else None
+
+    def reference(key: str) -> tuple[Trajectory, BoolArray | None]:
+        ep = episodes[key]
+        tr = Trajectory.from_episode(ep)
+        if retained is None or key not in retained:
+            return tr, None
+        keep = retained_rows(ep, retained[key])
+        return restrict_trajectory(tr, keep), keep
+
+    refs: list[Trajectory] = []
+    keeps: dict[str, BoolArray] = {}
+    for k in test_keys:
+        tr, keep = reference(k)
+        refs.append(tr)
+        if keep is not None:
+            keeps[k] = keep
+    used_train_keys = [k for k in train_keys if k in episodes]
+    train = [reference(k)[0] for k in used_train_keys]
+    if not train:
+        raise SplitError(f"fold {fold} of {where}: no readable training episode for the thresholds")
+    groups = [sp.episodes[k].stratum for k in test_keys]
+
+    methods: dict[str, list[Trajectory]] = {}
+    sources: dict[str, str] = {}
+    pred_inputs: dict[str, Any] = {}
+    items: list[tuple[str, Mapping[str, Trajectory], str | None]] = []
+    if isinstance(predictions, Mapping):
+        items = [(str(n), p, None) for n, p in predictions.items()]
+    else:
+        for file in predictions:
+            method_name, from_file = read_predictions(file)
+            items.append((method_name, from_file, os.fspath(file)))
+    if not items:
+        raise ArgumentError("no predictions to evaluate: pass at least one predictions file")
+    for name, preds, src in items:
+        if name in methods:
+            name = f"{name} ({Path(src).name})" if src else f"{name} ({len(methods) + 1})"
+        if src is not None:
+            sources[name] = src
+            pred_inputs[src] = hash_file(src)
+        else:
+            pred_inputs[name] = "in memory"
+        methods[name] = align_predictions(
+            preds, refs, time_tol_s=time_tol_s, full_frames=keeps or None
+        )
+
+    seg: MotionSegmenter | None = None
+    trained = False
+    seg_file: str | None = None
+    if segmentation:
+        from openh_kin.metrics import MotionThresholds
+        from openh_kin.models.mstcn import MotionSegmenter, train_segmenter, training_keys_hash
+
+        if segmenter is not None:
+            if isinstance(segmenter, MotionSegmenter):
+                seg = segmenter
+            else:
+                seg_file = os.fspath(segmenter)
+                seg = MotionSegmenter.load(seg_file)
+            seg_source = seg_file or "the given motion segmenter"
+            if allow_foreign_segmenter:
+                say(
+                    f"warning: {seg_source} is not checked against fold {fold} "
+                    f"(recorded: {seg.provenance or 'nothing'})"
+                )
+            else:
+                seg.check_provenance(
+                    cohort=c.name,
+                    fold=fold,
+                    splits_checksum=sp.checksum,
+                    training_keys=used_train_keys,
+                    source=seg_source,
+                )
+        else:
+            provenance = {
+                "cohort": c.name,
+                "fold": int(fold),
+                "splits_checksum": sp.checksum,
+                "training_keys_sha256": training_keys_hash(used_train_keys),
+            }
+            th = MotionThresholds.from_training(train)
+            say(f"training the motion classifier on {len(train)} episodes")
+            seg = train_segmenter(train, th, config, provenance=provenance, progress=progress)
+            trained = True
+        jaw_thr = seg.thresholds.jaw_rad
+    else:
+        # the frames MotionThresholds.from_training uses for its jaw threshold (same value)
+        jaw_thr = jaw_threshold_from_trajectories(train)
+
+    report = evaluate(
+        refs,
+        methods,
+        jaw_thr,
+        segmenter=seg,
+        groups=groups,
+        allow_missing=allow_missing,
+        sources=sources,
+    )
+    return FoldEvaluation(
+        report=report,
+        cohort=c.name,
+        fold=int(fold),
+        references=refs,
+        methods=methods,
+        segmenter=seg,
+        trained_segmenter=trained,
+        parameters={
+            **report.parameters,
+            "cohort": c.name,
+            "fold": int(fold),
+            "allow_foreign_segmenter": bool(allow_foreign_segmenter),
+        },
+        inputs={
+            "splits": {"path": where, "checksum": sp.checksum},
+            "predictions": pred_inputs,
+            "segmenter": hash_file(seg_file) if seg_file is not None else None,
+            "segmenter_provenance": seg.provenance if seg is not None else None,
+        },
+    )
 
 
-def plot_paired_errors(
-    report: EvaluationReport,
-    metric: str,
-    baseline: str,
-    method: str,
-    path: str | os.PathLike[str],
-    *,
-    linthresh: float | None = None,
-    force: bool = False,
-) -> Path:
-    """Paired per-episode errors (Fig. 4 d-f): ``baseline`` on x, ``method`` on y.
+def read_summary(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """Read a ``summary.json`` written by :meth:`FoldEvaluation.write` (schema :data:`EVALUATION`).
 
-    Points are episodes coloured by group; diamonds mark group means; the diagonal is equal
-    error (points below it favour ``method``). Axes are linear up to ``linthresh`` (default 1
-    for degrees, 0.01 for cm, else 0.1) and logarithmic above it (matplotlib ``symlog``).
+    Returns:
+        The whole object: the provenance header (``parameters``, ``inputs``), ``episodes`` and
+        per method ``summary`` (table values, ``null`` where undefined), ``coverage``,
+        ``groups``, ``worst_group`` and ``segmentation``.
+
+    Raises:
+        DatasetNotFoundError: No such file.
+        FormatError: Not an evaluation summary, a newer version, or a malformed field (named
+            by its location, e.g. ``methods.Ours.coverage.ldj.n_scored``).
     """
-    from openh_kin.files import atomic_path
-
-    plt = _pyplot()
-    x = report.methods[baseline].episode_values(metric)
-    y = report.methods[method].episode_values(metric)
-    if linthresh is None:
-        linthresh = 1.0 if metric.endswith("_deg") else 0.01 if "_cm" in metric else 0.1
-    fig, ax = plt.subplots(figsize=(4.0, 4.0))
-    g = np.array(report.groups)
-    ok = np.isfinite(x) & np.isfinite(y)
-    for k, grp in enumerate(sorted(set(report.groups))):
-        sel = ok & (g == grp)
-        colour = f"C{k % 10}"
-        ax.scatter(x[sel], y[sel], s=8, alpha=0.5, color=colour, label=f"{grp} (n={sel.sum()})")
-        if sel.any():
-            ax.scatter(
-                [x[sel].mean()],
-                [y[sel].mean()],
-                marker="D",
-                s=60,
-                color=colour,
-                edgecolor="black",
-                zorder=3,
-            )
-    hi = float(max(np.nanmax(x[ok]) if ok.any() else 1.0, np.nanmax(y[ok]) if ok.any() else 1.0))
-    ax.plot([0, hi], [0, hi], "k--", lw=0.8)
-    ax.set_xscale("symlog", linthresh=linthresh)
-    ax.set_yscale("symlog", linthresh=linthresh)
-    ax.set_xlim(0, hi * 1.1)
-    ax.set_ylim(0, hi * 1.1)
-    ax.set_xlabel(f"{baseline}: {metric}")
-    ax.set_ylabel(f"{method}: {metric}")
-    ax.legend(fontsize=6, loc="upper left")
-    fig.tight_layout()
-    with atomic_path(path, force=force) as tmp:
-        fig.savefig(tmp, format="png", dpi=150)
-    plt.close(fig)
-    return Path(path)
+    obj = EVALUATION.read_json(path)
+    validate_model(_summary_model(), obj, where=str(path))
+    return obj
 
 
-def plot_trajectory(
-    reference: Trajectory,
-    predictions: Mapping[str, Trajectory],
-    path: str | os.PathLike[str],
-    *,
-    arm: int = 0,
-    calibration_s: float = CALIBRATION_S,
-    force: bool = False,
-) -> Path:
-    """State traces of one arm (Fig. 4 a-c): distance, rotation and jaw over time.
+@functools.cache
+def _summary_model() -> Any:
+    """The pydantic model of ``summary.json`` (built on first use, so pydantic loads lazily)."""
+    from pydantic import BaseModel, ConfigDict
 
-    Distance and rotation are displacements from the recorded initial state; predicted
-    positions get the first-second translation calibration first.
-    """
-    from openh_kin.files import atomic_path
-    from openh_kin.metrics import orientation_error_deg
+    class Coverage(BaseModel):
+        n_reference_defined: int
+        n_scored: int
+        n_prediction_undefined: int
+        frames_missing: int
 
-    plt = _pyplot()
-    t = reference.timestamp_s
-    c, _ = calibration_masks(t, calibration_s)
-    ok = reference.frame_ok()[arm]
-    p0 = reference.position_m[arm][ok][0] if ok.any() else np.zeros(3)
-    q0 = reference.quat_xyzw[arm][ok][0] if ok.any() else np.array([0, 0, 0, 1.0])
-    fig, axes = plt.subplots(3, 1, figsize=(6.0, 5.0), sharex=True)
+    class GroupValue(BaseModel):
+        value: float | None
+        n: int
 
-    def traces(tr: Trajectory, calibrate: bool) -> tuple[FloatArray, FloatArray, FloatArray]:
-        pos = np.where(ok[:, None], tr.position_m[arm], np.nan)
-        if calibrate:
-            cm = c & ok & np.all(np.isfinite(pos), axis=1)
-            if cm.any():
-                pos = pos - (pos[cm] - reference.position_m[arm][cm]).mean(axis=0)
-        dist = 100.0 * np.linalg.norm(pos - p0, axis=1)
-        rot = orientation_error_deg(tr.quat_xyzw[arm], np.tile(q0, (tr.n_frames, 1)))
-        jaw = np.degrees(np.where(ok, tr.jaw_rad[arm], np.nan))
-        return dist, rot, jaw
+    class WorstGroup(BaseModel):
+        group: str
+        value: float | None
 
-    series = [("recorded", reference, False)] + [(n, p, True) for n, p in predictions.items()]
-    for k, (name, tr, cal) in enumerate(series):
-        d, r, j = traces(tr, cal)
-        style = {"color": "black", "lw": 1.5} if k == 0 else {"color": f"C{k - 1}", "lw": 1.0}
-        axes[0].plot(t, d, label=name, **style)
-        axes[1].plot(t, r, **style)
-        axes[2].plot(t, j, **style)
-    axes[0].set_ylabel("distance (cm)")
-    axes[1].set_ylabel("rotation (deg)")
-    axes[2].set_ylabel("jaw (deg)")
-    axes[2].set_xlabel("time (s)")
-    axes[0].legend(fontsize=7)
-    axes[0].set_title(f"{reference.key} {ARMS[arm]}", fontsize=8)
-    fig.tight_layout()
-    with atomic_path(path, force=force) as tmp:
-        fig.savefig(tmp, format="png", dpi=150)
-    plt.close(fig)
-    return Path(path)
+    class MethodSummary(BaseModel):
+        model_config = ConfigDict(extra="allow")
+        summary: dict[str, float | None]
+        n_episodes: int
+        n_excluded_state: int
+        coverage: dict[str, Coverage]
+        groups: dict[str, dict[str, GroupValue]]
+        worst_group: dict[str, WorstGroup]
+        segmentation: dict[str, Any] | None
+
+    class Summary(BaseModel):
+        model_config = ConfigDict(extra="allow")
+        parameters: dict[str, Any]
+        inputs: dict[str, Any]
+        episodes: list[str]
+        methods: dict[str, MethodSummary]
+        classifier_on_recorded: dict[str, Any] | None
+
+    return Summary

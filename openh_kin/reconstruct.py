@@ -821,7 +821,7 @@ def quaternion_wls(
     # Only the direction of an observation is meaningful (the paper's o_t^q is N(.)-normalised):
     # a non-unit o_t would otherwise pull with weight |o_t|. Normalise, and reject zero ones.
     norm = torch.linalg.vector_norm(obs.detach(), dim=-1)
-    if bool(((norm < 1e-12) & fm).any()):
+    if bool(((norm < quat.ZERO_NORM_TOL) & fm).any()):
         raise ValueError(
             "quaternion_wls: an observed quaternion on a real frame has zero norm; mark that "
             "frame out with frame_mask (or give it weight via a valid observation)"

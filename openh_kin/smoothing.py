@@ -28,7 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from openh_kin import quaternion as quat
-from openh_kin.episode import Intervals
+from openh_kin.episode import Intervals, find_runs
 
 __all__ = [
     "RTSSelection",
@@ -56,7 +56,7 @@ def _runs(intervals: IntervalsLike, n_frames: int) -> NDArray[np.int64]:
         iv = Intervals.from_pair_mask(pm) if n_frames else Intervals.single(0)
     if iv.n_frames != n_frames:
         raise ValueError(f"intervals cover {iv.n_frames} frames, the values have {n_frames}")
-    return iv.runs
+    return find_runs(iv.interval_id)
 
 
 @dataclass

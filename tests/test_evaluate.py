@@ -1,8 +1,7 @@
-"""Tests of openh_kin.evaluate (library) and the ``openh-kin evaluate`` command."""
+"""Tests of openh_kin.evaluate: the evaluation of methods and of one fold of a splits file."""
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import math
@@ -13,13 +12,12 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
-from scipy.spatial.transform import Rotation
+from evaluation_cases import gap_fold, noisy, trajectory
 
 from openh_kin import evaluate as ev
-from openh_kin.episode import Intervals
-from openh_kin.errors import DatasetNotFoundError, FormatError, OutputExistsError, SplitError
-from openh_kin.metrics import Trajectory, motion_errors, state_errors
-from openh_kin.segmentation import MotionThresholds, MSTCNConfig, train_segmenter
+from openh_kin.errors import ArgumentError, FormatError, OutputExistsError, SplitError
+from openh_kin.metrics import MotionThresholds, Trajectory, motion_errors, state_errors
+from openh_kin.models.mstcn import MSTCNConfig, train_segmenter
 
 
 @pytest.fixture(autouse=True)
@@ -29,94 +27,6 @@ def _one_torch_thread() -> Iterator[None]:
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
-
-
-def trajectory(g: np.random.Generator, key: str, n: int = 90, gap: int | None = None) -> Trajectory:
-    t = np.arange(n) / 30.0
-    if gap is not None:
-        t[gap:] += 0.3
-    pos = np.cumsum(0.001 * g.normal(size=(2, n, 3)), axis=1) + np.array([0.0, 0.0, 0.1])
-    q = Rotation.from_rotvec(np.cumsum(0.02 * g.normal(size=(2 * n, 3)), 0)).as_quat()
-    jaw = 0.5 + 0.5 * np.sin(np.arange(n) / 6.0 + g.uniform(0, 6, (2, 1)))
-    return Trajectory(
-        key, t, pos, q.reshape(2, n, 4), jaw, Intervals.from_timestamps(t, 30.0).interval_id
-    )
-
-
-def noisy(g: np.random.Generator, tr: Trajectory, scale: float) -> Trajectory:
-    n = tr.n_frames
-    q = Rotation.from_quat(tr.quat_xyzw.reshape(-1, 4)) * Rotation.from_rotvec(
-        scale * g.normal(size=(2 * n, 3))
-    )
-    return Trajectory(
-        tr.key,
-        tr.timestamp_s,
-        tr.position_m + 0.01 * scale * g.normal(size=tr.position_m.shape),
-        q.as_quat().reshape(2, n, 4),
-        tr.jaw_rad + scale * g.normal(size=tr.jaw_rad.shape),
-        tr.interval_id,
-    )
-
-
-# ------------------------------------------------------------------------------ predictions files
-def test_predictions_round_trip_and_errors(tmp_path: Path) -> None:
-    g = np.random.default_rng(0)
-    trs = [trajectory(g, f"leaf/episode_{i:06d}", 30 + i) for i in range(3)]
-    preds = [ev.Prediction.from_trajectory(t) for t in trs]
-    path = ev.write_predictions(tmp_path / "p.h5", preds, method="Ours")
-    method, back = ev.read_predictions(path)
-    assert method == "Ours" and sorted(back) == [t.key for t in trs]
-    for t in trs:
-        np.testing.assert_array_equal(back[t.key].position_m, t.position_m)
-        np.testing.assert_array_equal(back[t.key].quat_xyzw, t.quat_xyzw)
-        np.testing.assert_array_equal(back[t.key].jaw_rad, t.jaw_rad)
-        np.testing.assert_array_equal(back[t.key].timestamp_s, t.timestamp_s)
-    with pytest.raises(OutputExistsError):
-        ev.write_predictions(path, preds, method="Ours")
-    with pytest.raises(FormatError, match="duplicate"):
-        ev.write_predictions(tmp_path / "d.h5", preds + preds[:1], method="x")
-    with pytest.raises(DatasetNotFoundError):
-        ev.read_predictions(tmp_path / "missing.h5")
-    (tmp_path / "junk.h5").write_text("not hdf5")
-    with pytest.raises(FormatError, match="HDF5"):
-        ev.read_predictions(tmp_path / "junk.h5")
-    import h5py
-
-    with h5py.File(path, "a") as f:
-        f.attrs["schema_version"] = 7
-    with pytest.raises(FormatError, match="schema_version"):
-        ev.read_predictions(path)
-    with pytest.raises(FormatError, match="expected"):
-        ev.Prediction("k", np.zeros(3), np.zeros((2, 4, 3)), np.zeros((2, 3, 4)), np.zeros((2, 3)))
-
-
-def test_align_predictions_checks_keys_frames_and_timestamps() -> None:
-    g = np.random.default_rng(1)
-    refs = [trajectory(g, "a", 40), trajectory(g, "b", 40, gap=20)]
-    preds = {r.key: ev.Prediction.from_trajectory(noisy(g, r, 0.01)) for r in refs}
-    out = ev.align_predictions(preds, refs)
-    assert [o.key for o in out] == ["a", "b"]
-    np.testing.assert_array_equal(out[1].interval_id, refs[1].interval_id)
-    with pytest.raises(FormatError, match="no prediction"):
-        ev.align_predictions({"a": preds["a"]}, refs)
-    shifted = dict(preds)
-    p = preds["a"]
-    shifted["a"] = ev.Prediction("a", p.timestamp_s + 0.01, p.position_m, p.quat_xyzw, p.jaw_rad)
-    with pytest.raises(FormatError, match="timestamp"):
-        ev.align_predictions(shifted, refs)
-    short = dict(preds)
-    short["a"] = ev.Prediction(
-        "a", p.timestamp_s[:30], p.position_m[:, :30], p.quat_xyzw[:, :30], p.jaw_rad[:, :30]
-    )
-    with pytest.raises(FormatError, match="frames"):
-        ev.align_predictions(short, refs)
-    # references restricted to retained frames accept full-length predictions
-    keep = np.ones(40, dtype=bool)
-    keep[10:15] = False
-    r0 = ev.restrict_trajectory(refs[0], keep)
-    assert r0.n_frames == 35 and Intervals(r0.interval_id).n_intervals == 2
-    got = ev.align_predictions({"a": preds["a"]}, [r0], full_frames={"a": keep})[0]
-    np.testing.assert_array_equal(got.position_m, preds["a"].position_m[:, keep])
 
 
 # ------------------------------------------------------------------------------ evaluate
@@ -191,24 +101,6 @@ def test_evaluate_matches_the_metrics_layer_and_renders_tables(tmp_path: Path) -
     json.dumps(rep.to_dict(), allow_nan=False)
 
 
-def test_plots_are_written(tmp_path: Path) -> None:
-    pytest.importorskip("matplotlib")
-    g = np.random.default_rng(4)
-    refs = [trajectory(g, f"e{i}", 60) for i in range(5)]
-    rep = ev.evaluate(
-        refs,
-        {"Ours": [noisy(g, r, 0.01) for r in refs], "Base": [noisy(g, r, 0.05) for r in refs]},
-        0.5,
-        groups=["A", "B", "A", "B", "A"],
-    )
-    p1 = ev.plot_paired_errors(rep, "orientation_deg", "Base", "Ours", tmp_path / "pair.png")
-    p2 = ev.plot_trajectory(refs[0], {"Ours": noisy(g, refs[0], 0.01)}, tmp_path / "traj.png")
-    for p in (p1, p2):
-        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    with pytest.raises(OutputExistsError):
-        ev.plot_trajectory(refs[0], {}, p2)
-
-
 def test_missing_predictions_are_an_error_or_counted_and_never_win_a_column(
     tmp_path: Path,
 ) -> None:
@@ -216,8 +108,13 @@ def test_missing_predictions_are_an_error_or_counted_and_never_win_a_column(
     refs = [trajectory(g, "a", 90), trajectory(g, "b", 40)]
     a = [noisy(g, r, 0.01) for r in refs]
     b = [noisy(g, r, 0.01) for r in refs]
-    for tr in b:  # method B does not predict the first 35 frames (e.g. a warm-up window)
-        tr.position_m[:, :35] = np.nan
+    # method B does not predict the first 35 frames (e.g. a warm-up window)
+    b = [
+        Trajectory(tr.key, tr.timestamp_s,
+                   np.where(np.arange(tr.n_frames)[:, None] < 35, np.nan, tr.position_m),
+                   tr.quat_xyzw, tr.jaw_rad, tr.interval_id)
+        for tr in b
+    ]  # fmt: skip
     with pytest.raises(FormatError, match=r"B \(b\.h5\): episode a arm psm1: 35 of 90 .*--allow"):
         ev.evaluate(refs, {"A": a, "B": b}, 0.5, sources={"B": "b.h5"})
     rep = ev.evaluate(refs, {"A": a, "B": b}, 0.5, allow_missing=True)
@@ -250,136 +147,78 @@ def test_missing_predictions_are_an_error_or_counted_and_never_win_a_column(
     assert rows[1]["n_scored_calibrated_cm"] == "0"
 
 
-# ------------------------------------------------------------------------------ the CLI
-def _parser() -> argparse.ArgumentParser:
-    from openh_kin.cli import evaluate as cli
+# ------------------------------------------------------------------------------ one fold
+def _recorded_predictions(built: Any, perturb: dict[str, slice] | None = None) -> dict[str, Any]:
+    """The recorded states of every episode as predictions; ``perturb[key]`` rows moved 5 cm."""
+    from openh_kin.io.lerobot import LeafReader
 
-    p = argparse.ArgumentParser()
-    cli.add_arguments(p)
-    p.set_defaults(func=cli.run)
-    return p
+    out = {}
+    for ep in LeafReader(built.path, root=built.path.parent):
+        key = ep.key
+        tr = ep.trajectory()
+        pos = tr.position_m.copy()
+        if perturb and key in perturb:
+            pos[:, perturb[key]] += 0.05
+        out[key] = ev.Prediction(key, tr.timestamp_s, pos, tr.quat_xyzw, tr.jaw_rad)
+    return out
 
 
-def test_cli_end_to_end_on_a_written_leaf(
-    make_leaf: Callable[..., Any], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+def test_manifest_intervals_select_frame_indices_not_row_positions(
+    make_leaf: Callable[..., Any], tmp_path: Path
 ) -> None:
-    from openh_kin.cohorts import register_cohort, unregister_cohort
-    from openh_kin.splits import make_splits
+    from openh_kin.io.lerobot import LeafReader
 
     built = make_leaf(name="leafA", n_episodes=9, n_frames=60, gaps={2: (30,)})
-    root = built.path.parent
-    cohort = {
-        "name": "evaltest",
-        "description": "test",
-        "policy": "kfold",
-        "n_folds": 3,
-        "val_every": 5,
-        "grouping": "episode",
-        "balance": "none",
-        "camera_key": None,
-        "leaves": [{"path": "leafA", "stratum": "s1"}],
-        "episode_manifest": None,
-        "paper": {},
+    ep = LeafReader(built.path, root=built.path.parent).read_episode(2)
+    assert ep.frame_index[30] == 30 and ep.frame_index[31] == 34  # the gap: 3 dropped frames
+    root, splits, key, fold, rows = gap_fold(built, tmp_path)
+    # wrong states on rows 57..59 (frame indices 60..62, outside the retained [40, 60))
+    preds = _recorded_predictions(built, {key: slice(57, 60)})
+    res = ev.evaluate_fold(root, {"Recorded": preds}, splits=splits, fold=fold, segmentation=False)
+    assert res.cohort == "evaltest"  # taken from the splits file
+    i = res.report.keys.index(key)
+    ref = res.references[i]
+    np.testing.assert_array_equal(ref.timestamp_s, ep.timestamp_s[rows])
+    np.testing.assert_array_equal(ref.position_m, ep.position_m[:, rows])
+    assert ref.intervals.n_intervals == 2  # [0, 20) and [40, 60) by frame index
+    s = res.report.methods["Recorded"].summary()
+    assert s["rigid_cm"] == pytest.approx(0.0, abs=1e-9)
+    assert s["calibrated_cm"] == pytest.approx(0.0, abs=1e-12)
+    assert s["path_cm"] == pytest.approx(0.0, abs=1e-12)
+    # the same states restricted by the caller (retained frames only) align too
+    short = {
+        k: ev.Prediction.from_trajectory(r)
+        for k, r in zip(res.report.keys, res.references, strict=True)
     }
-    register_cohort(cohort, replace=True)
-    try:
-        splits = make_splits(root, "evaltest", n_folds=3, seed=0)
-        splits.save(tmp_path / "splits.json")
-        test_keys = splits.keys(1, "test")
-        g = np.random.default_rng(5)
-        preds = []
-        for ep in built.episodes:
-            key = f"leafA/episode_{ep.episode_index:06d}"
-            if key in test_keys:
-                tr = Trajectory.from_episode(ep)
-                preds.append(
-                    ev.Prediction.from_trajectory(
-                        noisy(
-                            g,
-                            Trajectory(
-                                key,
-                                tr.timestamp_s,
-                                tr.position_m,
-                                tr.quat_xyzw,
-                                tr.jaw_rad,
-                                tr.interval_id,
-                            ),
-                            0.01,
-                        )
-                    )
-                )
-        ev.write_predictions(tmp_path / "ours.h5", preds, method="Ours")
-        out = tmp_path / "out"
-        argv = [
-            "--pred",
-            str(tmp_path / "ours.h5"),
-            "--root",
-            str(root),
-            "--cohort",
-            "evaltest",
-            "--splits",
-            str(tmp_path / "splits.json"),
-            "--fold",
-            "1",
-            "--out",
-            str(out),
-            "--epochs",
-            "1",
-        ]
-        args = _parser().parse_args(argv)
-        assert args.func(args) == 0
-        md = (out / "tables.md").read_text()
-        assert "evaltest, fold 1" in md and "| Ours |" in md and "mAP" in md
-        summary = json.loads((out / "summary.json").read_text())
-        assert summary["schema"] == ev.EVALUATION_SCHEMA
-        assert summary["episodes"] == list(test_keys)
-        assert summary["methods"]["Ours"]["summary"]["rigid_cm"] > 0
-        assert "Ours" in capsys.readouterr().out
-        with pytest.raises(OutputExistsError):
-            args.func(_parser().parse_args(argv))
-        # a predictions file missing a test episode is an error naming the count
-        ev.write_predictions(tmp_path / "partial.h5", preds[1:], method="Partial")
-        argv2 = [*argv, "--force", "--no-segmentation"]
-        argv2[1] = str(tmp_path / "partial.h5")
-        with pytest.raises(FormatError, match="no prediction"):
-            args.func(_parser().parse_args(argv2))
-        # a NaN frame is an error naming the file, unless --allow-missing
-        holes = [
-            ev.Prediction(
-                p.key,
-                p.timestamp_s,
-                np.where(np.arange(p.timestamp_s.shape[0])[:, None] < 3, np.nan, p.position_m),
-                p.quat_xyzw,
-                p.jaw_rad,
-            )
-            for p in preds
-        ]
-        ev.write_predictions(tmp_path / "holes.h5", holes, method="Holes")
-        argv3 = [*argv, "--force", "--no-segmentation"]
-        argv3[1] = str(tmp_path / "holes.h5")
-        with pytest.raises(FormatError, match=r"holes\.h5.*arm psm1: 3 of .*--allow-missing"):
-            args.func(_parser().parse_args(argv3))
-        assert args.func(_parser().parse_args([*argv3, "--allow-missing"])) == 0
-        assert "Holes, Calibrated: scored on" in (out / "tables.md").read_text()
-        # a saved classifier records its fold; loading it for another fold is refused
-        seg_path = tmp_path / "seg.pt"
-        argv4 = [*argv, "--force", "--save-segmenter", str(seg_path)]
-        assert args.func(_parser().parse_args(argv4)) == 0
-        thr_seg = json.loads((out / "summary.json").read_text())["parameters"]
-        assert args.func(_parser().parse_args([*argv, "--force", "--no-segmentation"])) == 0
-        thr_none = json.loads((out / "summary.json").read_text())["parameters"]
-        assert thr_seg["jaw_threshold_rad"] == thr_none["jaw_threshold_rad"]
-        load = [*argv, "--force", "--segmenter", str(seg_path)]
-        assert args.func(_parser().parse_args(load)) == 0
-        from openh_kin.segmentation import MotionSegmenter
+    again = ev.evaluate_fold(
+        root, {"Short": {**preds, **short}}, splits=splits, fold=fold, segmentation=False
+    )
+    assert again.report.methods["Short"].summary()["rigid_cm"] == pytest.approx(0.0, abs=1e-9)
 
-        foreign = MotionSegmenter.load(seg_path)
-        assert foreign.provenance["fold"] == 1 and foreign.provenance["cohort"] == "evaltest"
-        foreign.provenance["fold"] = 2  # as if trained for fold 2 (may have seen fold 1's tests)
-        foreign.save(tmp_path / "seg2.pt")
-        other = [*argv, "--force", "--segmenter", str(tmp_path / "seg2.pt")]
-        with pytest.raises(SplitError, match="fold 2 .this evaluation: 1"):
-            args.func(_parser().parse_args(other))
-        assert args.func(_parser().parse_args([*other, "--allow-foreign-segmenter"])) == 0
-    finally:
-        unregister_cohort("evaltest")
+
+def test_evaluate_fold_checks_the_cohort_and_writes_a_readable_summary(
+    make_leaf: Callable[..., Any], tmp_path: Path
+) -> None:
+    built = make_leaf(name="leafA", n_episodes=9, n_frames=60, gaps={2: (30,)})
+    root, splits, _, fold, _ = gap_fold(built, tmp_path)
+    preds = _recorded_predictions(built)
+    with pytest.raises(SplitError, match="splits of cohort 'evaltest', not 'main'"):
+        ev.evaluate_fold(root, {"R": preds}, splits=splits, fold=fold, cohort="main")
+    with pytest.raises(SplitError, match="not a fold"):
+        ev.evaluate_fold(root, {"R": preds}, splits=splits, fold=7, segmentation=False)
+    with pytest.raises(ArgumentError, match="no predictions"):
+        ev.evaluate_fold(root, [], splits=splits, fold=fold, segmentation=False)
+    res = ev.evaluate_fold(root, {"R": preds}, splits=splits, fold=fold, segmentation=False)
+    written = res.write(tmp_path / "out")
+    assert sorted(written) == sorted(ev.OUTPUT_FILES)
+    with pytest.raises(OutputExistsError):
+        res.write(tmp_path / "out")
+    summary = ev.read_summary(written["summary.json"])
+    assert summary["schema"] == ev.EVALUATION_SCHEMA and summary["parameters"]["fold"] == fold
+    assert summary["inputs"]["predictions"] == {"R": "in memory"}
+    assert summary["episodes"] == list(res.report.keys)
+    bad = json.loads(written["summary.json"].read_text())
+    bad["methods"]["R"]["coverage"]["ldj"]["n_scored"] = "many"
+    (tmp_path / "bad.json").write_text(json.dumps(bad))
+    with pytest.raises(FormatError, match=r"methods\.R\.coverage\.ldj\.n_scored: value 'many'"):
+        ev.read_summary(tmp_path / "bad.json")
