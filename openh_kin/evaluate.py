@@ -18,7 +18,6 @@ classifier does).
 
 from __future__ import annotations
 
-import functools
 import math
 import os
 from collections.abc import Callable, Mapping, Sequence
@@ -31,7 +30,7 @@ from numpy.typing import NDArray
 
 from openh_kin.episode import ARMS, Episode, Intervals
 from openh_kin.errors import ArgumentError, FormatError, SplitError
-from openh_kin.files import Schema, check_output, hash_file, validate_model
+from openh_kin.files import check_output, hash_file
 from openh_kin.metrics import (
     CALIBRATION_S,
     DEFAULT_HYSTERESIS_RAD,
@@ -49,7 +48,7 @@ from openh_kin.metrics import (
     temporal_map,
     trajectory_classes,
 )
-from openh_kin.plots import plot_paired_errors, plot_trajectory
+from openh_kin.plots import plot_fold, plot_paired_errors, plot_trajectory
 from openh_kin.predictions import (
     PREDICTIONS,
     PREDICTIONS_SCHEMA,
@@ -61,8 +60,14 @@ from openh_kin.predictions import (
 )
 from openh_kin.report import (
     DOWNSTREAM_COLUMNS,
+    EVALUATION,
+    EVALUATION_SCHEMA,
+    EVALUATION_SCHEMA_VERSION,
     STATE_COLUMNS,
+    read_summary,
     render_markdown,
+    summary_dict,
+    tidy_rows,
     write_summary_csv,
     write_tidy_csv,
 )
@@ -100,17 +105,12 @@ __all__ = [
     "write_tidy_csv",
 ]
 
-EVALUATION = Schema("openh_kin.evaluation", 1)
-"""Schema of ``summary.json`` (:meth:`FoldEvaluation.write`, :func:`read_summary`)."""
-EVALUATION_SCHEMA = EVALUATION.id
-EVALUATION_SCHEMA_VERSION = EVALUATION.version
-
 OUTPUT_FILES: tuple[str, ...] = ("tables.md", "episodes.csv", "summary.csv", "summary.json")
 """What :meth:`FoldEvaluation.write` puts in its output folder."""
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
-_ = PREDICTIONS_SCHEMA_VERSION  # re-exported for callers of the old module
+_ = (PREDICTIONS_SCHEMA_VERSION, EVALUATION_SCHEMA_VERSION)  # for callers of the old module
 
 
 # ---------------------------------------------------------------------------------------------
@@ -185,41 +185,8 @@ class EvaluationReport:
     classifier_ceiling: SegmentationScores | None = None  # on the recorded test kinematics
 
     def tidy_rows(self) -> list[dict[str, Any]]:
-        """One row per (method, episode, arm, metric): the tidy table written as CSV.
-
-        ``arm`` is ``psm1``, ``psm2`` or ``episode`` (the paper's episode value: state errors
-        averaged over arms, motion indicators averaged over arms before the absolute error).
-        """
-        rows: list[dict[str, Any]] = []
-        for m in self.methods.values():
-            per_arm: dict[str, FloatArray] = {k: getattr(m.state, k) for k in StateErrors.METRICS}
-            ri, pi = m.motion.reference, m.motion.prediction
-            for name, attr, scale in (
-                ("path_cm", "path_m", 100.0),
-                ("speed_cm_s", "speed_m_s", 100.0),
-                ("ldj", "ldj", 1.0),
-                ("closures", "closures", 1.0),
-            ):
-                per_arm[name] = scale * np.abs(getattr(pi, attr) - getattr(ri, attr))
-            for i, key in enumerate(self.keys):
-                for metric, arr in per_arm.items():
-                    for a, arm in enumerate(ARMS):
-                        rows.append(_row(m.name, key, self.groups[i], arm, metric, arr[i, a]))
-                    rows.append(
-                        _row(
-                            m.name,
-                            key,
-                            self.groups[i],
-                            "episode",
-                            metric,
-                            m.episode_values(metric)[i],
-                        )
-                    )
-                if m.episode_f1_25 is not None:
-                    rows.append(
-                        _row(m.name, key, self.groups[i], "episode", "f1_25", m.episode_f1_25[i])
-                    )
-        return rows
+        """One row per (method, episode, arm, metric) (:func:`openh_kin.report.tidy_rows`)."""
+        return tidy_rows(self)
 
     def group_table(self, method: str) -> dict[str, dict[str, tuple[float, int]]]:
         """``{group: {metric: (value, n)}}`` for one method (``map`` per group too)."""
@@ -255,70 +222,8 @@ class EvaluationReport:
         return out
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready summary (no per-episode rows)."""
-        methods: dict[str, Any] = {}
-        for name, m in self.methods.items():
-            methods[name] = {
-                "summary": _clean(m.summary()),
-                "n_episodes": len(self.keys),
-                "n_excluded_state": m.state.n_excluded,
-                "n_reference_defined": {
-                    k: int(v.sum()) for k, v in m.motion.reference_defined.items()
-                },
-                "n_prediction_undefined": {
-                    k: int(v.sum()) for k, v in m.motion.prediction_undefined.items()
-                },
-                "coverage": {
-                    k: m.coverage(k) for k in (*StateErrors.METRICS, *MotionErrors.METRICS)
-                },
-                "segmentation": (
-                    _clean(m.segmentation.to_dict()) if m.segmentation is not None else None
-                ),
-                "groups": {
-                    g: {k: {"value": _num(v[0]), "n": v[1]} for k, v in d.items()}
-                    for g, d in self.group_table(name).items()
-                },
-                "worst_group": {
-                    k: {"group": g, "value": _num(v)}
-                    for k, (g, v) in self.worst_group(name).items()
-                },
-            }
-        return {
-            "episodes": list(self.keys),
-            "methods": methods,
-            "classifier_on_recorded": (
-                _clean(self.classifier_ceiling.to_dict())
-                if self.classifier_ceiling is not None
-                else None
-            ),
-        }
-
-
-def _num(x: float) -> float | None:
-    return float(x) if math.isfinite(x) else None
-
-
-def _clean(obj: Any) -> Any:
-    if isinstance(obj, Mapping):
-        return {str(k): _clean(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_clean(v) for v in obj]
-    if isinstance(obj, (float, np.floating)):
-        return _num(float(obj))
-    if isinstance(obj, np.integer):
-        return int(obj)
-    return obj
-
-
-def _row(method: str, key: str, group: str, arm: str, metric: str, value: float) -> dict[str, Any]:
-    return {
-        "method": method,
-        "episode": key,
-        "group": group,
-        "arm": arm,
-        "metric": metric,
-        "value": float(value) if math.isfinite(value) else math.nan,
-    }
+        """JSON-ready summary, no per-episode rows (:func:`openh_kin.report.summary_dict`)."""
+        return summary_dict(self)
 
 
 def evaluate(
@@ -574,45 +479,10 @@ class FoldEvaluation:
         baseline: str | None = None,
         force: bool = False,
     ) -> list[Path]:
-        """PNG plots (needs matplotlib): paired errors and the traces of one episode.
-
-        With two or more methods, ``paired_<metric>.png`` for the calibrated, orientation and
-        path errors (``baseline``, default the second method, on x; the first other method on
-        y); always ``trajectory.png``, the traces of the test episode with the longest recorded
-        path.
-
-        Raises:
-            ArgumentError: ``baseline`` is not a method.
-            MissingDependencyError: matplotlib is not installed.
-        """
-        names = list(self.methods)
-        out = Path(folder)
-        written: list[Path] = []
-        if baseline is not None and baseline not in self.methods:
-            raise ArgumentError(f"baseline {baseline!r} is not one of the methods {names}")
-        out.mkdir(parents=True, exist_ok=True)
-        if len(names) >= 2:
-            base = baseline or names[1]
-            ours = next(n for n in names if n != base)
-            for metric in ("calibrated_cm", "orientation_deg", "path_cm"):
-                written.append(
-                    plot_paired_errors(
-                        self.report, metric, base, ours, out / f"paired_{metric}.png", force=force
-                    )
-                )
-        if self.references and names:
-            ref_path = self.report.methods[names[0]].motion.reference.path_m
-            path = np.array([np.nansum(r) for r in ref_path])
-            i = int(np.argmax(path)) if path.size else 0
-            written.append(
-                plot_trajectory(
-                    self.references[i],
-                    {n: self.methods[n][i] for n in names},
-                    out / "trajectory.png",
-                    force=force,
-                )
-            )
-        return written
+        """PNG plots of the fold (needs matplotlib): :func:`openh_kin.plots.plot_fold`."""
+        return plot_fold(
+            self.report, self.references, self.methods, folder, baseline=baseline, force=force
+        )
 
 
 def _resolve_fold_cohort(
@@ -860,61 +730,3 @@ def evaluate_fold(
             "segmenter_provenance": seg.provenance if seg is not None else None,
         },
     )
-
-
-def read_summary(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """Read a ``summary.json`` written by :meth:`FoldEvaluation.write` (schema :data:`EVALUATION`).
-
-    Returns:
-        The whole object: the provenance header (``parameters``, ``inputs``), ``episodes`` and
-        per method ``summary`` (table values, ``null`` where undefined), ``coverage``,
-        ``groups``, ``worst_group`` and ``segmentation``.
-
-    Raises:
-        DatasetNotFoundError: No such file.
-        FormatError: Not an evaluation summary, a newer version, or a malformed field (named
-            by its location, e.g. ``methods.Ours.coverage.ldj.n_scored``).
-    """
-    obj = EVALUATION.read_json(path)
-    validate_model(_summary_model(), obj, where=str(path))
-    return obj
-
-
-@functools.cache
-def _summary_model() -> Any:
-    """The pydantic model of ``summary.json`` (built on first use, so pydantic loads lazily)."""
-    from pydantic import BaseModel, ConfigDict
-
-    class Coverage(BaseModel):
-        n_reference_defined: int
-        n_scored: int
-        n_prediction_undefined: int
-        frames_missing: int
-
-    class GroupValue(BaseModel):
-        value: float | None
-        n: int
-
-    class WorstGroup(BaseModel):
-        group: str
-        value: float | None
-
-    class MethodSummary(BaseModel):
-        model_config = ConfigDict(extra="allow")
-        summary: dict[str, float | None]
-        n_episodes: int
-        n_excluded_state: int
-        coverage: dict[str, Coverage]
-        groups: dict[str, dict[str, GroupValue]]
-        worst_group: dict[str, WorstGroup]
-        segmentation: dict[str, Any] | None
-
-    class Summary(BaseModel):
-        model_config = ConfigDict(extra="allow")
-        parameters: dict[str, Any]
-        inputs: dict[str, Any]
-        episodes: list[str]
-        methods: dict[str, MethodSummary]
-        classifier_on_recorded: dict[str, Any] | None
-
-    return Summary

@@ -10,7 +10,7 @@ caller's plotting backend and open figures are left alone.
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -26,7 +26,7 @@ from openh_kin.trajectory import Trajectory
 if TYPE_CHECKING:
     from openh_kin.evaluate import EvaluationReport
 
-__all__ = ["plot_paired_errors", "plot_trajectory"]
+__all__ = ["plot_fold", "plot_paired_errors", "plot_trajectory"]
 
 FloatArray = NDArray[np.float64]
 
@@ -163,3 +163,43 @@ def plot_trajectory(
     axes[0].legend(fontsize=7)
     axes[0].set_title(f"{reference.key} {ARMS[arm]}", fontsize=8)
     return _save(fig, path, force)
+
+
+def plot_fold(
+    report: EvaluationReport,
+    references: Sequence[Trajectory],
+    methods: Mapping[str, Sequence[Trajectory]],
+    folder: str | os.PathLike[str],
+    *,
+    baseline: str | None = None,
+    force: bool = False,
+) -> list[Path]:
+    """The plots ``openh-kin evaluate --plots`` writes into ``folder`` (created).
+
+    With two or more methods, ``paired_<metric>.png`` for the calibrated, orientation and path
+    errors (``baseline``, default the second method, on x; the first other method on y); always
+    ``trajectory.png``, the traces of the test episode with the longest recorded path.
+
+    Raises:
+        ArgumentError: ``baseline`` is not a method.
+        MissingDependencyError: matplotlib is not installed.
+        OutputExistsError: A plot exists and ``force`` is false.
+    """
+    names = list(methods)
+    if baseline is not None and baseline not in methods:
+        raise ArgumentError(f"baseline {baseline!r} is not one of the methods {names}")
+    out = Path(folder)
+    out.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+    if len(names) >= 2:
+        base = baseline or names[1]
+        ours = next(n for n in names if n != base)
+        for metric in ("calibrated_cm", "orientation_deg", "path_cm"):
+            path = out / f"paired_{metric}.png"
+            written.append(plot_paired_errors(report, metric, base, ours, path, force=force))
+    if references and names:
+        ref_path = report.methods[names[0]].motion.reference.path_m
+        i = int(np.argmax([np.nansum(r) for r in ref_path])) if len(ref_path) else 0
+        traces = {n: methods[n][i] for n in names}
+        written.append(plot_trajectory(references[i], traces, out / "trajectory.png", force=force))
+    return written

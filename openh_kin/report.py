@@ -1,35 +1,55 @@
-"""Evaluation reports as text: the paper's Tables 2 and 5 in Markdown, tidy CSV, summary CSV.
+"""Evaluation reports as files: the paper's Tables 2 and 5 in Markdown, CSV and summary JSON.
 
 Renders an :class:`~openh_kin.evaluate.EvaluationReport`: :func:`render_markdown` gives Table 2
 (``tab:main``, state reconstruction) and Table 5 (``tab:downstream``) layouts with the best value
 of each column in bold (complete methods only; a value computed with excluded frames is marked
 ``†`` and never ranked), segmentation details, per-group tables with ``n`` and the worst group;
 :func:`write_tidy_csv` one row per method, episode, arm and metric; :func:`write_summary_csv` one
-row per method. Every file is written atomically (:mod:`openh_kin.files`).
+row per method; :func:`summary_dict` is the body of ``summary.json`` (schema :data:`EVALUATION`,
+read back and validated with :func:`read_summary`). Every file is written atomically
+(:mod:`openh_kin.files`).
 """
 
 from __future__ import annotations
 
 import csv
+import functools
 import io
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
-from openh_kin.files import atomic_write_text
+import numpy as np
+from numpy.typing import NDArray
+
+from openh_kin.episode import ARMS
+from openh_kin.files import Schema, atomic_write_text, validate_model
+from openh_kin.metrics import MotionErrors, StateErrors
 
 if TYPE_CHECKING:
     from openh_kin.evaluate import EvaluationReport
 
 __all__ = [
     "DOWNSTREAM_COLUMNS",
+    "EVALUATION",
+    "EVALUATION_SCHEMA",
     "STATE_COLUMNS",
+    "read_summary",
     "render_markdown",
+    "summary_dict",
+    "tidy_rows",
     "write_summary_csv",
     "write_tidy_csv",
 ]
+
+EVALUATION = Schema("openh_kin.evaluation", 1)
+"""Schema of ``summary.json`` (:meth:`openh_kin.evaluate.FoldEvaluation.write`)."""
+EVALUATION_SCHEMA = EVALUATION.id
+EVALUATION_SCHEMA_VERSION = EVALUATION.version
+
+FloatArray = NDArray[np.float64]
 
 STATE_COLUMNS: tuple[tuple[str, str, str, int], ...] = (
     ("rigid_cm", "Rigid", "cm", 4),
@@ -248,3 +268,164 @@ def write_summary_csv(
             ]
         )
     return atomic_write_text(path, buf.getvalue(), force=force)
+
+
+# ---------------------------------------------------------------------------------------------
+# tidy rows and the summary JSON
+# ---------------------------------------------------------------------------------------------
+def tidy_rows(report: EvaluationReport) -> list[dict[str, Any]]:
+    """One row per (method, episode, arm, metric): the tidy table :func:`write_tidy_csv` writes.
+
+    ``arm`` is ``psm1``, ``psm2`` or ``episode`` (the paper's episode value: state errors
+    averaged over arms, motion indicators averaged over arms before the absolute error).
+    """
+    rows: list[dict[str, Any]] = []
+    for m in report.methods.values():
+        per_arm: dict[str, FloatArray] = {k: getattr(m.state, k) for k in StateErrors.METRICS}
+        ri, pi = m.motion.reference, m.motion.prediction
+        for name, attr, scale in (
+            ("path_cm", "path_m", 100.0),
+            ("speed_cm_s", "speed_m_s", 100.0),
+            ("ldj", "ldj", 1.0),
+            ("closures", "closures", 1.0),
+        ):
+            per_arm[name] = scale * np.abs(getattr(pi, attr) - getattr(ri, attr))
+        for i, key in enumerate(report.keys):
+            for metric, arr in per_arm.items():
+                for a, arm in enumerate(ARMS):
+                    rows.append(_row(m.name, key, report.groups[i], arm, metric, arr[i, a]))
+                rows.append(
+                    _row(
+                        m.name,
+                        key,
+                        report.groups[i],
+                        "episode",
+                        metric,
+                        m.episode_values(metric)[i],
+                    )
+                )
+            if m.episode_f1_25 is not None:
+                rows.append(
+                    _row(m.name, key, report.groups[i], "episode", "f1_25", m.episode_f1_25[i])
+                )
+    return rows
+
+
+def summary_dict(report: EvaluationReport) -> dict[str, Any]:
+    """JSON-ready summary of a report, no per-episode rows: the body of ``summary.json``."""
+    methods: dict[str, Any] = {}
+    for name, m in report.methods.items():
+        methods[name] = {
+            "summary": _clean(m.summary()),
+            "n_episodes": len(report.keys),
+            "n_excluded_state": m.state.n_excluded,
+            "n_reference_defined": {k: int(v.sum()) for k, v in m.motion.reference_defined.items()},
+            "n_prediction_undefined": {
+                k: int(v.sum()) for k, v in m.motion.prediction_undefined.items()
+            },
+            "coverage": {k: m.coverage(k) for k in (*StateErrors.METRICS, *MotionErrors.METRICS)},
+            "segmentation": (
+                _clean(m.segmentation.to_dict()) if m.segmentation is not None else None
+            ),
+            "groups": {
+                g: {k: {"value": _num(v[0]), "n": v[1]} for k, v in d.items()}
+                for g, d in report.group_table(name).items()
+            },
+            "worst_group": {
+                k: {"group": g, "value": _num(v)} for k, (g, v) in report.worst_group(name).items()
+            },
+        }
+    return {
+        "episodes": list(report.keys),
+        "methods": methods,
+        "classifier_on_recorded": (
+            _clean(report.classifier_ceiling.to_dict())
+            if report.classifier_ceiling is not None
+            else None
+        ),
+    }
+
+
+def _num(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def _clean(obj: Any) -> Any:
+    if isinstance(obj, Mapping):
+        return {str(k): _clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_clean(v) for v in obj]
+    if isinstance(obj, (float, np.floating)):
+        return _num(float(obj))
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
+
+
+def _row(method: str, key: str, group: str, arm: str, metric: str, value: float) -> dict[str, Any]:
+    return {
+        "method": method,
+        "episode": key,
+        "group": group,
+        "arm": arm,
+        "metric": metric,
+        "value": float(value) if math.isfinite(value) else math.nan,
+    }
+
+
+def read_summary(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """Read a ``summary.json`` written by :meth:`~openh_kin.evaluate.FoldEvaluation.write`.
+
+    Returns:
+        The whole object: the provenance header (``parameters``, ``inputs``), ``episodes`` and
+        per method ``summary`` (table values, ``null`` where undefined), ``coverage``,
+        ``groups``, ``worst_group`` and ``segmentation``.
+
+    Raises:
+        DatasetNotFoundError: No such file.
+        FormatError: Not an evaluation summary, a newer version, or a malformed field (named
+            by its location, e.g. ``methods.Ours.coverage.ldj.n_scored``).
+    """
+    obj = EVALUATION.read_json(path)
+    validate_model(_summary_model(), obj, where=str(path))
+    return obj
+
+
+@functools.cache
+def _summary_model() -> Any:
+    """The pydantic model of ``summary.json`` (built on first use, so pydantic loads lazily)."""
+    from pydantic import BaseModel, ConfigDict
+
+    class Coverage(BaseModel):
+        n_reference_defined: int
+        n_scored: int
+        n_prediction_undefined: int
+        frames_missing: int
+
+    class GroupValue(BaseModel):
+        value: float | None
+        n: int
+
+    class WorstGroup(BaseModel):
+        group: str
+        value: float | None
+
+    class MethodSummary(BaseModel):
+        model_config = ConfigDict(extra="allow")
+        summary: dict[str, float | None]
+        n_episodes: int
+        n_excluded_state: int
+        coverage: dict[str, Coverage]
+        groups: dict[str, dict[str, GroupValue]]
+        worst_group: dict[str, WorstGroup]
+        segmentation: dict[str, Any] | None
+
+    class Summary(BaseModel):
+        model_config = ConfigDict(extra="allow")
+        parameters: dict[str, Any]
+        inputs: dict[str, Any]
+        episodes: list[str]
+        methods: dict[str, MethodSummary]
+        classifier_on_recorded: dict[str, Any] | None
+
+    return Summary

@@ -67,3 +67,18 @@ def test_missing_matplotlib_names_the_extra(
     with pytest.raises(MissingDependencyError, match=r"pip install 'openh-kin\[vision\]'"):
         plots.plot_trajectory(ref, {}, tmp_path / "t.png")
     assert not (tmp_path / "t.png").exists()
+
+
+def test_plot_fold_writes_the_paired_plots_and_one_trace(tmp_path: Path) -> None:
+    pytest.importorskip("matplotlib")
+    g = np.random.default_rng(6)
+    refs = [trajectory(g, f"e{i}", 50) for i in range(4)]
+    methods = {n: [noisy(g, r, s) for r in refs] for n, s in (("Ours", 0.01), ("Base", 0.05))}
+    rep = ev.evaluate(refs, methods, 0.5)
+    got = plots.plot_fold(rep, refs, methods, tmp_path / "plots")
+    assert sorted(p.name for p in got) == [
+        "paired_calibrated_cm.png", "paired_orientation_deg.png", "paired_path_cm.png",
+        "trajectory.png",
+    ]  # fmt: skip
+    with pytest.raises(ArgumentError, match="baseline 'x'"):
+        plots.plot_fold(rep, refs, methods, tmp_path / "p2", baseline="x")

@@ -1,10 +1,12 @@
 """Benchmark: train the paper's two-stage MS-TCN motion segmenter on a 300-episode fold (CPU).
 
-Generates phase-based two-arm kinematics (idle, minimum-jerk moves, jaw closing and opening),
-derives motion thresholds and classes from the training episodes, trains
-:func:`openh_kin.segmentation.train_segmenter` and reports the training time, frame accuracy,
-temporal mAP, F1@{10,25,50} and edit on held-out episodes, for the recorded kinematics and for
-noisy "reconstructions" of them (the same classifier, as in the paper's Table 5).
+Generates two-arm kinematics with :func:`openh_kin.synth.kinematics.simulate_arm` (the phase
+generator behind the synthetic leaves: idle, minimum-jerk moves, jaw closing and opening, smooth
+tremor; a recording gap in one episode out of ten), derives motion thresholds and classes from
+the training episodes, trains :func:`openh_kin.models.mstcn.train_segmenter` and reports the
+training time, frame accuracy, temporal mAP, F1@{10,25,50} and edit on held-out episodes, for
+the recorded kinematics and for noisy "reconstructions" of them (the same classifier, as in the
+paper's Table 5).
 
     python tools/bench_segmentation.py                   # 300 train / 100 test episodes
     python tools/bench_segmentation.py --episodes 60 --epochs 3    # quick look
@@ -20,60 +22,46 @@ import numpy as np
 import torch
 
 from openh_kin.episode import Intervals
-from openh_kin.metrics import Trajectory
-from openh_kin.segmentation import (
+from openh_kin.metrics import (
     MOTION_CLASSES,
     MotionThresholds,
-    MSTCNConfig,
+    Trajectory,
     segmentation_scores,
-    train_segmenter,
     trajectory_classes,
 )
+from openh_kin.models.mstcn import MSTCNConfig, train_segmenter
+from openh_kin.synth.camera import PinholeCamera
+from openh_kin.synth.kinematics import InstrumentModel, MotionStats, Workspace, simulate_arm
 
-
-def _min_jerk(m: int) -> np.ndarray:
-    s = np.arange(1, m + 1) / m
-    return np.asarray(s**3 * (10 - 15 * s + 6 * s * s))
+CAMERA = PinholeCamera.from_fov(320, 180, 60.0)
 
 
 def phase_episode(g: np.random.Generator, key: str, n: int = 150, fps: float = 30.0) -> Trajectory:
-    """Two arms of phase-based kinematics; a recording gap in one episode out of ten."""
+    """Two arms of synthetic phase kinematics; a 0.5 s recording gap in one episode of ten."""
     t = np.arange(n) / fps
     if g.random() < 0.1:
         t[int(g.integers(30, n - 30)) :] += 0.5
-    pos = np.zeros((2, n, 3))
-    jaw = np.zeros((2, n))
-    for a in range(2):
-        p = g.uniform(-0.03, 0.03, 3) + np.array([0.0, 0.0, 0.1])
-        j = g.uniform(0.6, 1.2) if g.random() < 0.5 else g.uniform(-0.2, 0.05)
-        k = 0
-        while k < n:
-            kind = g.choice(["idle", "move", "jaw"], p=[0.3, 0.45, 0.25])
-            m = int(g.integers(8, 20)) if kind == "jaw" else int(g.integers(10, 60))
-            mj = _min_jerk(m)
-            sl = slice(k, min(k + m, n))
-            ln = sl.stop - sl.start
-            if kind == "idle":
-                pos[a, sl] = p
-                jaw[a, sl] = j
-            elif kind == "move":
-                d = g.normal(size=3)
-                d *= g.uniform(0.005, 0.05) / np.linalg.norm(d)
-                pos[a, sl] = p + mj[:ln, None] * d
-                jaw[a, sl] = j
-                p = p + d
-            else:
-                nj = g.uniform(-0.2, 0.05) if j > 0.45 else g.uniform(0.6, 1.2)
-                drift = g.normal(size=3) * 5e-4
-                pos[a, sl] = p + mj[:ln, None] * drift
-                jaw[a, sl] = j + mj[:ln] * (nj - j)
-                p, j = p + drift, nj
-            k += m
-    pos += 3e-5 * g.normal(size=pos.shape)
-    jaw += 2e-3 * g.normal(size=jaw.shape)
-    q = np.zeros((2, n, 4))
-    q[..., 3] = 1.0
-    return Trajectory(key, t, pos, q, jaw, Intervals.from_timestamps(t, fps).interval_id)
+    arms = [
+        simulate_arm(
+            g,
+            n,
+            fps,
+            arm=a,
+            camera=CAMERA,
+            workspace=Workspace(),
+            stats=MotionStats(),
+            instrument=InstrumentModel(),
+        )
+        for a in range(2)
+    ]
+    return Trajectory(
+        key,
+        t,
+        np.stack([a.tip_m for a in arms]),
+        np.stack([a.quat_xyzw for a in arms]),
+        np.stack([a.jaw_rad for a in arms]),
+        Intervals.from_timestamps(t, fps).interval_id,
+    )
 
 
 def reconstruction(
