@@ -526,7 +526,7 @@ def motion_indicators(
     e = len(trajs)
     keys = tuple(tr.key for tr in trajs)
     if frame_masks is not None and len(frame_masks) != e:
-        raise FormatError(f"{len(frame_masks)} frame masks for {e} trajectories")
+        raise ArgumentError(f"{len(frame_masks)} frame masks for {e} trajectories")
     fl = _Flat.of(trajs)
     p = _cat(trajs, "position_m", (3,))
     jaw = _cat(trajs, "jaw_rad", ())
@@ -535,7 +535,9 @@ def motion_indicators(
         fm = [np.asarray(m, dtype=bool) for m in frame_masks]
         for tr, m in zip(trajs, fm, strict=True):
             if m.shape != (a, tr.n_frames):
-                raise FormatError(f"{tr.key}: frame mask {m.shape}, expected ({a}, {tr.n_frames})")
+                raise ArgumentError(
+                    f"{tr.key}: frame mask {m.shape}, expected ({a}, {tr.n_frames})"
+                )
         valid = valid & np.concatenate([m.reshape(-1) for m in fm])
     base = valid & np.isfinite(fl.t)
     # positions: path, speed, LDJ
