@@ -82,9 +82,11 @@ __all__ = [
     "DOWNSTREAM_COLUMNS",
     "EVALUATION",
     "EVALUATION_SCHEMA",
+    "EVALUATION_SCHEMA_VERSION",
     "OUTPUT_FILES",
     "PREDICTIONS",
     "PREDICTIONS_SCHEMA",
+    "PREDICTIONS_SCHEMA_VERSION",
     "STATE_COLUMNS",
     "EvaluationReport",
     "FoldEvaluation",
@@ -93,6 +95,7 @@ __all__ = [
     "align_predictions",
     "evaluate",
     "evaluate_fold",
+    "plot_fold",
     "plot_paired_errors",
     "plot_trajectory",
     "read_predictions",
@@ -100,6 +103,8 @@ __all__ = [
     "render_markdown",
     "restrict_trajectory",
     "retained_rows",
+    "summary_dict",
+    "tidy_rows",
     "write_predictions",
     "write_summary_csv",
     "write_tidy_csv",
@@ -110,7 +115,6 @@ OUTPUT_FILES: tuple[str, ...] = ("tables.md", "episodes.csv", "summary.csv", "su
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
-_ = (PREDICTIONS_SCHEMA_VERSION, EVALUATION_SCHEMA_VERSION)  # for callers of the old module
 
 
 # ---------------------------------------------------------------------------------------------
@@ -531,7 +535,10 @@ def _read_episodes(
 
 def evaluate_fold(
     root: str | os.PathLike[str],
-    predictions: Sequence[str | os.PathLike[str]] | Mapping[str, Mapping[str, Trajectory]],
+    predictions: str
+    | os.PathLike[str]
+    | Sequence[str | os.PathLike[str]]
+    | Mapping[str, Mapping[str, Trajectory]],
     *,
     splits: str | os.PathLike[str] | Splits,
     fold: int,
@@ -565,8 +572,8 @@ def evaluate_fold(
 
     Args:
         root: Open-H root (the folder that holds ``Surgical/``).
-        predictions: Predictions files (one method each; :func:`~openh_kin.predictions.
-            write_predictions`), or ``{method: {key: Prediction}}``.
+        predictions: A predictions file or several (one method each; written by
+            :func:`~openh_kin.predictions.write_predictions`), or ``{method: {key: Prediction}}``.
         splits: A splits file (``openh-split make``) or a loaded :class:`~openh_kin.splits.Splits`.
         fold: The test fold, ``1..K``.
         cohort: Cohort name or definition file; default the splits file's cohort.
@@ -640,7 +647,8 @@ def evaluate_fold(
     if isinstance(predictions, Mapping):
         items = [(str(n), p, None) for n, p in predictions.items()]
     else:
-        for file in predictions:
+        files = [predictions] if isinstance(predictions, (str, os.PathLike)) else predictions
+        for file in files:
             method_name, from_file = read_predictions(file)
             items.append((method_name, from_file, os.fspath(file)))
     if not items:

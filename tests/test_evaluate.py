@@ -16,6 +16,7 @@ from evaluation_cases import gap_fold, noisy, trajectory
 
 from openh_kin import evaluate as ev
 from openh_kin.errors import ArgumentError, FormatError, OutputExistsError, SplitError
+from openh_kin.files import hash_file
 from openh_kin.metrics import MotionThresholds, Trajectory, motion_errors, state_errors
 from openh_kin.models.mstcn import MSTCNConfig, train_segmenter
 
@@ -217,6 +218,14 @@ def test_evaluate_fold_checks_the_cohort_and_writes_a_readable_summary(
     assert summary["schema"] == ev.EVALUATION_SCHEMA and summary["parameters"]["fold"] == fold
     assert summary["inputs"]["predictions"] == {"R": "in memory"}
     assert summary["episodes"] == list(res.report.keys)
+    # one predictions file given as a plain path is one method, with its hash recorded
+    file = ev.write_predictions(tmp_path / "r.h5", list(preds.values()), method="R")
+    one = ev.evaluate_fold(root, str(file), splits=splits, fold=fold, segmentation=False)
+    assert list(one.methods) == ["R"]
+    assert one.inputs["predictions"] == {str(file): hash_file(file)}
+    assert one.report.methods["R"].summary() == pytest.approx(
+        res.report.methods["R"].summary(), nan_ok=True
+    )
     bad = json.loads(written["summary.json"].read_text())
     bad["methods"]["R"]["coverage"]["ldj"]["n_scored"] = "many"
     (tmp_path / "bad.json").write_text(json.dumps(bad))
