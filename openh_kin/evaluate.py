@@ -74,7 +74,8 @@ from openh_kin.report import (
 from openh_kin.trajectory import Trajectory
 
 if TYPE_CHECKING:
-    from openh_kin.cohorts import Cohort, EpisodeManifest
+    from openh_kin.cohorts import Cohort
+    from openh_kin.manifests import EpisodeManifest
     from openh_kin.models.mstcn import MotionSegmenter, MSTCNConfig
     from openh_kin.splits import Splits
 
@@ -399,7 +400,7 @@ def restrict_trajectory(tr: Trajectory, keep: NDArray[np.bool_]) -> Trajectory:
 def retained_rows(episode: Episode, intervals: Sequence[tuple[int, int]]) -> BoolArray:
     """``(T,)`` rows of ``episode`` whose frame index lies in a retained interval.
 
-    An interval manifest (:func:`openh_kin.cohorts.load_manifest`) gives half-open
+    An interval manifest (:func:`openh_kin.manifests.load_manifest`) gives half-open
     ``[start, stop)`` intervals in **frame indices** (``episode.frame_index``), not row
     positions: after a recording gap the two differ (the frame index jumps over the dropped
     frames, the rows do not).
@@ -520,7 +521,7 @@ def _read_episodes(
     """The usable episodes with these keys, read from the cohort's leaves (``LeafReader``)."""
     from tqdm import tqdm
 
-    from openh_kin.cohorts import open_leaf, resolve_leaves
+    from openh_kin.inventory import open_leaf, resolve_leaves
 
     found: dict[str, Episode] = {}
     leaves = resolve_leaves(root, cohort, manifest)
@@ -597,7 +598,7 @@ def evaluate_fold(
             (without ``allow_missing``) lacks frames.
         DatasetNotFoundError: The root, a leaf or an input file does not exist.
     """
-    from openh_kin.cohorts import load_manifest
+    from openh_kin.manifests import load_manifest
     from openh_kin.splits import Splits, load_splits
 
     say = log or (lambda _msg: None)

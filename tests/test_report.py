@@ -38,7 +38,7 @@ def test_tidy_rows_and_summary_match_the_report_and_read_back(tmp_path: Path) ->
         rep.methods["Ours"].summary()["rigid_cm"]
     )
     assert ev.read_summary is R.read_summary and ev.EVALUATION is R.EVALUATION
-    tidy = list(csv.DictReader(R.write_tidy_csv(rep, tmp_path / "e.csv").open()))
+    tidy = list(csv.DictReader(R.write_tidy_csv(rep, tmp_path / "e.csv").read_text().splitlines()))
     assert [float(x["value"] or math.nan) for x in tidy[:3]] == pytest.approx(
         [r["value"] for r in rows[:3]], nan_ok=True
     )
