@@ -57,7 +57,8 @@ MOTION_CLASSES: tuple[str, ...] = (
 """The paper's five motion classes; a class label is an index into this tuple.
 
 Used by the synthetic ground truth (:mod:`openh_kin.synth`) and the motion classes and
-segmentation (:mod:`openh_kin.metrics.classes`, :mod:`openh_kin.models.mstcn`), so both always number the classes the same way.
+segmentation (:mod:`openh_kin.metrics.classes`, :mod:`openh_kin.models.mstcn`),
+so both always number the classes the same way.
 """
 
 DEFAULT_GAP_FACTOR = 1.5
