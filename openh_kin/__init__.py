@@ -7,7 +7,7 @@ metrics. See README.md and docs/ for the user guide.
 
 from __future__ import annotations
 
-__version__ = "0.1.0"
+from openh_kin._version import __version__
 
 from openh_kin.episode import ARMS, ArmStates, Episode, Intervals, Repair
 from openh_kin.errors import (

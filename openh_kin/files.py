@@ -54,7 +54,7 @@ ModelT = TypeVar("ModelT", bound="BaseModel")
 
 def package_version() -> str:
     """The installed openh-kin version."""
-    from openh_kin import __version__
+    from openh_kin._version import __version__
 
     return __version__
 
