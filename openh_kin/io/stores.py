@@ -351,13 +351,14 @@ class LandmarkStoreWriter:
         segmenter: The segmenter name, stored as the root attribute ``segmenter``.
         force: Replace an existing file.
         resume: Continue an existing store: its complete episodes are kept (see
-            :attr:`done`) and half-written ones are removed. Its ``segmenter`` and
-            ``parameters`` must equal the given ones. Without ``resume`` or ``force`` an
-            existing file is an error.
+            :attr:`done`) and half-written ones are removed. Its ``segmenter``,
+            ``parameters`` and ``inputs`` must equal the given ones. Without ``resume`` or
+            ``force`` an existing file is an error.
 
     Raises:
         OutputExistsError: ``path`` exists and neither ``force`` nor ``resume`` is given.
-        ArgumentError: ``resume`` with a store written with another segmenter or parameters;
+        ArgumentError: ``resume`` with a store written with another segmenter, parameters or
+            inputs;
             both ``force`` and ``resume``.
         FormatError: ``resume`` on a file that is not a readable store of this schema.
     """
@@ -428,6 +429,16 @@ class LandmarkStoreWriter:
             found_seg = str(_decode(f.attrs.get("segmenter", "")))
             found_par = json.loads(str(_decode(f.attrs.get("parameters", "{}"))))
             want_par = json.loads(dumps_json(self.parameters))
+            found_in = json.loads(str(_decode(f.attrs.get("inputs", "{}"))))
+            want_in = json.loads(dumps_json(self.inputs))
+            if found_in != want_in and found_seg == self.segmenter and found_par == want_par:
+                changed = sorted(
+                    k for k in set(found_in) | set(want_in) if found_in.get(k) != want_in.get(k)
+                )
+                raise ArgumentError(
+                    f"{self.path} was written from other inputs ({', '.join(changed)} differ); "
+                    "pass --force to start over or choose another --out"
+                )
             if found_seg != self.segmenter or found_par != want_par:
                 diff = sorted(
                     k for k in set(found_par) | set(want_par) if found_par.get(k) != want_par.get(k)

@@ -1,0 +1,145 @@
+"""Measure a landmark store against the ground truth of synthetic leaves.
+
+:func:`evaluate_store` compares every episode of a store written for synthetic leaves with the
+leaves' sidecars (``GroundTruth``):
+
+* **Arm assignment.** A ``(frame, arm)`` pair counts when the ground truth labels at least one
+  pixel of that arm's instrument in the frame. It is *right* when the store has an instrument
+  for that arm and the store's landmarks lie closer to that arm's ground-truth landmarks than
+  to the other arm's (mean distance over the landmarks available in the store and in view in
+  the ground truth); with the other arm out of view, closer than ``max_error`` of the diagonal.
+* **Landmark error**: for ground-truth *visible* landmarks that the store has, the distance
+  between the store's point and the ground truth's, in % of the image diagonal, per landmark
+  type; visible landmarks the store lacks are counted as ``missing``.
+* ``swap_free``: the same errors with left and right gripper taken in whichever order is
+  closer, because the renderings' jaws are mirror-symmetric (a mask cannot tell the tool's
+  left jaw from its right one, see ``docs/perception.md``).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from openh_kin.perception.layout import LANDMARK_NAMES
+
+__all__ = ["evaluate_store"]
+
+
+def evaluate_store(
+    store: str | os.PathLike[str], root: str | os.PathLike[str], *, max_error: float = 0.1
+) -> dict[str, Any]:
+    """Assignment accuracy and landmark errors of ``store`` against synthetic ground truth.
+
+    Args:
+        store: A landmark store of synthetic leaves.
+        root: The synthetic Open-H root holding the leaves (and their ``synth/`` sidecars).
+        max_error: Largest mean landmark distance (fraction of the diagonal) for a single
+            visible instrument to count as rightly assigned.
+
+    Returns:
+        ``{"assignment": {"pairs", "right", "accuracy"}, "landmarks": {name: {"n", "missing",
+        "median_pct", "p90_pct"}}, "swap_free": {...}, "episodes": n}``.
+    """
+    from openh_kin.io.stores import LandmarkStore
+    from openh_kin.synth import GroundTruth
+
+    base = Path(root)
+    st = LandmarkStore(store)
+    pairs = right = 0
+    errs: dict[str, list[float]] = {n: [] for n in LANDMARK_NAMES}
+    swap_errs: dict[str, list[float]] = {n: [] for n in LANDMARK_NAMES}
+    missing = dict.fromkeys(LANDMARK_NAMES, 0)
+    by_leaf: dict[str, list[str]] = {}
+    for key in st:
+        leaf, _, ep = key.rpartition("/")
+        by_leaf.setdefault(leaf, []).append(ep)
+    for leaf, eps in sorted(by_leaf.items()):
+        with GroundTruth(base / leaf / "synth" / "ground_truth.h5") as gt:
+            for ep in eps:
+                idx = int(ep.split("_")[1])
+                g = gt.episode(idx)
+                lab = gt.labels(idx)
+                t_n, h, w = lab.shape
+                size = np.array([w, h], dtype=np.float64)
+                diag = math.hypot(w, h)
+                arr = st.episode(f"{leaf}/{ep}")
+                got = arr["landmarks"].astype(np.float64) * size  # edge coordinates
+                gt_px = g.landmarks_px.astype(np.float64) + 0.5
+                counts = np.stack(
+                    [((lab > 4 * a) & (lab <= 4 * a + 4)).reshape(t_n, -1).sum(1) for a in (0, 1)],
+                    axis=1,
+                )
+                for t in range(t_n):
+                    for a in (0, 1):
+                        if counts[t, a] == 0:
+                            continue
+                        pairs += 1
+                        have = arr["available"][t, a]
+                        if not have.any():
+                            continue
+
+                        da = _mean_dist(got[t, a], gt_px[t, a], have & g.in_view[t, a], diag)
+                        db = _mean_dist(
+                            got[t, a], gt_px[t, 1 - a], have & g.in_view[t, 1 - a], diag
+                        )
+                        if counts[t, 1 - a] > 0 and math.isfinite(db):
+                            right += int(da < db)
+                        else:
+                            right += int(da < max_error)
+                    for a in (0, 1):
+                        vis = g.visible[t, a]
+                        for k, name in enumerate(LANDMARK_NAMES):
+                            if not vis[k]:
+                                continue
+                            if not arr["available"][t, a, k]:
+                                missing[name] += 1
+                                continue
+                            e = float(np.hypot(*(got[t, a, k] - gt_px[t, a, k]))) / diag * 100
+                            errs[name].append(e)
+                            if k in (4, 5):
+                                o = 9 - k  # the other gripper
+                                alt = math.inf
+                                if arr["available"][t, a, o]:
+                                    alt = (
+                                        float(np.hypot(*(got[t, a, o] - gt_px[t, a, k])))
+                                        / diag
+                                        * 100
+                                    )
+                                swap_errs[name].append(min(e, alt))
+                            else:
+                                swap_errs[name].append(e)
+
+    def table(src: dict[str, list[float]]) -> dict[str, dict[str, float]]:
+        out = {}
+        for n in LANDMARK_NAMES:
+            v = np.asarray(src[n])
+            out[n] = {
+                "n": int(v.size),
+                "missing": int(missing[n]),
+                "median_pct": float(np.median(v)) if v.size else math.nan,
+                "p90_pct": float(np.percentile(v, 90)) if v.size else math.nan,
+            }
+        return out
+
+    return {
+        "episodes": len(st.keys()),
+        "assignment": {
+            "pairs": pairs,
+            "right": right,
+            "accuracy": right / pairs if pairs else math.nan,
+        },
+        "landmarks": table(errs),
+        "swap_free": table(swap_errs),
+    }
+
+
+def _mean_dist(got: Any, ref: Any, ok: Any, diag: float) -> float:
+    """Mean distance of ``got`` (6, 2) to ``ref`` (6, 2) over ``ok``, in diagonals (inf: none)."""
+    if not ok.any():
+        return math.inf
+    return float(np.hypot(*(got[ok] - ref[ok]).T).mean()) / diag
