@@ -368,7 +368,13 @@ def run_landmarks(
     )
     try:
         todo = [e for e in episodes if e.key not in writer.done]
-        bar = tqdm(todo, desc=f"landmarks {cohort}", unit="ep", disable=not progress, leave=False)
+        bar = tqdm(
+            todo,
+            desc=f"landmarks {cohort}",
+            unit="ep",
+            disable=None if progress else True,
+            leave=False,
+        )
         readers: dict[Path, Any] = {}
         for ep in bar:
             if ep.leaf_dir not in readers:
@@ -481,7 +487,9 @@ def merge_stores(
     with LandmarkStoreWriter(
         target, parameters=params, inputs=inputs, segmenter=ref.segmenter, force=force
     ) as w:
-        for k in tqdm(all_keys, desc="merge", unit="ep", disable=not progress, leave=False):
+        for k in tqdm(
+            all_keys, desc="merge", unit="ep", disable=None if progress else True, leave=False
+        ):
             s = next(x for x in stores if str(x.path) == owner[k])
             attrs = s.episode_attrs(k)
             kept = {a: v for a, v in attrs.items() if a not in ("frames", "complete")}

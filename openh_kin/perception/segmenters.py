@@ -310,15 +310,18 @@ class MaskSegmenter:
         return "hdf5" if self.is_h5 else "png"
 
     def input_hash(self) -> str:
-        """Hash of the mask files' names and sizes (contents are not read)."""
+        """Hash of the mask files' names.
+
+        Contents are not read, so repairing a damaged file and resuming a run is allowed.
+        """
         import hashlib
 
         h = hashlib.sha256()
         if self.is_h5:
-            h.update(f"{self.path.name}\0{self.path.stat().st_size}".encode())
+            h.update(self.path.name.encode())
         else:
             for p in sorted(self.path.rglob("*.png")):
-                h.update(f"{p.relative_to(self.path).as_posix()}\0{p.stat().st_size}\0".encode())
+                h.update(f"{p.relative_to(self.path).as_posix()}\0".encode())
         return "sha256:" + h.hexdigest()
 
     def begin_episode(self, ref: EpisodeRef) -> None:

@@ -1,0 +1,165 @@
+"""``openh-kin landmarks``: masks -> arms -> landmarks and descriptors -> HDF5 landmark store.
+
+A thin layer over :func:`openh_kin.perception.run_landmarks` and
+:func:`openh_kin.perception.merge_stores`; heavy imports happen inside the commands.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+from openh_kin.cli._common import Formatter, add_force
+
+__all__ = ["register", "run", "run_merge"]
+
+EPILOG = """\
+examples:
+  openh-kin landmarks --root synth-data --cohort main --segmenter gt --out landmarks/main.h5
+  openh-kin landmarks --root synth-data --cohort main --segmenter classical --depth none \\
+      --out landmarks/main-classical.h5
+  openh-kin landmarks --root ~/data/open-h --cohort main --segmenter masks \\
+      --masks ~/masks/main.h5 --depth depth-anything --depth-weights ~/models/endosynth \\
+      --device cuda --out landmarks/main.h5
+  openh-kin landmarks --root ~/data/open-h --cohort main --segmenter sam3 \\
+      --sam3-weights ~/models/sam3.1-surgical --device cuda --shard 0/4 --out landmarks/main.h5
+  torchrun --nproc-per-node 4 -m openh_kin.cli.main landmarks ... --out landmarks/main.h5
+  openh-kin landmarks merge landmarks/main.shard-*-of-004.h5 --root ~/data/open-h \\
+      --cohort main --out landmarks/main.h5
+
+A run is resumable: episodes already complete in the store are skipped (--force starts over).
+With --shard i/n (or under torchrun, one shard per rank) each shard writes
+<out stem>.shard-III-of-NNN.h5; `landmarks merge` joins them after checking that they cover
+the cohort exactly once. See docs/perception.md.
+"""
+
+
+def _shard(text: str) -> tuple[int, int]:
+    try:
+        i, n = (int(v) for v in text.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"shard {text!r} must look like i/n, e.g. 0/4") from None
+    if n < 1 or not 0 <= i < n:
+        raise argparse.ArgumentTypeError(f"shard {text!r}: need 0 <= i < n")
+    return i, n
+
+
+def _sides(text: str) -> dict[str, str]:
+    side = text.strip().lower()
+    opposite = {"left": "right", "right": "left", "top": "bottom", "bottom": "top"}
+    if side not in opposite:
+        raise argparse.ArgumentTypeError(
+            f"--psm1-side {text!r} must be one of left, right, top, bottom"
+        )
+    return {"psm1": side, "psm2": opposite[side]}
+
+
+def register(subparsers: Any) -> argparse.ArgumentParser:
+    """Add ``landmarks`` (and ``landmarks merge``) to ``openh-kin``'s subparsers."""
+    from openh_kin.perception.depth import DEPTH_SOURCES
+    from openh_kin.perception.segmenters import SEGMENTERS
+
+    p: argparse.ArgumentParser = subparsers.add_parser(
+        "landmarks",
+        help="instrument landmarks and descriptors of a cohort -> HDF5 landmark store",
+        description=(
+            "Segment each episode's video, assign instruments to PSM1/PSM2 by image entry "
+            "point, track them, and write six landmarks per arm with the 46-value mask and "
+            "41-value depth descriptors to an HDF5 landmark store."
+        ),
+        epilog=EPILOG,
+        formatter_class=Formatter,
+    )
+    io = p.add_argument_group("input and output")
+    io.add_argument("--root", help="Open-H root (or synthetic leaf set)")
+    io.add_argument("--cohort", help="cohort name (main, cao, hamlyn, ...)")
+    io.add_argument("--out", help="landmark store to write (.h5)")
+    io.add_argument("--force", action="store_true", help="start the store over")
+    io.add_argument("--quiet", action="store_true", help="no progress bar or summary line")
+    seg = p.add_argument_group("segmentation and depth")
+    seg.add_argument("--segmenter", choices=SEGMENTERS, default="classical")
+    seg.add_argument("--masks", help="label maps for --segmenter masks (folder or .h5)")
+    seg.add_argument("--sam3-weights", help="SAM 3 weights for --segmenter sam3 (folder or id)")
+    seg.add_argument("--prompt", default="surgical instrument", help="SAM 3 text prompt")
+    seg.add_argument("--depth", choices=DEPTH_SOURCES, default="gt")
+    seg.add_argument("--depth-weights", help="Depth Anything weights (folder or hub id)")
+    seg.add_argument("--device", default="cpu", help="torch device of the model-based sources")
+    trk = p.add_argument_group("assignment")
+    trk.add_argument(
+        "--psm1-side",
+        type=_sides,
+        help="side PSM1 enters the image from (default: the cohort's convention)",
+    )
+    run_g = p.add_argument_group("distribution")
+    run_g.add_argument(
+        "--shard", type=_shard, help="i/n: episodes i, i+n, ... (default under torchrun: rank)"
+    )
+    p.set_defaults(func=run)
+    sub = p.add_subparsers(title="subcommands", metavar="SUBCOMMAND")
+    m: argparse.ArgumentParser = sub.add_parser(
+        "merge",
+        help="join shard stores, checking that they cover the cohort exactly once",
+        formatter_class=Formatter,
+    )
+    m.add_argument("shards", nargs="+", help="shard stores (.shard-III-of-NNN.h5)")
+    m.add_argument("--out", required=True, help="merged store to write")
+    m.add_argument("--root", help="Open-H root: also check against the cohort on disk")
+    m.add_argument("--cohort", help="cohort name (with --root)")
+    add_force(m)
+    m.add_argument("--quiet", action="store_true", help="no progress bar or summary line")
+    m.set_defaults(func=run_merge)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``openh-kin landmarks``."""
+    from openh_kin.errors import ArgumentError
+    from openh_kin.perception import run_landmarks
+
+    missing = [f"--{n}" for n in ("root", "cohort", "out") if getattr(args, n) is None]
+    if missing:
+        raise ArgumentError(f"openh-kin landmarks needs {', '.join(missing)}")
+    options: dict[str, Any] = {}
+    if args.segmenter == "sam3":
+        options["prompt"] = args.prompt
+    path = run_landmarks(
+        args.root,
+        args.cohort,
+        args.out,
+        segmenter=args.segmenter,
+        depth=args.depth,
+        masks=args.masks,
+        shard=args.shard,
+        force=args.force,
+        resume=not args.force,
+        progress=not args.quiet,
+        sides=args.psm1_side,
+        sam3_weights=args.sam3_weights,
+        depth_weights=args.depth_weights,
+        device=args.device,
+        segmenter_options=options,
+    )
+    if not args.quiet:
+        from openh_kin.io.stores import LandmarkStore
+
+        with LandmarkStore(path) as st:
+            print(f"{path}: {len(st)} episodes ({st.segmenter})", file=sys.stderr)
+    return 0
+
+
+def run_merge(args: argparse.Namespace) -> int:
+    """Run ``openh-kin landmarks merge``."""
+    from openh_kin.perception import merge_stores
+
+    path = merge_stores(
+        args.shards,
+        args.out,
+        root=args.root,
+        cohort=args.cohort,
+        force=args.force,
+        progress=not args.quiet,
+    )
+    if not args.quiet:
+        print(f"{path}: merged {len(args.shards)} shards", file=sys.stderr)
+    return 0

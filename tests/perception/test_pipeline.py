@@ -1,0 +1,145 @@
+"""run_landmarks and merge_stores on a tiny synthetic cohort: accuracy, resume, shards."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from openh_kin.errors import ArgumentError, FormatError, OutputExistsError
+from openh_kin.io.stores import EPISODE_ARRAYS, LandmarkStore
+from openh_kin.perception import DEPTH_DESC_NAMES, run_landmarks
+from openh_kin.perception import pipeline as pl
+from openh_kin.perception.evaluation import evaluate_store
+from openh_kin.perception.pipeline import cohort_episodes, merge_stores, shard_path
+from openh_kin.synth import GroundTruth
+
+
+def test_gt_store_contents_and_accuracy(synth_root: Path, gt_store: Path) -> None:
+    eps, hashes = cohort_episodes(synth_root, "main")
+    with LandmarkStore(gt_store) as st:
+        assert st.keys() == [e.key for e in eps] and len(hashes) == 3
+        assert st.segmenter == "gt" and st.attrs["parameters"]["depth"] == "gt"
+        for e in eps:
+            arr = st.episode(e.key)
+            with GroundTruth(e.leaf_dir / "synth" / "ground_truth.h5") as gt:
+                t = gt.episode(e.episode_index).n_frames
+            assert arr["landmarks"].shape == (t, 2, 6, 2)
+            assert set(arr) == set(EPISODE_ARRAYS)
+            ok = arr["available"]
+            assert np.isfinite(arr["landmarks"][ok]).all() and np.isnan(arr["landmarks"][~ok]).all()
+            present = arr["score"] > 0
+            assert (np.isfinite(arr["mask_desc"][present]).sum(-1) > 30).all()
+            attrs = st.episode_attrs(e.key)
+            assert isinstance(attrs["tracking_events"], list)
+            assert attrs["frames"] == t
+    r = evaluate_store(gt_store, synth_root)
+    assert r["assignment"]["pairs"] > 100
+    assert r["assignment"]["accuracy"] >= 0.995
+    lm = r["landmarks"]
+    for k in ("wrist", "left_gripper", "right_gripper"):
+        assert lm[k]["median_pct"] < 1.0 and lm[k]["missing"] == 0
+    for k in ("centroid", "distal", "entry"):
+        assert lm[k]["median_pct"] < 2.0
+
+
+def test_resume_skips_complete_episodes(
+    synth_root: Path, gt_store: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    out = tmp_path / "lm.h5"
+    shutil.copy(gt_store, out)
+
+    def boom(*a: object, **k: object) -> None:
+        raise AssertionError("a complete episode was processed again")
+
+    monkeypatch.setattr(pl, "process_episode", boom)
+    assert run_landmarks(synth_root, "main", out, segmenter="gt", progress=False) == out
+    with pytest.raises(OutputExistsError):
+        run_landmarks(synth_root, "main", out, segmenter="gt", resume=False, progress=False)
+    with pytest.raises(ArgumentError, match="other settings"):
+        run_landmarks(synth_root, "main", out, segmenter="gt", depth="none", progress=False)
+
+
+def test_interrupted_run_keeps_finished_episodes(synth_root: Path, tmp_path: Path) -> None:
+    # precomputed masks for every episode; one PNG of the second episode is truncated
+    eps, _ = cohort_episodes(synth_root, "main")
+    masks = tmp_path / "masks"
+    for e in eps:
+        folder = masks / e.key
+        folder.mkdir(parents=True)
+        with GroundTruth(e.leaf_dir / "synth" / "ground_truth.h5") as gt:
+            lab = gt.labels(e.episode_index)
+        for t in range(lab.shape[0]):
+            cv2.imwrite(str(folder / f"{t:06d}.png"), lab[t])
+    bad = masks / eps[1].key / "000005.png"
+    good = bad.read_bytes()
+    bad.write_bytes(good[:30])
+    out = tmp_path / "lm.h5"
+    with pytest.raises(FormatError) as info:
+        run_landmarks(synth_root, "main", out, segmenter="masks", masks=masks, progress=False)
+    msg = str(info.value)
+    assert str(bad) in msg and eps[1].key in msg and "\n" not in msg
+    with LandmarkStore(out) as st:
+        assert st.keys() == [eps[0].key]
+        assert st.episode(eps[0].key)["landmarks"].shape[1:] == (2, 6, 2)
+    bad.write_bytes(good)  # repaired: the resumed run finishes the cohort
+    run_landmarks(synth_root, "main", out, segmenter="masks", masks=masks, progress=False)
+    with LandmarkStore(out) as st:
+        assert st.keys() == [e.key for e in eps]
+
+
+def test_shards_and_merge(synth_root: Path, gt_store: Path, tmp_path: Path) -> None:
+    out = tmp_path / "lm.h5"
+    paths = [
+        run_landmarks(synth_root, "main", out, segmenter="gt", shard=(i, 2), progress=False)
+        for i in (0, 1)
+    ]
+    assert paths == [shard_path(out, 0, 2), shard_path(out, 1, 2)]
+    assert paths[0].name == "lm.shard-000-of-002.h5"
+    with LandmarkStore(paths[0]) as a, LandmarkStore(paths[1]) as b:
+        assert len(a) == 2 and len(b) == 1 and not set(a.keys()) & set(b.keys())
+    with pytest.raises(FormatError, match=r"shards \[1\] of 2 are missing"):
+        merge_stores(paths[:1], tmp_path / "m.h5", progress=False)
+    with pytest.raises(FormatError, match="are both shard 0/2"):
+        merge_stores([paths[0], paths[0]], tmp_path / "m.h5", progress=False)
+    merged = merge_stores(paths, tmp_path / "m.h5", root=synth_root, cohort="main", progress=False)
+    with LandmarkStore(merged) as m, LandmarkStore(gt_store) as ref:
+        assert m.keys() == ref.keys()
+        assert m.attrs["parameters"]["shard"] is None
+        for k in ref:
+            for name, arr in ref.episode(k).items():
+                np.testing.assert_array_equal(m.episode(k)[name], arr)
+        assert m.episode_attrs(k)["tracking_events"] == ref.episode_attrs(k)["tracking_events"]
+    with pytest.raises(OutputExistsError):
+        merge_stores(paths, merged, progress=False)
+    with pytest.raises(FormatError, match="not a shard store"):
+        merge_stores([gt_store], tmp_path / "m2.h5", progress=False)
+    with pytest.raises(ArgumentError, match="shard 2/2"):
+        run_landmarks(synth_root, "main", out, segmenter="gt", shard=(2, 2), progress=False)
+
+
+def test_torchrun_environment_picks_the_shard(
+    synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("RANK", "1")
+    monkeypatch.setenv("WORLD_SIZE", "3")
+    p = run_landmarks(synth_root, "main", tmp_path / "lm.h5", segmenter="gt", progress=False)
+    assert p == shard_path(tmp_path / "lm.h5", 1, 3)
+    with LandmarkStore(p) as st:
+        assert len(st) == 1 and st.attrs["parameters"]["shard"] == [1, 3]
+
+
+def test_classical_run_without_depth(synth_root: Path, tmp_path: Path) -> None:
+    out = run_landmarks(
+        synth_root, "main", tmp_path / "c.h5", segmenter="classical", depth="none", progress=False
+    )
+    with LandmarkStore(out) as st:
+        d = st.episode(st.keys()[0])["depth_desc"]
+        flags = [i for i, n in enumerate(DEPTH_DESC_NAMES) if n.startswith("depth_available_")]
+        assert (d[..., flags] == 0).all()
+        assert np.isnan(np.delete(d, flags, axis=-1)).all()
+    r = evaluate_store(out, synth_root)
+    assert r["assignment"]["accuracy"] >= 0.98
