@@ -10,9 +10,10 @@ Entry by entry layouts: :data:`~openh_kin.perception.layout.MASK_DESC_LAYOUT`,
 
 Choices where the paper is silent: the sampling radius of landmark depths is
 ``depth_radius_frac`` (2%) of the image diagonal; scene statistics are taken over the frame's
-full depth map (``image_median``) and over pixels outside every instance of the frame
-(``background_median``); when no pixel of the instrument lies within the radius of a landmark
-(or the landmark is unavailable) its depth is unavailable.
+depth map (``image_median``) and over pixels outside every instance of the frame
+(``background_median``), both on every second row and column (:data:`SCENE_STRIDE`); when no
+pixel of the instrument lies within the radius of a landmark (or the landmark is unavailable)
+its depth is unavailable.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from openh_kin.perception.layout import (
 
 __all__ = [
     "DEPTH_RADIUS_FRAC",
+    "SCENE_STRIDE",
     "FrameDepth",
     "depth_descriptor",
     "frame_depth",
@@ -40,6 +42,9 @@ __all__ = [
 
 DEPTH_RADIUS_FRAC = 0.02
 """Radius of the landmark depth neighbourhood, fraction of the image diagonal."""
+
+SCENE_STRIDE = 2
+"""Row and column stride of the scene medians (``image_median``, ``background_median``)."""
 
 _M = {n: i for i, n in enumerate(MASK_DESC_NAMES)}
 _D = {n: i for i, n in enumerate(DEPTH_DESC_NAMES)}
@@ -122,27 +127,64 @@ def mask_descriptor(geom: InstanceGeometry | None, n_instances: int) -> NDArray[
 class FrameDepth:
     """One frame's depth map and its scene statistics (computed once for both arms).
 
+    The scene medians are taken over every ``stride``-th row and column (default 2: a quarter
+    of the pixels), which changes them by far less than the depth varies across a frame and
+    keeps the descriptor cheap.
+
     Args:
         depth: ``(H, W)`` depth (larger is farther), any unit.
         instruments: ``(H, W)`` bool union of the frame's instance masks (``None``: none).
+        stride: Subsampling of the scene statistics.
 
     Attributes:
         depth: The map (float32).
-        image_median: Median over the whole map.
-        background_median: Median over pixels outside every instance (NaN if none).
+        image_median: Median over the (subsampled) map.
+        background_median: Median over (subsampled) pixels outside every instance (NaN if
+            none).
     """
 
-    def __init__(self, depth: NDArray[np.floating], instruments: NDArray[np.bool_] | None) -> None:
+    def __init__(
+        self,
+        depth: NDArray[np.floating],
+        instruments: NDArray[np.bool_] | None,
+        stride: int = SCENE_STRIDE,
+    ) -> None:
         self.depth = np.asarray(depth, dtype=np.float32)
-        flat = self.depth.reshape(-1)
-        finite = np.isfinite(flat)
-        self.image_median = float(np.median(flat[finite])) if finite.any() else math.nan
+        st = max(int(stride), 1)
+        sub = self.depth[::st, ::st].reshape(-1)
+        finite = np.isfinite(sub)
+        self.image_median = _median(sub[finite]) if not finite.all() else _median(sub)
         if instruments is None:
-            bg = flat[finite]
+            self.background_median = self.image_median
         else:
-            sel = finite & ~np.asarray(instruments, dtype=bool).reshape(-1)
-            bg = flat[sel]
-        self.background_median = float(np.median(bg)) if bg.size else math.nan
+            inst = np.asarray(instruments, dtype=bool)[::st, ::st].reshape(-1)
+            self.background_median = _median(sub[finite & ~inst])
+
+
+def _median(v: NDArray[np.floating]) -> float:
+    """Median of a 1-D array (NaN when empty); ``np.median`` without its overhead."""
+    n = int(v.size)
+    if n == 0:
+        return math.nan
+    k = n // 2
+    if n % 2:
+        return float(np.partition(v, k)[k])
+    p = np.partition(v, (k - 1, k))
+    return 0.5 * (float(p[k - 1]) + float(p[k]))
+
+
+def _quantiles(v: NDArray[np.floating], qs: tuple[float, ...]) -> list[float]:
+    """``np.percentile(v, qs)`` (linear interpolation) with one partition."""
+    n = int(v.size)
+    pos = [q / 100.0 * (n - 1) for q in qs]
+    kth = sorted({math.floor(p) for p in pos} | {math.ceil(p) for p in pos})
+    part = np.partition(v, kth)
+    out = []
+    for p in pos:
+        lo, hi = math.floor(p), math.ceil(p)
+        a, b = float(part[lo]), float(part[hi])
+        out.append(a + (b - a) * (p - lo))
+    return out
 
 
 def frame_depth(
@@ -180,19 +222,28 @@ def depth_descriptor(
         out[_D["background_median"]] = frame.background_median / med
     if geom is None:
         return out.astype(np.float32)
-    d_inst = frame.depth[geom.rows, geom.cols].astype(np.float64)
-    fin = np.isfinite(d_inst)
-    px = geom.cols + 0.5
-    py = geom.rows + 0.5
+    d_all = frame.depth[geom.rows, geom.cols]
+    fin = np.isfinite(d_all)
+    if not fin.all():
+        d_inst = d_all[fin].astype(np.float64)
+        px = geom.cols[fin] + 0.5
+        py = geom.rows[fin] + 0.5
+    else:
+        d_inst = d_all.astype(np.float64)
+        px = geom.cols + 0.5
+        py = geom.rows + 0.5
     r = radius_frac * math.hypot(geom.width, geom.height)
     pts, ok = geom.landmarks_px()
     depths = np.full(len(LANDMARK_NAMES), np.nan)
-    for k in range(len(LANDMARK_NAMES)):
-        if not ok[k]:
+    for k in np.flatnonzero(ok):
+        lx, ly = float(pts[k, 0]), float(pts[k, 1])
+        box = (np.abs(px - lx) <= r) & (np.abs(py - ly) <= r)
+        if not box.any():
             continue
-        sel = fin & ((px - pts[k, 0]) ** 2 + (py - pts[k, 1]) ** 2 <= r * r)
+        bx, by, bd = px[box] - lx, py[box] - ly, d_inst[box]
+        sel = bx * bx + by * by <= r * r
         if sel.any():
-            depths[k] = float(np.median(d_inst[sel]))
+            depths[k] = _median(bd[sel])
     has = np.isfinite(depths)
     out[_D["depth_centroid"] : _D["depth_centroid"] + 6] = depths
     out[avail0 : avail0 + 6] = has.astype(np.float64)
@@ -202,8 +253,8 @@ def depth_descriptor(
     out[_D["ratio_centroid"] : _D["ratio_centroid"] + 6] = ratio
     for a, b in DEPTH_DIFF_PAIRS:
         out[_D[f"diff_{a}_{b}"]] = ratio[_LM[a]] - ratio[_LM[b]]
-    if fin.any():
-        q = np.percentile(d_inst[fin], [10.0, 50.0, 90.0])
+    if d_inst.size:
+        q = _quantiles(d_inst, (10.0, 50.0, 90.0))
         out[_D["instrument_p10"]] = q[0] / med
         out[_D["instrument_median"]] = q[1] / med
         out[_D["instrument_p90"]] = q[2] / med

@@ -29,6 +29,7 @@ gripper regions*):
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -112,7 +113,14 @@ class InstanceGeometry:
         return math.hypot(self.width, self.height)
 
     def landmarks_px(self) -> tuple[FloatArray, NDArray[np.bool_]]:
-        """``(6, 2)`` landmarks in edge coordinates (NaN where unavailable) and ``(6,)`` flags."""
+        """``(6, 2)`` landmarks in edge coordinates (NaN where unavailable) and ``(6,)`` flags.
+
+        Computed once; the arrays returned are shared, do not modify them.
+        """
+        return self._landmarks_px
+
+    @functools.cached_property
+    def _landmarks_px(self) -> tuple[FloatArray, NDArray[np.bool_]]:
         pts = np.full((len(LANDMARK_NAMES), 2), np.nan)
         pts[0] = self.axis_centroid
         pts[1] = self.distal
@@ -221,10 +229,14 @@ def instance_geometry(
     if m.ndim != 2:
         raise ArgumentError(f"mask must be (H, W), got shape {m.shape}")
     h, w = m.shape
-    rows, cols = np.nonzero(m)
-    n = int(rows.size)
-    if n == 0:
+    m8 = m.view(np.uint8) if m.dtype == np.bool_ else (m != 0).view(np.uint8)
+    bx, by, bw, bh = _bounding_rect(m8)
+    if bw == 0:
         return None
+    rows, cols = np.nonzero(m8[by : by + bh, bx : bx + bw])
+    rows = rows + by
+    cols = cols + bx
+    n = int(rows.size)
     x = cols.astype(np.float64) + 0.5
     y = rows.astype(np.float64) + 0.5
     cx, cy = float(x.mean()), float(y.mean())
@@ -389,22 +401,38 @@ def _body_midpoint(x: FloatArray, y: FloatArray, axis: FloatArray) -> FloatArray
     s0, s1 = float(s.min()), float(s.max())
     sigma = 0.5
     if s1 - s0 >= 4.0:
-        bins = np.floor(s - s0).astype(np.intp)
+        bins = (s - s0).astype(np.intp)  # floor: s - s0 >= 0
         w = np.bincount(bins).astype(np.float64)
         pos = np.arange(w.size, dtype=np.float64) + 0.5
         keep = w > 0
         for _ in range(2):
             if keep.sum() < 3:
                 break
-            coef = np.polyfit(pos[keep], w[keep], 1)
-            fit = np.polyval(coef, pos)
-            resid = w - fit
+            slope, icpt = _line_fit(pos[keep], w[keep])
+            resid = w - (icpt + slope * pos)
             scale = float(np.median(np.abs(resid[keep]))) + 0.5
             keep = (w > 0) & (resid > -2.5 * scale)
         else:
-            w0 = float(np.polyval(coef, 0.0))
-            w1 = float(np.polyval(coef, float(w.size)))
+            w0 = icpt
+            w1 = icpt + slope * float(w.size)
             if w0 > 0 and w1 > 0:
                 sigma = w0 / (w0 + w1)
     sigma = min(max(sigma, SIGMA_RANGE[0]), SIGMA_RANGE[1])
     return np.array([cx, cy]) + (s0 + sigma * (s1 - s0)) * bax
+
+
+def _line_fit(x: FloatArray, y: FloatArray) -> tuple[float, float]:
+    """Least-squares ``(slope, intercept)`` of ``y ~ x`` (closed form)."""
+    mx, my = float(x.mean()), float(y.mean())
+    dx = x - mx
+    sxx = float(dx @ dx)
+    slope = float(dx @ (y - my)) / sxx if sxx > 0 else 0.0
+    return slope, my - slope * mx
+
+
+def _bounding_rect(mask_u8: NDArray[np.uint8]) -> tuple[int, int, int, int]:
+    """``(x, y, w, h)`` of the nonzero pixels (``w = 0`` when there are none)."""
+    import cv2
+
+    x, y, w, h = cv2.boundingRect(np.ascontiguousarray(mask_u8))
+    return int(x), int(y), int(w), int(h)
