@@ -91,6 +91,11 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
         type=_sides,
         help="side PSM1 enters the image from (default: the cohort's convention)",
     )
+    trk.add_argument(
+        "--check-sides",
+        action="store_true",
+        help="check each episode's assignment against its recorded kinematics",
+    )
     run_g = p.add_argument_group("distribution")
     run_g.add_argument(
         "--shard", type=_shard, help="i/n: episodes i, i+n, ... (default under torchrun: rank)"
@@ -139,13 +144,30 @@ def run(args: argparse.Namespace) -> int:
         depth_weights=args.depth_weights,
         device=args.device,
         segmenter_options=options,
+        check_sides=args.check_sides,
     )
     if not args.quiet:
         from openh_kin.io.stores import LandmarkStore
 
         with LandmarkStore(path) as st:
             print(f"{path}: {len(st)} episodes ({st.segmenter})", file=sys.stderr)
+            if args.check_sides:
+                verdicts = [st.episode_attrs(k).get("side_check") for k in st]
+                bad = [k for k, v in zip(st.keys(), verdicts, strict=True) if _disagrees(v)]
+                print(
+                    f"side check: {len(bad)} of {len(st)} episodes disagree with the kinematics"
+                    + (f" (first: {bad[0]})" if bad else ""),
+                    file=sys.stderr,
+                )
     return 0
+
+
+def _disagrees(verdict: Any) -> bool:
+    import json
+
+    if isinstance(verdict, str):
+        verdict = json.loads(verdict)
+    return isinstance(verdict, dict) and verdict.get("agree") is False
 
 
 def run_merge(args: argparse.Namespace) -> int:

@@ -283,6 +283,7 @@ def run_landmarks(
     tracker: TrackerConfig | None = None,
     segmenter_options: Mapping[str, Any] | None = None,
     depth_options: Mapping[str, Any] | None = None,
+    check_sides: bool = False,
 ) -> Path:
     """Write the landmark store of one cohort (or one shard of it).
 
@@ -306,6 +307,9 @@ def run_landmarks(
         tracker: Tracking parameters (``sides`` overrides its sides).
         segmenter_options: More keyword arguments of the segmenter.
         depth_options: More keyword arguments of the depth source.
+        check_sides: Also check each episode's assignment against its recorded kinematics
+            (:func:`~openh_kin.perception.tracking.side_check`); the verdict goes to the
+            episode attribute ``side_check`` and disagreements to ``tracking_events``.
 
     Returns:
         The path written.
@@ -345,6 +349,7 @@ def run_landmarks(
         "tracker": cfg.to_dict(),
         "depth_radius_frac": DEPTH_RADIUS_FRAC,
         "shard": list(shard) if shard is not None else None,
+        "check_sides": bool(check_sides),
     }
     inputs: dict[str, Any] = {
         "leaves": leaf_hashes,
@@ -383,6 +388,10 @@ def run_landmarks(
                 readers.clear()  # leaves come in key order: one reader open at a time
                 readers[ep.leaf_dir] = LeafReader(ep.leaf_dir)
             arrays, attrs = process_episode(ep, seg, dep, cfg, reader=readers[ep.leaf_dir])
+            if check_sides:
+                attrs["side_check"] = _side_check(readers[ep.leaf_dir], ep, arrays)
+                if attrs["side_check"]["agree"] is False:
+                    attrs["tracking_events"].append({"frame": -1, "event": "side_disagreement"})
             writer.add_episode(ep.key, arrays, attrs)
     finally:
         writer.close()
@@ -391,6 +400,17 @@ def run_landmarks(
             if callable(close):
                 close()
     return target
+
+
+def _side_check(reader: Any, ep: CohortEpisode, arrays: Mapping[str, np.ndarray]) -> Any:
+    """:func:`side_check` of one episode against its recorded positions."""
+    from openh_kin.perception.layout import ARMS
+    from openh_kin.perception.tracking import side_check
+
+    episode = reader.read_episode(ep.episode_index)
+    pos = [episode.arms[a].position_m for a in ARMS]
+    valid = [episode.arms[a].valid for a in ARMS]
+    return side_check(arrays["landmarks"], arrays["available"], pos, valid)
 
 
 def merge_stores(

@@ -48,6 +48,7 @@ __all__ = [
     "ArmTracker",
     "TrackerConfig",
     "entry_side",
+    "side_check",
 ]
 
 DEFAULT_SIDES: dict[str, str] = {"psm1": "right", "psm2": "left"}
@@ -289,3 +290,76 @@ class ArmTracker:
         for e in events:
             out[str(e["event"])] = out.get(str(e["event"]), 0) + int(e.get("n", 1))
         return out
+
+
+def side_check(
+    landmarks: np.ndarray,
+    available: np.ndarray,
+    positions_m: Sequence[np.ndarray],
+    valid: Sequence[np.ndarray] | None = None,
+    *,
+    landmarks_used: Sequence[int] = (0, 1, 3),
+    min_frames: int = 30,
+) -> dict[str, Any]:
+    """Check an episode's arm assignment against its recorded kinematics.
+
+    For each landmark in ``landmarks_used`` (default centroid, distal and wrist) with at least
+    ``min_frames`` frames where both arms have it, each arm's image point is regressed on its
+    recorded position by least squares (``u ~ [p, 1]``, both image coordinates), once with
+    the assignment as stored and once with the arms swapped; squared residuals are summed
+    over the landmarks. The assignment agrees with the kinematics when it explains the image
+    at least as well as the swap (``r2_* = 1 - SSE / SST``). Below ``min_frames`` (default
+    30, one second at 30 fps) the eight-parameter fits explain a clip either way and no
+    verdict is given. Rows and video frames are paired as released (a sync offset of a few
+    frames barely matters at these speeds).
+
+    Args:
+        landmarks: ``(T, 2, 6, 2)`` normalised landmarks (store layout).
+        available: ``(T, 2, 6)``.
+        positions_m: Per arm ``(T, 3)`` recorded positions (``ARMS`` order).
+        valid: Per arm ``(T,)`` validity of the recorded states.
+        landmarks_used: Landmark indices used.
+        min_frames: Fewest usable frames of a landmark for it to count.
+
+    Returns:
+        ``{"frames", "r2_assigned", "r2_swapped", "agree"}`` (JSON-ready; ``frames`` is the
+        most frames any landmark had); ``agree`` and the ``r2`` values are ``None`` when no
+        landmark has ``min_frames`` frames.
+    """
+    t = min(int(landmarks.shape[0]), *(int(p.shape[0]) for p in positions_m))
+    base = np.ones(t, dtype=bool)
+    for a in range(2):
+        base &= np.isfinite(positions_m[a][:t]).all(axis=1)
+        if valid is not None:
+            base &= np.asarray(valid[a][:t], dtype=bool)
+    sse_a = sse_s = sst = 0.0
+    best = 0
+    used = 0
+    for k in landmarks_used:
+        ok = base & available[:t, 0, k] & available[:t, 1, k]
+        idx = np.flatnonzero(ok)
+        n = int(idx.size)
+        best = max(best, n)
+        if n < min_frames:
+            continue
+        used += 1
+        y_all = landmarks[idx][:, :, k].astype(np.float64)  # (n, 2 arms, 2)
+        sst += float(((y_all - y_all.mean(axis=0)) ** 2).sum())
+        for img in range(2):
+            for arm in range(2):
+                x = np.column_stack([positions_m[arm][idx], np.ones(n)])
+                coef, *_ = np.linalg.lstsq(x, y_all[:, img], rcond=None)
+                err = float(((y_all[:, img] - x @ coef) ** 2).sum())
+                if img == arm:
+                    sse_a += err
+                else:
+                    sse_s += err
+    out: dict[str, Any] = {"frames": best, "r2_assigned": None, "r2_swapped": None}
+    if used == 0:
+        out["agree"] = None
+        return out
+    if sst > 0:
+        out["r2_assigned"] = 1.0 - sse_a / sst
+        out["r2_swapped"] = 1.0 - sse_s / sst
+    out["agree"] = bool(sse_a <= sse_s)
+    return out

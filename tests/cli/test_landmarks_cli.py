@@ -35,6 +35,10 @@ def test_landmarks_command(root: Path, tmp_path: Path, capsys: pytest.CaptureFix
     assert main([*args, "--out", str(out), "--depth", "none", "--force", "--quiet"]) == 0
     with LandmarkStore(out) as st:
         assert st.attrs["parameters"]["depth"] == "none"
+    side = tmp_path / "side.h5"
+    assert main([*args, "--out", str(side), "--check-sides", "--psm1-side", "left"]) == 0
+    # these clips are under a second: too short for a verdict (see test_pipeline for one)
+    assert "side check: 0 of 3 episodes disagree" in capsys.readouterr().err
 
 
 def test_shards_and_merge_command(

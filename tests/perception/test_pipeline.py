@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
@@ -143,3 +144,42 @@ def test_classical_run_without_depth(synth_root: Path, tmp_path: Path) -> None:
         assert np.isnan(np.delete(d, flags, axis=-1)).all()
     r = evaluate_store(out, synth_root)
     assert r["assignment"]["accuracy"] >= 0.98
+
+
+def test_side_check_against_kinematics(tmp_path: Path) -> None:
+    from openh_kin.synth import make_cohort
+
+    root = tmp_path / "long"
+    make_cohort(root, "main", episodes=3, seed=4, episode_frames=(60, 66), gap_share=0.0)
+    kw = {"segmenter": "gt", "depth": "none", "progress": False, "check_sides": True}
+    good = run_landmarks(root, "main", tmp_path / "a.h5", **kw)  # type: ignore[arg-type]
+    flipped = run_landmarks(
+        root, "main", tmp_path / "b.h5", sides={"psm1": "left", "psm2": "right"}, **kw
+    )  # type: ignore[arg-type]
+    with LandmarkStore(good) as a, LandmarkStore(flipped) as b:
+        for k in a:
+            va, vb = a.episode_attrs(k)["side_check"], b.episode_attrs(k)["side_check"]
+            va, vb = (json.loads(v) if isinstance(v, str) else v for v in (va, vb))
+            assert va["frames"] >= 30 and va["agree"] is True, va
+            assert vb["agree"] is False, vb
+            assert va["r2_assigned"] > va["r2_swapped"]
+            events = b.episode_attrs(k)["tracking_events"]
+            assert {"frame": -1, "event": "side_disagreement"} in events
+
+
+def test_side_check_needs_enough_frames() -> None:
+    from openh_kin.perception.tracking import side_check
+
+    rng = np.random.default_rng(0)
+    lm = rng.random((20, 2, 6, 2)).astype(np.float32)
+    av = np.ones((20, 2, 6), bool)
+    pos = [rng.random((20, 3)), rng.random((20, 3))]
+    assert side_check(lm, av, pos)["agree"] is None
+    # a linear camera: each arm's image point is an affine function of its own position
+    pos = [rng.random((80, 3)), rng.random((80, 3))]
+    lm = np.zeros((80, 2, 6, 2))
+    for a in range(2):
+        lm[:, a, :, :] = (pos[a] @ rng.random((3, 2)))[:, None, :] + 0.1
+    v = side_check(lm, np.ones((80, 2, 6), bool), pos)
+    assert v["agree"] is True and v["r2_assigned"] == pytest.approx(1.0)
+    assert side_check(lm[:, ::-1], np.ones((80, 2, 6), bool), pos)["agree"] is False
