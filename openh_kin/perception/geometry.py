@@ -13,11 +13,14 @@ gripper regions*):
   (PCA), oriented from the entry towards the distal end.
 * **Entry** (where the instrument meets the image border): the mask's pixels on the image's
   outermost rows and columns are walked as one loop around the border; the longest run of
-  contact (for instances with a part map, the run with most shaft pixels) is the entry contact,
-  and the entry point is the middle of that run, on the image edge itself (``u`` = 0 or 1 on
-  that side). An instance that does not touch the border (occluded near the border, or lying
-  inside the image) takes the principal-axis endpoint nearer to the border and is flagged
-  (``entry_on_border = False``).
+  contact (for instances with a part map, the run with most shaft pixels) is the entry contact.
+  The entry point is the middle of the contact, on the image edge itself (``u`` = 0 or 1 on
+  that side); for a contact around a corner (an oblique near shaft cut by two borders, whose
+  middle is off the axis) it is where the body's principal axis (shaft and wrist pixels with
+  a part map, else the whole mask) crosses the border, when that lies within
+  ``ENTRY_TOL_FRAC`` of the contact. An instance that does not touch the border (occluded near
+  the border, or lying inside the image) takes the principal-axis endpoint nearer to the
+  border and is flagged (``entry_on_border = False``).
 * **Distal**: the far end of the principal axis: among pixels whose projection on the axis lies
   within ``distal_slice_px`` of the largest projection, the mean position (the middle of the
   distal-most slice; between open jaws it lies on the background, like the ground truth's).
@@ -56,6 +59,10 @@ DISTAL_SLICE_PX = 2.0
 
 MIN_PART_PX = 1
 """Fewest pixels of a part for its centroid landmark to be available."""
+
+ENTRY_TOL_FRAC = 0.02
+"""Largest distance (fraction of the diagonal) between the axis's border crossing and the
+entry contact for the crossing to be taken as the entry."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -286,12 +293,28 @@ def instance_geometry(
         i0 = math.floor(mid) % nloop
         i1 = math.ceil(mid) % nloop
         entry = 0.5 * (lpts[i0] + lpts[i1])
-        entry_side = _side_of(entry, w, h)
         # orient the axis away from the entry
         if float((centroid - entry) @ ax_v) < 0:
             ax_v = -ax_v
             s = -s
             t = -t
+        # a contact around a corner (an oblique near shaft cut by two borders) has its middle
+        # off the axis: take where the body's axis line crosses the border, if on the contact
+        run_pts = lpts[(start + np.arange(length)) % nloop]
+        on_x_edge = bool((run_pts[:, 0] == 0.0).any() or (run_pts[:, 0] == float(w)).any())
+        on_y_edge = bool((run_pts[:, 1] == 0.0).any() or (run_pts[:, 1] == float(h)).any())
+        corner = on_x_edge and on_y_edge
+        if corner and pv is not None and bool(((pv == 1) | (pv == 2)).any()):
+            bsel = (pv == 1) | (pv == 2)
+            lc, la = _pca_line(x[bsel], y[bsel], ax_v)
+        else:
+            lc, la = centroid, ax_v
+        cross = _exit_point(lc, -la, w, h) if corner else None
+        if cross is not None:
+            near = float(np.min(np.hypot(*(run_pts - cross).T)))
+            if near <= ENTRY_TOL_FRAC * math.hypot(w, h):
+                entry = cross
+        entry_side = _side_of(entry, w, h)
     else:
         # not touching the border: the axis endpoint nearer to the border, flagged
         lo, hi = float(s.min()), float(s.max())
@@ -341,11 +364,12 @@ def instance_geometry(
 
     # -- centroid landmark: the projection of the 3-D midpoint of the instrument body's axis
     # (shaft and wrist when the part map has them, else the whole mask), see _body_midpoint
+    edge = (rows == 0) | (rows == h - 1) | (cols == 0) | (cols == w - 1)
     if pv is not None and (counts[0] + counts[1]) > 0:
         body_sel = (pv == 1) | (pv == 2)
-        axis_centroid = _body_midpoint(x[body_sel], y[body_sel], ax_v)
+        axis_centroid = _body_midpoint(x[body_sel], y[body_sel], ax_v, edge[body_sel])
     else:
-        axis_centroid = _body_midpoint(x, y, ax_v)
+        axis_centroid = _body_midpoint(x, y, ax_v, edge)
 
     return InstanceGeometry(
         width=int(w),
@@ -375,29 +399,24 @@ SIGMA_RANGE = (0.15, 0.85)
 """Clamp of the perspective fraction along the body axis (guards a poor width fit)."""
 
 
-def _body_midpoint(x: FloatArray, y: FloatArray, axis: FloatArray) -> FloatArray:
+def _body_midpoint(
+    x: FloatArray, y: FloatArray, axis: FloatArray, edge: NDArray[np.bool_] | None = None
+) -> FloatArray:
     """Image point of the 3-D midpoint of a cylinder's visible axis, from its mask pixels.
 
     For a cylinder of constant radius the mask width ``w`` is proportional to ``1 / z`` and so
     is linear along the image axis; the 3-D midpoint of the axis segment projects to the point
     at fraction ``sigma = w0 / (w0 + w1)`` from the end of width ``w0`` to the end of width
     ``w1`` (``sigma = 1/2`` without perspective). Widths are pixel counts of 1-pixel slices
-    across the oriented ``axis``, fitted by a line (slices narrowed by occlusion or by the
-    image border are dropped as low outliers and the line refitted); ``sigma`` is clamped to
-    :data:`SIGMA_RANGE`. The point lies on the body's own principal axis line through its
+    across the oriented ``axis``, fitted by a line; slices holding a pixel of the image's
+    outermost rows or columns (``edge``) are cut by the border and left out, and slices
+    narrowed by occlusion are dropped as low outliers and the line refitted; ``sigma`` is
+    clamped to :data:`SIGMA_RANGE`. The point lies on the body's own principal axis line through its
     area centroid.
     """
-    cx, cy = float(x.mean()), float(y.mean())
-    dx, dy = x - cx, y - cy
-    bxx, byy, bxy = float(dx @ dx), float(dy @ dy), float(dx @ dy)
-    if abs(bxx - byy) + abs(bxy) > 1e-12:
-        th = 0.5 * math.atan2(2.0 * bxy, bxx - byy)
-        bax = np.array([math.cos(th), math.sin(th)])
-        if float(bax @ axis) < 0:
-            bax = -bax
-    else:
-        bax = np.asarray(axis, dtype=np.float64)
-    s = dx * bax[0] + dy * bax[1]
+    c, bax = _pca_line(x, y, axis)
+    cx, cy = float(c[0]), float(c[1])
+    s = (x - cx) * bax[0] + (y - cy) * bax[1]
     s0, s1 = float(s.min()), float(s.max())
     sigma = 0.5
     if s1 - s0 >= 4.0:
@@ -405,13 +424,17 @@ def _body_midpoint(x: FloatArray, y: FloatArray, axis: FloatArray) -> FloatArray
         w = np.bincount(bins).astype(np.float64)
         pos = np.arange(w.size, dtype=np.float64) + 0.5
         keep = w > 0
+        if edge is not None and edge.any():
+            cut = np.bincount(bins, weights=edge.astype(np.float64), minlength=w.size) > 0
+            if (keep & ~cut).sum() >= 3:
+                keep &= ~cut
         for _ in range(2):
             if keep.sum() < 3:
                 break
             slope, icpt = _line_fit(pos[keep], w[keep])
             resid = w - (icpt + slope * pos)
             scale = float(np.median(np.abs(resid[keep]))) + 0.5
-            keep = (w > 0) & (resid > -2.5 * scale)
+            keep = keep & (resid > -2.5 * scale)
         else:
             w0 = icpt
             w1 = icpt + slope * float(w.size)
@@ -436,3 +459,38 @@ def _bounding_rect(mask_u8: NDArray[np.uint8]) -> tuple[int, int, int, int]:
 
     x, y, w, h = cv2.boundingRect(np.ascontiguousarray(mask_u8))
     return int(x), int(y), int(w), int(h)
+
+
+def _pca_line(x: FloatArray, y: FloatArray, like: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Area centroid and unit principal axis of points, the axis signed like ``like``."""
+    cx, cy = float(x.mean()), float(y.mean())
+    dx, dy = x - cx, y - cy
+    bxx, byy, bxy = float(dx @ dx), float(dy @ dy), float(dx @ dy)
+    if abs(bxx - byy) + abs(bxy) > 1e-12:
+        th = 0.5 * math.atan2(2.0 * bxy, bxx - byy)
+        ax = np.array([math.cos(th), math.sin(th)])
+        if float(ax @ like) < 0:
+            ax = -ax
+    else:
+        ax = np.asarray(like, dtype=np.float64)
+    return np.array([cx, cy]), ax
+
+
+def _exit_point(origin: FloatArray, direction: FloatArray, w: int, h: int) -> FloatArray | None:
+    """Where the ray ``origin + l * direction`` (``l >= 0``) leaves ``[0, W] x [0, H]``."""
+    ox, oy = float(origin[0]), float(origin[1])
+    dx, dy = float(direction[0]), float(direction[1])
+    best = math.inf
+    if dx > 1e-12:
+        best = min(best, (w - ox) / dx)
+    elif dx < -1e-12:
+        best = min(best, -ox / dx)
+    if dy > 1e-12:
+        best = min(best, (h - oy) / dy)
+    elif dy < -1e-12:
+        best = min(best, -oy / dy)
+    if not math.isfinite(best) or best < 0:
+        return None
+    px = min(max(ox + best * dx, 0.0), float(w))
+    py = min(max(oy + best * dy, 0.0), float(h))
+    return np.array([px, py])
