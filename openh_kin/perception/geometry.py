@@ -259,7 +259,6 @@ def instance_geometry(
     else:  # isotropic blob: any direction is principal; take x
         ax_v = np.array([1.0, 0.0])
     s = dx * ax_v[0] + dy * ax_v[1]  # projection on the (not yet oriented) axis
-    t = -dx * ax_v[1] + dy * ax_v[0]  # perpendicular coordinate
     centroid = np.array([cx, cy])
 
     pv: NDArray[np.intp] | None = None
@@ -297,7 +296,6 @@ def instance_geometry(
         if float((centroid - entry) @ ax_v) < 0:
             ax_v = -ax_v
             s = -s
-            t = -t
         # a contact around a corner (an oblique near shaft cut by two borders) has its middle
         # off the axis: take where the body's axis line crosses the border, if on the contact
         run_pts = lpts[(start + np.arange(length)) % nloop]
@@ -327,7 +325,6 @@ def instance_geometry(
         if border_dist(end_hi) < border_dist(end_lo):
             ax_v = -ax_v
             s = -s
-            t = -t
         entry = centroid + float(s.min()) * ax_v
         entry_side = _side_of(entry, w, h)
 
@@ -360,14 +357,18 @@ def instance_geometry(
     else:
         smax = float(s.max())
         sl = s >= smax - float(distal_slice_px)
-        distal = centroid + smax * ax_v + float(t[sl].mean()) * normal
+        t_sl = -dx[sl] * ax_v[1] + dy[sl] * ax_v[0]  # perpendicular coordinate
+        distal = centroid + smax * ax_v + float(t_sl.mean()) * normal
 
     # -- centroid landmark: the projection of the 3-D midpoint of the instrument body's axis
     # (shaft and wrist when the part map has them, else the whole mask), see _body_midpoint
-    edge = (rows == 0) | (rows == h - 1) | (cols == 0) | (cols == w - 1)
+    edge = None
+    if bx == 0 or by == 0 or bx + bw == w or by + bh == h:
+        edge = (rows == 0) | (rows == h - 1) | (cols == 0) | (cols == w - 1)
     if pv is not None and (counts[0] + counts[1]) > 0:
         body_sel = (pv == 1) | (pv == 2)
-        axis_centroid = _body_midpoint(x[body_sel], y[body_sel], ax_v, edge[body_sel])
+        bedge = None if edge is None else edge[body_sel]
+        axis_centroid = _body_midpoint(x[body_sel], y[body_sel], ax_v, bedge)
     else:
         axis_centroid = _body_midpoint(x, y, ax_v, edge)
 
