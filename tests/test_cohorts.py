@@ -1,4 +1,4 @@
-"""Tests of openh_kin.cohorts: the registry, user cohorts, manifests and episode tables."""
+"""Tests of openh_kin.cohorts: the registry, user cohorts, definitions and episode keys."""
 
 from __future__ import annotations
 
@@ -6,32 +6,20 @@ import json
 from pathlib import Path
 
 import pytest
-from factories import write_zero_leaf
 
 from openh_kin.cohorts import (
     Cohort,
-    LeafInventory,
-    build_cohort_table,
     episode_key,
-    episode_table,
     get_cohort,
     known_cohorts,
-    load_manifest,
     parse_episode_key,
     register_cohort,
     resolve_cohort,
-    resolve_leaves,
-    scan_cohort,
     unregister_cohort,
 )
-from openh_kin.errors import DatasetNotFoundError, FormatError, SplitError
+from openh_kin.errors import FormatError, SplitError
 
 CAM = "observation.images.endoscope.left"
-
-
-def write_leaf(root: Path, rel: str, lengths: list[int], camera: str | None = CAM) -> Path:
-    """A real v2.1 leaf written by LeafWriter: tiny H.264 videos, zero states."""
-    return write_zero_leaf(root, rel, lengths, camera=camera)
 
 
 @pytest.fixture
@@ -162,176 +150,107 @@ def test_episode_keys():
         parse_episode_key("Surgical/a/b/ep12")
 
 
-# --------------------------------------------------------------------------- manifests
+# --------------------------------------------------------------------------- the file format
 
 
-def test_manifest_forms(tmp_path: Path):
-    keys = ["L/a/episode_000002", "L/a/episode_000000"]
-    (tmp_path / "a.txt").write_text("# retained\n" + "\n".join(keys) + "\n\n")
-    (tmp_path / "b.json").write_text(json.dumps(keys))
-    (tmp_path / "c.json").write_text(json.dumps({"schema": "x", "episodes": keys}))
-    for name in ("a.txt", "b.json", "c.json"):
-        m = load_manifest(tmp_path / name)
-        assert m.kind == "keys" and m.keys == tuple(sorted(keys)) and m.intervals is None
-        assert m.hash.startswith("sha256:")
-    (tmp_path / "d.json").write_text(
-        json.dumps({"retained": {keys[0]: [[10, 20], [0, 5]], keys[1]: []}})
+def _registry(schema: str, version: int) -> dict:
+    return {
+        "schema": schema,
+        "schema_version": version,
+        "cohorts": [{"name": "reg", "leaves": ["X/a"]}],
+    }
+
+
+def test_registry_files_old_and_new_versions(tmp_path: Path):
+    f = tmp_path / "reg.json"
+    for schema, version in (("openh-kin.cohorts", 1), ("openh_kin.cohorts", 2)):
+        f.write_text(json.dumps(_registry(schema, version)))
+        assert resolve_cohort(str(f)).leaves[0].path == "X/a"
+    f.write_text(json.dumps(_registry("openh_kin.cohorts", 3)))
+    with pytest.raises(
+        FormatError, match=r"schema_version 3 is not supported: .*upgrade openh-kin"
+    ):
+        resolve_cohort(str(f))
+    f.write_text(json.dumps(_registry("openh_kin.splits", 2)))
+    with pytest.raises(
+        FormatError, match="schema is 'openh_kin.splits', expected 'openh_kin.cohorts'"
+    ):
+        resolve_cohort(str(f))
+    # a single cohort object may carry the header too
+    f.write_text(
+        json.dumps(
+            {"schema": "openh_kin.cohorts", "schema_version": 2, "name": "one", "leaves": ["X/a"]}
+        )
     )
-    m = load_manifest(tmp_path / "d.json")
-    assert m.kind == "intervals" and m.keys == (keys[0],)
-    assert m.intervals == {keys[0]: ((0, 5), (10, 20))}
-    assert m.retained_frames(keys[0]) == 15
+    assert resolve_cohort(str(f)).name == "one"
 
 
 @pytest.mark.parametrize(
-    ("content", "match"),
+    ("patch", "match"),
     [
-        ({"episodes": {"L/episode_000000": [[5, 2]]}}, r"interval \[5, 2\]"),
-        ({"episodes": {"L/episode_000000": [[0, 5], [3, 8]]}}, "overlap"),
-        (["L/episode_000000", "L/episode_000000"], "listed twice"),
-        (["L/ep0"], "is not an episode key"),
-        ({"keys": []}, "needs an 'episodes'"),
-        ([3], "is not an episode key string"),
+        ({"val_evry": 3}, r"cohort 'bad': val_evry: value 3: Extra inputs are not permitted"),
+        ({"n_folds": 2.5}, r"n_folds: value 2\.5: n_folds is 2\.5, expected an integer >= 2"),
+        ({"n_folds": True}, "n_folds is True"),
+        ({"leaves": [{"path": "X/a", "stratum": ""}]}, "stratum must not be empty"),
+        (
+            {"leaves": [{"path": "X/a", "camera": "c"}]},
+            r"leaves\.0\.camera: value 'c': Extra inputs",
+        ),
+        ({"leaves": [7]}, "leaf entry 7 needs a string 'path'"),
+        ({"name": "a b"}, "name 'a b' may only use letters"),
+        (
+            {
+                "policy": "evaluate_only",
+                "fit_on": {"cohort": "main", "fold": 0, "split": "trainval"},
+            },
+            r"fit_on\.fold: value 0",
+        ),
+        (
+            {"policy": "fixed", "partition": {"train": 1, "val": 0}},
+            r"partition\.test: .*Field required",
+        ),
+        ({"paper": []}, r"paper: value \[\]: Input should be a valid dictionary"),
     ],
 )
-def test_bad_manifests(tmp_path: Path, content, match):
-    p = tmp_path / "m.json"
-    p.write_text(json.dumps(content))
-    with pytest.raises(FormatError, match=match):
-        load_manifest(p)
-    with pytest.raises(DatasetNotFoundError, match="does not exist"):
-        load_manifest(tmp_path / "none.json")
+def test_invalid_definitions_name_field_value_and_rule(patch, match):
+    with pytest.raises(FormatError, match=match) as err:
+        Cohort.from_dict({"name": "bad", "leaves": ["X/a"], **patch}, source="mine.json")
+    assert str(err.value).startswith("mine.json: cohort ")
 
 
-# --------------------------------------------------------------------------- tables
+def test_cohort_file_errors_are_one_line(tmp_path: Path):
+    from openh_kin.errors import DatasetNotFoundError
 
-
-def main_invs(n=(6, 5, 4)):
-    main = get_cohort("main")
-    return main, [
-        LeafInventory(s.path, s.stratum, {i: 100 + i for i in range(k)})
-        for s, k in zip(main.leaves, n, strict=True)
-    ]
-
-
-def test_table_without_manifest_uses_every_usable_episode():
-    main, invs = main_invs()
-    invs[2] = LeafInventory(
-        invs[2].leaf, "cautery", {0: 3, 2: 4}, {1: f"missing_video:{CAM}", 3: "data file missing"}
+    with pytest.raises(DatasetNotFoundError, match="cohort file .* does not exist"):
+        resolve_cohort(str(tmp_path / "none.json"))
+    (tmp_path / "bin.json").write_bytes(b'{"name": "\xff"}')
+    with pytest.raises(FormatError, match="is not UTF-8 text"):
+        resolve_cohort(str(tmp_path / "bin.json"))
+    (tmp_path / "two.json").write_text(
+        json.dumps({"cohorts": {"a": {"leaves": ["X/a"]}, "b": {"leaves": ["X/b"]}}})
     )
-    t = build_cohort_table(main, invs)
-    assert len(t) == 6 + 5 + 2
-    assert t.excluded == {"data file missing": 1, f"missing_video:{CAM}": 1}
-    assert [r.key for r in t.rows] == sorted(r.key for r in t.rows)
-    caut = [r for r in t.rows if r.stratum == "cautery"]
-    assert [(r.episode_index, r.source_order) for r in caut] == [(0, 0), (2, 2)]
-    assert all(r.group == r.key for r in t.rows)
+    with pytest.raises(FormatError, match="holds 2 cohorts, expected exactly one"):
+        resolve_cohort(str(tmp_path / "two.json"))
+    (tmp_path / "list.json").write_text("[]")
+    with pytest.raises(FormatError, match="expected a cohort object, found list"):
+        resolve_cohort(str(tmp_path / "list.json"))
 
 
-def test_manifest_narrows_and_intervals_set_frames(tmp_path: Path):
-    main, invs = main_invs()
-    leaf0 = main.leaves[0].path
-    retained = {
-        f"{leaf0}/episode_000001": [[0, 30], [50, 60]],
-        f"{main.leaves[1].path}/episode_000003": [[0, 10]],
-        f"{main.leaves[2].path}/episode_000000": [[5, 100]],
-    }
-    (tmp_path / "r.json").write_text(json.dumps({"episodes": retained}))
-    t = build_cohort_table(main, invs, manifest=load_manifest(tmp_path / "r.json"))
-    assert [(r.key, r.n_frames) for r in t.rows] == sorted(
-        [(k, sum(b - a for a, b in v)) for k, v in retained.items()]
-    )
-    assert t.excluded == {"not_in_manifest": 15 - 3}
-    assert t.cohort.episode_manifest == str(tmp_path / "r.json")
-    # an interval past the end of its episode
-    (tmp_path / "bad.json").write_text(
-        json.dumps({"episodes": {f"{leaf0}/episode_000000": [[0, 101]]}})
-    )
-    with pytest.raises(SplitError, match="ends at frame 101 but the episode has 100 frames"):
-        build_cohort_table(main, invs, manifest=load_manifest(tmp_path / "bad.json"))
+def test_groups_and_description():
+    main, cao = get_cohort("main"), get_cohort("cao")
+    key = "L/episode_000045"
+    assert main.group_of("L", key, 45) == key
+    assert cao.group_of("L", key, 45) == "L/block_00002"
+    leafy = Cohort.from_dict({"name": "l", "grouping": "leaf", "leaves": ["X/a"]})
+    assert leafy.group_of("X/a", "X/a/episode_000001", 1) == "X/a"
+    lines = main.describe()
+    assert lines[0] == "main: kfold, grouping episode, balance setting, paper: 930 episodes"
+    assert lines[1] == "    Surgical/jhu/lcsr/arcade/cholecystectomy  [cholecystectomy_training]"
+    assert get_cohort("jhu_extra").describe()[-1].endswith("give the episodes with --manifest)")
 
 
-def test_manifest_keys_missing_on_disk_are_quoted(tmp_path: Path):
-    main, invs = main_invs()
-    invs[0] = LeafInventory(invs[0].leaf, invs[0].stratum, {0: 5}, {1: "missing_video:x"})
-    keys = [
-        f"{invs[0].leaf}/episode_000000",
-        f"{invs[0].leaf}/episode_000001",
-        f"{invs[0].leaf}/episode_000099",
-        "Surgical/other/episode_000000",
-    ]
-    (tmp_path / "m.txt").write_text("\n".join(keys))
-    with pytest.raises(SplitError) as err:
-        build_cohort_table(main, invs, manifest=load_manifest(tmp_path / "m.txt"))
-    msg = str(err.value)
-    assert "lists 3 episodes that cohort 'main' cannot use" in msg
-    assert "episode_000001 (missing_video:x)" in msg
-    assert "episode_000099 (no such episode on disk)" in msg
-    assert "Surgical/other/episode_000000 (leaf not in cohort 'main')" in msg
+def test_builtin_registry_uses_the_current_header():
+    from importlib import resources
 
-
-def test_empty_stratum_is_an_error(tmp_path: Path):
-    main, invs = main_invs()
-    keys = [f"{invs[0].leaf}/episode_000000", f"{invs[1].leaf}/episode_000000"]
-    (tmp_path / "m.txt").write_text("\n".join(keys))
-    with pytest.raises(SplitError, match="stratum 'cautery' has no episodes"):
-        build_cohort_table(main, invs, manifest=load_manifest(tmp_path / "m.txt"))
-
-
-def test_inventory_digest_tracks_frames_and_exclusions():
-    a = LeafInventory("L", "s", {0: 5, 1: 6})
-    assert a.digest() == LeafInventory("L", "t", {1: 6, 0: 5}).digest()
-    assert a.digest() != LeafInventory("L", "s", {0: 5, 1: 7}).digest()
-    assert a.digest() != LeafInventory("L", "s", {0: 5, 1: 6}, {2: "x"}).digest()
-    assert a.to_dict()["indices"] == [[0, 1]]
-    assert LeafInventory("L", "s", {0: 1, 1: 1, 2: 1, 5: 1, 7: 1, 8: 1}).to_dict()["indices"] == [
-        [0, 2],
-        [5, 5],
-        [7, 8],
-    ]
-
-
-# --------------------------------------------------------------------------- on disk
-
-
-def test_scan_real_leaves_and_missing_video(tmp_path: Path):
-    main = get_cohort("main")
-    for spec, lengths in zip(main.leaves, ([4, 5, 6], [7, 8], [3, 3, 3]), strict=True):
-        write_leaf(tmp_path, spec.path, lengths)
-    caut = tmp_path / main.leaves[2].path
-    (next(caut.rglob("episode_000001.mp4"))).unlink()
-    table = scan_cohort(tmp_path, "main")
-    assert len(table) == 3 + 2 + 2
-    assert table.excluded == {f"missing_video:{CAM}": 1}
-    row = next(r for r in table.rows if r.key.endswith("srth_porcine_chole/episode_000001"))
-    assert (row.n_frames, row.stratum) == (8, "porcine_cholecystectomy")
-    assert [r.key for r in episode_table(tmp_path, "main")] == [r.key for r in table.rows]
-
-
-def test_resolve_leaves_errors_and_wildcards(tmp_path: Path):
-    main = get_cohort("main")
-    with pytest.raises(DatasetNotFoundError, match="Open-H root .* does not exist"):
-        resolve_leaves(tmp_path / "nope", main)
-    surgical = tmp_path / "Surgical"
-    for spec in main.leaves:
-        (surgical / spec.path.removeprefix("Surgical/") / "meta").mkdir(parents=True)
-        (surgical / spec.path.removeprefix("Surgical/") / "meta" / "info.json").write_text("{}")
-    with pytest.raises(DatasetNotFoundError, match="looks like the Surgical/ folder itself"):
-        resolve_leaves(surgical, main)
-    assert [s.path for s, _ in resolve_leaves(tmp_path, main)] == sorted(
-        s.path for s in main.leaves
-    )
-    san = get_cohort("sanoscience")
-    with pytest.raises(DatasetNotFoundError, match="no leaf under .* matches"):
-        resolve_leaves(tmp_path, san)
-    for name in ("b", "a"):
-        meta = surgical / "sanoscience" / "sanoscience_v1_2_merged" / name / "meta"
-        meta.mkdir(parents=True)
-        (meta / "info.json").write_text("{}")
-    got = [s.path for s, _ in resolve_leaves(tmp_path, san)]
-    assert got == [
-        "Surgical/sanoscience/sanoscience_v1_2_merged/a",
-        "Surgical/sanoscience/sanoscience_v1_2_merged/b",
-    ]
-    with pytest.raises(SplitError, match="lists no leaves: its 70 episodes"):
-        resolve_leaves(tmp_path, get_cohort("jhu_extra"))
+    obj = json.loads(resources.files("openh_kin").joinpath("data/cohorts.json").read_text())
+    assert (obj["schema"], obj["schema_version"]) == ("openh_kin.cohorts", 2)

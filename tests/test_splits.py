@@ -1,4 +1,4 @@
-"""Tests of openh_kin.splits: properties over random cohorts, a golden fixture, files, errors."""
+"""Tests of openh_kin.splits: cohort splits from episode tables, the splits file, errors."""
 
 from __future__ import annotations
 
@@ -8,117 +8,23 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from openh_kin.cohorts import Cohort, LeafInventory, build_cohort_table, get_cohort, load_manifest
-from openh_kin.errors import FormatError, OutputExistsError, SplitError
+from openh_kin.cohorts import Cohort, get_cohort
+from openh_kin.errors import ArgumentError, FormatError, OutputExistsError, SplitError
+from openh_kin.inventory import LeafInventory, build_cohort_table
+from openh_kin.manifests import load_manifest
 from openh_kin.splits import (
+    EmptyValidationWarning,
     EpisodeAssignment,
-    FixedGroupPartition,
-    GroupKFoldBalanced,
+    SplitArgumentError,
     Splits,
     load_splits,
     make_splits_from_table,
-    shuffle_keys,
 )
-
-# --------------------------------------------------------------------------- helpers
-
-
-def random_table(draw_sizes: list[list[int]], frames_seed: int) -> dict[str, list]:
-    """Columns for strata ``s`` with groups of ``draw_sizes[s][g]`` episodes each."""
-    rng = np.random.default_rng(frames_seed)
-    group, stratum, n_frames = [], [], []
-    for s, sizes in enumerate(draw_sizes):
-        for g, size in enumerate(sizes):
-            for _ in range(size):
-                group.append(f"s{s}/g{g:03d}")
-                stratum.append(f"s{s}")
-                n_frames.append(int(rng.integers(1, 500)))
-    return {"group": group, "stratum": stratum, "n_frames": n_frames}
-
-
-cohort_sizes = st.lists(
-    st.lists(st.integers(1, 4), min_size=0, max_size=40), min_size=1, max_size=7
-).filter(lambda s: sum(len(x) for x in s) >= 5)
-
-
-def check_properties(table: dict[str, list], k: int, seed: int, val_every: int) -> None:
-    splitter = GroupKFoldBalanced(k, seed=seed, val_every=val_every)
-    groups = np.asarray(table["group"])
-    strata = np.asarray(table["stratum"])
-    n = len(groups)
-    g_stratum = dict(zip(table["group"], table["stratum"], strict=True))
-    n_groups_s = Counter(g_stratum.values())
-    test_count = np.zeros(n, dtype=int)
-    fold_groups = []
-    for fold, (train, val, test) in enumerate(splitter.split(table), start=1):
-        test_count[test] += 1
-        sets = [set(train.tolist()), set(val.tolist()), set(test.tolist())]
-        assert not (sets[0] & sets[1]) and not (sets[0] & sets[2]) and not (sets[1] & sets[2])
-        assert len(train) + len(val) + len(test) == n
-        g_train, g_val, g_test = (set(groups[ix].tolist()) for ix in (train, val, test))
-        # no group in two partitions of one fold
-        assert not (g_train & g_val) and not (g_train & g_test) and not (g_val & g_test)
-        fold_groups.append(g_test)
-        # validation is floor(n_train / val_every) groups: 1/val_every of training, +-1 group
-        n_trainval = len(g_train) + len(g_val)
-        assert len(g_val) == n_trainval // val_every
-        assert abs(len(g_val) - n_trainval / val_every) < 1
-        # per-stratum validation within one group of its share
-        tv_s = Counter(g_stratum[g] for g in g_train | g_val)
-        val_s = Counter(g_stratum[g] for g in g_val)
-        for s, m in tv_s.items():
-            assert abs(val_s[s] - m / val_every) < 1, (s, val_s[s], m)
-        # strata per test fold within one group of the ideal n_s / K
-        test_s = Counter(g_stratum[g] for g in g_test)
-        for s, m in n_groups_s.items():
-            assert abs(test_s[s] - m / k) < 1, (fold, s, test_s[s], m)
-        assert set(strata[test].tolist()) <= set(n_groups_s)
-    # every row in exactly one test fold; no group in two folds
-    assert (test_count == 1).all()
-    for a in range(k):
-        for b in range(a + 1, k):
-            assert not (fold_groups[a] & fold_groups[b])
-    sizes = [len(g) for g in fold_groups]
-    assert max(sizes) - min(sizes) <= 1
-
 
 # --------------------------------------------------------------------------- properties
-
-
-@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(
-    sizes=cohort_sizes,
-    k=st.integers(2, 5),
-    seed=st.integers(0, 2**31),
-    val_every=st.sampled_from([5, 5, 5, 2, 3, 4, 6]),
-    frames_seed=st.integers(0, 1000),
-)
-def test_fold_properties_random_cohorts(sizes, k, seed, val_every, frames_seed):
-    table = random_table(sizes, frames_seed)
-    n_groups = len(set(table["group"]))
-    if k > n_groups:
-        with pytest.raises(SplitError, match=f"n_splits={k} is greater than"):
-            GroupKFoldBalanced(k, seed=seed).assign(table)
-        return
-    check_properties(table, k, seed, val_every)
-
-
-@settings(max_examples=40, deadline=None)
-@given(sizes=cohort_sizes, seed=st.integers(0, 2**31), perm_seed=st.integers(0, 2**31))
-def test_assignment_ignores_row_order(sizes, seed, perm_seed):
-    table = random_table(sizes, 0)
-    perm = np.random.default_rng(perm_seed).permutation(len(table["group"]))
-    shuffled = {c: [v[i] for i in perm] for c, v in table.items()}
-    splitter = GroupKFoldBalanced(3, seed=seed)
-    if len(set(table["group"])) < 3:
-        return
-    a, b = splitter.assign(table), splitter.assign(shuffled)
-    assert a.groups == b.groups
-    np.testing.assert_array_equal(a.group_fold, b.group_fold)
-    np.testing.assert_array_equal(a.group_val, b.group_val)
 
 
 @settings(max_examples=40, deadline=None)
@@ -126,6 +32,7 @@ def test_assignment_ignores_row_order(sizes, seed, perm_seed):
     lengths=st.lists(st.integers(1, 300), min_size=6, max_size=90),
     seed=st.integers(0, 1000),
 )
+@pytest.mark.filterwarnings("ignore::openh_kin.splits.EmptyValidationWarning")
 def test_regeneration_is_byte_identical(lengths, seed):
     cohort = get_cohort("main")
     invs = [
@@ -133,10 +40,15 @@ def test_regeneration_is_byte_identical(lengths, seed):
         for j, spec in enumerate(cohort.leaves)
     ]
     table = build_cohort_table(cohort, invs)
-    one = make_splits_from_table(table, seed=seed).to_json()
-    two = make_splits_from_table(build_cohort_table(cohort, invs[::-1]), seed=seed).to_json()
+    one = make_splits_from_table(table, seed=seed, allow_empty_val=True).to_json()
+    two = make_splits_from_table(
+        build_cohort_table(cohort, invs[::-1]), seed=seed, allow_empty_val=True
+    ).to_json()
     assert one == two
-    assert one.encode() == make_splits_from_table(table, seed=seed).to_json().encode()
+    assert (
+        one.encode()
+        == make_splits_from_table(table, seed=seed, allow_empty_val=True).to_json().encode()
+    )
 
 
 @settings(max_examples=60, deadline=None)
@@ -145,6 +57,7 @@ def test_regeneration_is_byte_identical(lengths, seed):
     excluded_every=st.integers(2, 11),
     seed=st.integers(0, 100),
 )
+@pytest.mark.filterwarnings("ignore::openh_kin.splits.EmptyValidationWarning")
 def test_cao_groups_are_blocks_of_20_consecutive_source_episodes(indices, excluded_every, seed):
     cao = get_cohort("cao")
     leaf = cao.leaves[0].path
@@ -167,69 +80,13 @@ def test_cao_groups_are_blocks_of_20_consecutive_source_episodes(indices, exclud
         expect = [i for i in ordered[20 * b : 20 * b + 20] if i not in excluded]
         assert sorted(r.episode_index for r in rows) == expect
     if len(members) >= 3:
-        splits = make_splits_from_table(table, seed=seed)
+        splits = make_splits_from_table(table, seed=seed, allow_empty_val=True)
         splits.validate()
         for fold in splits.folds:
             for split in ("train", "val", "test"):
                 groups = {splits.group_of(k) for k in splits.keys(fold, split)}
                 for g in groups:  # whole blocks only
                     assert all(splits.split_of(r.key, fold) == split for r in members[g])
-
-
-# --------------------------------------------------------------------------- golden
-
-GOLDEN_TABLE = {
-    "group": ["a0", "a1", "a2", "a3", "a4", "a5", "a6", "b0", "b1", "b1", "b2", "b3", "b4"],
-    "stratum": ["A"] * 7 + ["B"] * 6,
-    "n_frames": [100, 90, 80, 70, 60, 50, 40, 300, 10, 20, 200, 100, 50],
-}
-
-
-def test_golden_assignment_small_fixture():
-    """Pins the exact folds; the module docstring's steps reproduce them by hand.
-
-    Stratum A (sorted by frames): a0 a1 a2 -> folds 1 2 3; a3 -> 3, a4 -> 2, a5 -> 1 (fewest
-    frames); a6 is a remainder -> fold 1 (all tied). Stratum B: b0 (300) -> 2, b2 -> 3,
-    b3 -> 1; remainders b4 -> 3 (fewer groups, fewer frames than 2), b1 -> 2.
-    """
-    splitter = GroupKFoldBalanced(3, seed=0, val_every=2)
-    a = splitter.assign(GOLDEN_TABLE)
-    assert a.groups == ("a0", "a1", "a2", "a3", "a4", "a5", "a6", "b0", "b1", "b2", "b3", "b4")
-    assert a.group_fold.tolist() == [1, 2, 3, 3, 2, 1, 1, 2, 2, 3, 1, 3]
-    assert a.group_val.astype(int).tolist() == [
-        [0, 0, 1, 1, 0, 0, 0, 1, 1, 0, 0, 0],
-        [0, 0, 1, 1, 0, 0, 1, 0, 0, 1, 0, 0],
-        [0, 1, 0, 0, 1, 0, 1, 0, 0, 0, 1, 0],
-    ]
-    got = [tuple(ix.tolist() for ix in t) for t in splitter.split(GOLDEN_TABLE)]
-    assert got == [
-        ([1, 4, 10, 12], [2, 3, 7, 8, 9], [0, 5, 6, 11]),
-        ([0, 5, 11, 12], [2, 3, 6, 10], [1, 4, 7, 8, 9]),
-        ([0, 5, 7, 8, 9], [1, 4, 6, 11], [2, 3, 10, 12]),
-    ]
-
-
-def test_shuffle_keys_are_pinned_sha256():
-    assert shuffle_keys(["a0", "b1"], 0).tolist() == [1865780098935512609, 17546377736467491083]
-    import hashlib
-
-    digest = hashlib.sha256(b"openh-kin/splits/7/x").digest()[:8]
-    assert shuffle_keys(["x"], 7)[0] == int.from_bytes(digest, "big")
-
-
-def test_frames_are_balanced_greedily():
-    rng = np.random.default_rng(3)
-    n = 600
-    table = {
-        "group": [f"g{i}" for i in range(n)],
-        "stratum": ["s"] * n,
-        "n_frames": rng.integers(50, 2000, n).tolist(),
-    }
-    a = GroupKFoldBalanced(3, seed=0).assign(table)
-    totals = np.bincount(a.group_fold, weights=a.group_frames, minlength=4)[1:]
-    # greedy largest-first: the spread is at most the largest group
-    assert totals.max() - totals.min() <= max(table["n_frames"])
-    assert totals.max() / totals.min() < 1.01
 
 
 # --------------------------------------------------------------------------- paper scale
@@ -254,70 +111,6 @@ def test_main_cohort_at_paper_scale_gives_620_training_episodes(mix):
         assert set(trainval) == set(splits.keys(fold, "train")) | set(splits.keys(fold, "val"))
 
 
-# --------------------------------------------------------------------------- API and errors
-
-
-def test_repr_and_keyword_only():
-    assert repr(GroupKFoldBalanced(4, seed=2)) == (
-        "GroupKFoldBalanced(n_splits=4, seed=2, val_every=5, balance=True)"
-    )
-    with pytest.raises(TypeError):
-        GroupKFoldBalanced(3, 0)  # type: ignore[misc]
-    assert GroupKFoldBalanced().get_n_splits() == 3
-    assert "train=18" in repr(FixedGroupPartition(train=18, val=4, test=4))
-
-
-@pytest.mark.parametrize(
-    ("kwargs", "match"),
-    [
-        ({"n_splits": 1}, "n_splits=1 must be an integer >= 2"),
-        ({"n_splits": 3, "val_every": 1}, "val_every=1"),
-        ({"n_splits": 3, "seed": 1.5}, "seed=1.5"),
-    ],
-)
-def test_bad_arguments_quote_the_value(kwargs, match):
-    with pytest.raises(SplitError, match=match):
-        GroupKFoldBalanced(**kwargs)
-
-
-def test_more_folds_than_groups_quotes_counts():
-    with pytest.raises(SplitError, match="n_splits=3 is greater than the number of groups: 2"):
-        list(GroupKFoldBalanced(3).split({"group": ["a", "a", "b"]}))
-
-
-def test_group_in_two_strata_and_empty_table():
-    with pytest.raises(SplitError, match="group 'a' holds episodes of two strata"):
-        GroupKFoldBalanced(2).assign({"group": ["a", "a", "b"], "stratum": ["x", "y", "x"]})
-    with pytest.raises(SplitError, match="no rows"):
-        GroupKFoldBalanced(2).assign({"group": []})
-    with pytest.raises(SplitError, match="differ in length"):
-        GroupKFoldBalanced(2).assign({"group": ["a", "b"], "stratum": ["x"]})
-
-
-def test_balance_false_ignores_strata():
-    table = {"group": [f"g{i}" for i in range(9)], "stratum": ["x"] * 3 + ["y"] * 6}
-    a = GroupKFoldBalanced(3, balance=False).assign(table)
-    assert set(a.group_stratum) == {""}
-    assert sorted(Counter(a.group_fold.tolist()).values()) == [3, 3, 3]
-
-
-def test_trainval_view_is_train_plus_val():
-    sp = GroupKFoldBalanced(3, seed=1)
-    for (train, val, test), (tv, test2) in zip(
-        sp.split(GOLDEN_TABLE), sp.trainval(GOLDEN_TABLE), strict=True
-    ):
-        assert tv.tolist() == sorted([*train.tolist(), *val.tolist()])
-        assert test.tolist() == test2.tolist()
-
-
-def test_fixed_partition_counts():
-    table = {"group": [f"src{i:02d}" for i in range(26)]}
-    ((train, val, test),) = list(FixedGroupPartition(train=18, val=4, test=4).split(table))
-    assert (len(train), len(val), len(test)) == (18, 4, 4)
-    with pytest.raises(SplitError, match=r"needs 26 groups .* but the table has 6"):
-        FixedGroupPartition(train=18, val=4, test=4).assign({"group": list("abcdef")})
-
-
 # --------------------------------------------------------------------------- splits files
 
 
@@ -334,8 +127,10 @@ def test_splits_file_round_trip_and_fields(tmp_path: Path):
     splits = make_splits_from_table(small_main_table(), seed=3)
     path = splits.save(tmp_path / "main.json")
     obj = json.loads(path.read_text())
-    assert obj["schema"] == "openh-kin.splits"
-    assert obj["schema_version"] == 1
+    # the one id style (issue 9): openh_kin.<name>; version 2 (version 1 files, id
+    # "openh-kin.splits", still load: test_version_1_files_still_load)
+    assert obj["schema"] == "openh_kin.splits"
+    assert obj["schema_version"] == 2
     assert obj["cohort"] == "main"
     assert obj["policy"] == "kfold"
     assert obj["seed"] == 3
@@ -485,3 +280,204 @@ def test_user_cohort_block_grouping_balanced_on_strata():
     groups_per_fold = Counter((f, s) for f, s, _ in per)
     assert {groups_per_fold[(f, "a")] for f in (1, 2, 3)} == {2}
     assert sorted(groups_per_fold[(f, "b")] for f in (1, 2, 3)) == [1, 1, 2]
+
+
+# --------------------------------------------------------------------------- file versions and errors
+
+
+def canonical_checksum(obj: dict) -> str:
+    """Independent oracle of the checksum: sha256 of the sorted, compact JSON without it."""
+    import hashlib
+
+    body = {k: v for k, v in obj.items() if k != "checksum"}
+    text = json.dumps(body, sort_keys=True, separators=(",", ":"), ensure_ascii=False)
+    return "sha256:" + hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def rewrite(path: Path, obj: dict) -> None:
+    obj["checksum"] = canonical_checksum(obj)
+    path.write_text(json.dumps(obj))
+
+
+def test_checksum_matches_an_independent_oracle(tmp_path: Path):
+    path = make_splits_from_table(small_main_table(), seed=1).save(tmp_path / "s.json")
+    obj = json.loads(path.read_text())
+    assert obj["checksum"] == canonical_checksum(obj)
+
+
+def test_version_1_files_still_load(tmp_path: Path):
+    """A version-1 file: id openh-kin.splits, no allow_empty_val, no per-leaf 'checked'."""
+    made = make_splits_from_table(small_main_table(), seed=2)
+    obj = json.loads(made.save(tmp_path / "v2.json").read_text())
+    obj["schema"], obj["schema_version"] = "openh-kin.splits", 1
+    del obj["parameters"]["allow_empty_val"]
+    for leaf in obj["inputs"]["leaves"].values():
+        del leaf["checked"]
+    rewrite(tmp_path / "v1.json", obj)
+    old = load_splits(tmp_path / "v1.json")
+    assert dict(old.episodes) == dict(made.episodes) and old.allow_empty_val is False
+    assert old.keys(1, "test") == made.keys(1, "test")
+
+
+def test_newer_versions_are_refused_with_the_upgrade_hint(tmp_path: Path):
+    obj = json.loads(make_splits_from_table(small_main_table()).to_json())
+    obj["schema_version"] = 3
+    rewrite(tmp_path / "s.json", obj)
+    with pytest.raises(
+        FormatError,
+        match=r"schema_version 3 is not supported: openh_kin.splits version 3 was written by a "
+        r"newer openh-kin \(this one reads versions 1..2\); upgrade openh-kin",
+    ):
+        load_splits(tmp_path / "s.json")
+
+
+KEY = "Surgical/jhu/lcsr/arcade/cautery/episode_000002"
+
+
+def _set(path: tuple, value):
+    def edit(obj: dict) -> None:
+        d = obj
+        for p in path[:-1]:
+            d = d[p]
+        if value is KeyError:
+            del d[path[-1]]
+        else:
+            d[path[-1]] = value
+
+    return edit
+
+
+def _rename_key(obj: dict) -> None:
+    obj["episodes"]["cautery/ep2"] = obj["episodes"].pop(KEY)
+
+
+BAD_FIELDS = [
+    (
+        _set(("episodes", KEY), [1, 2]),
+        rf"episodes\.{KEY}: value \[1, 2\]: Input should be a valid dictionary",
+    ),
+    (
+        _set(("episodes", KEY, "n_frames"), "12"),
+        rf"episodes\.{KEY}\.n_frames: value '12': Input should be a valid integer",
+    ),
+    (
+        _set(("episodes", KEY, "fold"), 0),
+        rf"episodes\.{KEY}\.fold: value 0: Input should be greater than or equal to 1",
+    ),
+    (
+        _set(("episodes", KEY, "colour"), "red"),
+        rf"episodes\.{KEY}\.colour: value 'red': Extra inputs",
+    ),
+    (_rename_key, r"'cautery/ep2' is not an episode key"),
+    (_set(("fit_on",), "main"), r"fit_on: value 'main': Input should be a valid dictionary"),
+    (_set(("inputs",), []), r"inputs: value \[\]: Input should be a valid dictionary"),
+    (
+        _set(("inputs", "leaves", "Surgical/jhu/lcsr/arcade/cautery", "indices"), [[0]]),
+        r"indices\.0: value \[0\]",
+    ),
+    (_set(("seed",), KeyError), r"seed: value .*: Field required"),
+    (
+        _set(("cohort_definition",), 5),
+        r"cohort_definition: value 5: Input should be a valid dictionary",
+    ),
+    (
+        _set(("policy",), "loo"),
+        r"policy: value 'loo': Input should be 'kfold', 'evaluate_only' or 'fixed'",
+    ),
+]
+
+
+@pytest.mark.parametrize(("edit", "match"), BAD_FIELDS)
+@pytest.mark.parametrize("verify", [True, False])
+def test_bad_fields_name_file_field_value_and_fix(tmp_path: Path, edit, match, verify):
+    """Any malformed field is one FormatError naming it (never a raw AttributeError)."""
+    obj = json.loads(make_splits_from_table(small_main_table(), seed=0).to_json())
+    edit(obj)
+    path = tmp_path / "s.json"
+    rewrite(path, obj)
+    with pytest.raises(FormatError, match=match) as err:
+        load_splits(path, verify=verify)
+    msg = str(err.value)
+    assert msg.startswith(f"splits file {path}: ") and msg.endswith(
+        "remake it with openh-split make"
+    )
+    assert "AttributeError" not in msg and "KeyError" not in msg
+
+
+def test_files_that_are_not_splits(tmp_path: Path):
+    p = tmp_path / "s.json"
+    p.write_text("[1, 2]")
+    with pytest.raises(FormatError, match="schema is 'list', expected 'openh_kin.splits'"):
+        load_splits(p)
+    p.write_text('{"schema": "openh_kin.splits", "schema_version": 2, "seed": NaN}')
+    with pytest.raises(FormatError, match="a value JSON does not allow"):
+        load_splits(p)
+    p.write_bytes(b'{"schema": "\xff"}')
+    with pytest.raises(FormatError, match="is not UTF-8 text"):
+        load_splits(p)
+    (tmp_path / "d.json").mkdir()
+    with pytest.raises(FormatError, match="is a folder"):
+        load_splits(tmp_path / "d.json")
+
+
+# --------------------------------------------------------------------------- empty validation
+
+
+def test_empty_validation_set_is_an_error_with_the_counts(tmp_path: Path):
+    table = small_main_table((2, 2, 2))  # 6 groups: each fold trains on 4 -> floor(4/5) = 0
+    with pytest.raises(
+        SplitError,
+        match=r"validation set of folds 1, 2, 3 is empty: fold 1 trains on 4 groups and every "
+        r"5th validates \(floor\(4 / 5\) = 0\); the cohort has 6 groups \(6 episodes\) in 3 "
+        r"folds; add episodes, lower --val-every, or pass --allow-empty-val",
+    ):
+        make_splits_from_table(table)
+    with pytest.warns(EmptyValidationWarning, match="made anyway"):
+        splits = make_splits_from_table(table, allow_empty_val=True)
+    assert splits.allow_empty_val and all(not splits.keys(f, "val") for f in splits.folds)
+    path = splits.save(tmp_path / "s.json")
+    assert json.loads(path.read_text())["parameters"]["allow_empty_val"] is True
+    assert load_splits(path).allow_empty_val is True
+    # lowering val_every gives validation data: 4 training groups, every 2nd validates
+    assert all(
+        len(make_splits_from_table(table, val_every=2).keys(f, "val")) == 2 for f in (1, 2, 3)
+    )
+
+
+def test_fixed_partition_with_no_validation_groups_is_not_an_error():
+    cohort = Cohort.from_dict(
+        {
+            "name": "f",
+            "policy": "fixed",
+            "partition": {"train": 3, "val": 0, "test": 1},
+            "leaves": ["X/a"],
+        }
+    )
+    splits = make_splits_from_table(
+        build_cohort_table(cohort, [LeafInventory("X/a", "a", {i: 3 for i in range(4)})])
+    )
+    assert [len(splits.keys(1, s)) for s in ("train", "val", "test")] == [3, 0, 1]
+
+
+def test_query_errors_are_argument_errors():
+    splits = make_splits_from_table(small_main_table(), seed=0)
+    for call in (
+        lambda: splits.keys(0, "train"),
+        lambda: splits.keys(True, "train"),
+        lambda: splits.fold_of("x"),
+    ):
+        with pytest.raises(SplitArgumentError) as err:
+            call()
+        assert isinstance(err.value, ArgumentError) and isinstance(err.value, SplitError)
+
+
+def test_overview_agrees_with_the_summary():
+    splits = make_splits_from_table(small_main_table(), seed=0)
+    o = splits.overview()
+    assert (o["episodes"], o["groups"], o["frames"]) == (
+        27,
+        27,
+        sum(a.n_frames for a in splits.episodes.values()),
+    )
+    assert o["rows"] == splits.summary() and o["grouping"] == "episode"
+    assert (o["policy"], o["n_folds"], o["val_every"], o["fit_on"]) == ("kfold", 3, 5, None)

@@ -145,10 +145,12 @@ def cohort_episodes(
 ) -> tuple[list[CohortEpisode], dict[str, str]]:
     """The cohort's readable episodes under ``root`` sorted by key, and per-leaf input hashes.
 
-    Leaves come from the cohort registry (``openh_kin.cohorts``); episodes the leaf reader
-    rejects are left out. The hash of a leaf covers its ``meta/`` files.
+    Leaves come from the cohort registry (``openh_kin.cohorts``, resolved on disk by
+    ``openh_kin.inventory.resolve_leaves``); episodes the leaf reader rejects are left out.
+    The hash of a leaf covers its ``meta/`` files.
     """
-    from openh_kin.cohorts import resolve_cohort, resolve_leaves
+    from openh_kin.cohorts import resolve_cohort
+    from openh_kin.inventory import resolve_leaves
     from openh_kin.io.lerobot import LeafReader
 
     c = resolve_cohort(cohort)
@@ -157,7 +159,7 @@ def cohort_episodes(
     hashes: dict[str, str] = {}
     for spec, path in resolve_leaves(base, c):
         reader = LeafReader(path, root=base, cohort=c.name)
-        cam = spec.camera_key or reader.default_camera()
+        cam = spec.camera_key or c.camera_of(spec.path) or reader.default_camera()
         meta_files = [p for p in sorted((path / "meta").rglob("*")) if p.is_file()]
         hashes[spec.path] = hash_files(meta_files, root=path)
         rejected = reader.rejected
