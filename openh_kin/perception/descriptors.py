@@ -199,6 +199,7 @@ def depth_descriptor(
     frame: FrameDepth | None,
     *,
     radius_frac: float = DEPTH_RADIUS_FRAC,
+    mask: NDArray[np.bool_] | None = None,
 ) -> NDArray[np.float32]:
     """``x^depth`` (41,) of one arm in one frame.
 
@@ -206,6 +207,8 @@ def depth_descriptor(
         geom: The assigned instance's geometry, or ``None``.
         frame: The frame's depth (:func:`frame_depth`), or ``None`` for no depth.
         radius_frac: Landmark neighbourhood radius, fraction of the image diagonal.
+        mask: The instance's ``(H, W)`` mask, when at hand: landmark depths are then read
+            from small windows of the map instead of from every mask pixel (same values).
 
     Returns:
         float32 ``(41,)``: NaN where unavailable, availability indicators 0/1.
@@ -224,26 +227,40 @@ def depth_descriptor(
         return out.astype(np.float32)
     d_all = frame.depth[geom.rows, geom.cols]
     fin = np.isfinite(d_all)
-    if not fin.all():
-        d_inst = d_all[fin].astype(np.float64)
-        px = geom.cols[fin] + 0.5
-        py = geom.rows[fin] + 0.5
-    else:
-        d_inst = d_all.astype(np.float64)
-        px = geom.cols + 0.5
-        py = geom.rows + 0.5
+    d_inst = (d_all if fin.all() else d_all[fin]).astype(np.float64)
     r = radius_frac * math.hypot(geom.width, geom.height)
     pts, ok = geom.landmarks_px()
     depths = np.full(len(LANDMARK_NAMES), np.nan)
-    for k in np.flatnonzero(ok):
-        lx, ly = float(pts[k, 0]), float(pts[k, 1])
-        box = (np.abs(px - lx) <= r) & (np.abs(py - ly) <= r)
-        if not box.any():
-            continue
-        bx, by, bd = px[box] - lx, py[box] - ly, d_inst[box]
-        sel = bx * bx + by * by <= r * r
-        if sel.any():
-            depths[k] = _median(bd[sel])
+    if mask is not None:
+        # windows of the depth map around each landmark (no pass over every mask pixel)
+        h, w = frame.depth.shape
+        for k in np.flatnonzero(ok):
+            # pixel (row, col) has centre (col + 0.5, row + 0.5) in edge coordinates
+            c0 = max(math.ceil(pts[k, 0] - 0.5 - r), 0)
+            c1 = min(math.floor(pts[k, 0] - 0.5 + r), w - 1)
+            r0 = max(math.ceil(pts[k, 1] - 0.5 - r), 0)
+            r1 = min(math.floor(pts[k, 1] - 0.5 + r), h - 1)
+            if c1 < c0 or r1 < r0:
+                continue
+            yy = np.arange(r0, r1 + 1, dtype=np.float64)[:, None] + 0.5 - pts[k, 1]
+            xx = np.arange(c0, c1 + 1, dtype=np.float64)[None, :] + 0.5 - pts[k, 0]
+            win = mask[r0 : r1 + 1, c0 : c1 + 1] & (xx * xx + yy * yy <= r * r)
+            vals = frame.depth[r0 : r1 + 1, c0 : c1 + 1][win]
+            vals = vals[np.isfinite(vals)]
+            if vals.size:
+                depths[k] = _median(vals.astype(np.float64))
+    else:
+        px = (geom.cols if fin.all() else geom.cols[fin]) + 0.5
+        py = (geom.rows if fin.all() else geom.rows[fin]) + 0.5
+        for k in np.flatnonzero(ok):
+            lx, ly = float(pts[k, 0]), float(pts[k, 1])
+            box = (np.abs(px - lx) <= r) & (np.abs(py - ly) <= r)
+            if not box.any():
+                continue
+            bx, by, bd = px[box] - lx, py[box] - ly, d_inst[box]
+            sel = bx * bx + by * by <= r * r
+            if sel.any():
+                depths[k] = _median(bd[sel])
     has = np.isfinite(depths)
     out[_D["depth_centroid"] : _D["depth_centroid"] + 6] = depths
     out[avail0 : avail0 + 6] = has.astype(np.float64)

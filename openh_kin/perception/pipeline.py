@@ -110,7 +110,12 @@ class EpisodeAccumulator:
                 self.available[t, a] = ok
                 self.score[t, a] = g.score
             self.mask_desc[t, a] = mask_descriptor(g, n)
-            self.depth_desc[t, a] = depth_descriptor(g, fd, radius_frac=self.depth_radius_frac)
+            self.depth_desc[t, a] = depth_descriptor(
+                g,
+                fd,
+                radius_frac=self.depth_radius_frac,
+                mask=None if idx is None else np.asarray(instances[idx].mask, dtype=bool),
+            )
         self._filled[t] = True
         return out
 

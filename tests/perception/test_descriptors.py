@@ -156,3 +156,16 @@ def test_depth_descriptor_unavailable_cases() -> None:
     holes[mask] = np.nan
     y = depth_descriptor(g, FrameDepth(holes, mask))
     assert y[D["depth_available_centroid"]] == 0 and np.isnan(y[D["instrument_median"]])
+
+
+def test_depth_descriptor_window_path_equals_pixel_path() -> None:
+    mask, parts = tool()
+    g = instance_geometry(mask, parts)
+    rng = np.random.default_rng(1)
+    depth = rng.uniform(0.05, 0.2, (H, W)).astype(np.float32)
+    depth[rng.random((H, W)) < 0.05] = np.nan
+    fd = FrameDepth(depth, mask)
+    a = depth_descriptor(g, fd)
+    b = depth_descriptor(g, fd, mask=mask)
+    np.testing.assert_array_equal(np.isnan(a), np.isnan(b))
+    np.testing.assert_allclose(a[np.isfinite(a)], b[np.isfinite(b)], rtol=1e-6)
