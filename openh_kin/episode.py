@@ -16,6 +16,7 @@ Conventions (stated once here, tested in ``tests/test_episode.py``):
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -23,7 +24,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from openh_kin.errors import FormatError
+from openh_kin.errors import ArgumentError, FormatError
 
 if TYPE_CHECKING:
     from openh_kin.trajectory import Trajectory
@@ -36,6 +37,7 @@ __all__ = [
     "Episode",
     "Intervals",
     "Repair",
+    "check_gap_factor",
     "episode_key",
     "find_runs",
     "repair_timestamps",
@@ -179,13 +181,34 @@ def timestamps_broken(timestamp_s: NDArray[Any], fps: float) -> str | None:
     return None
 
 
+def check_gap_factor(gap_factor: object) -> float:
+    """``gap_factor`` as a float when it is a finite number > 1, else :class:`ArgumentError`.
+
+    A step above ``gap_factor / fps`` is a recording gap; 1 or less would make every step a
+    gap and NaN none (or all), so both are refused.
+    """
+    if (
+        isinstance(gap_factor, bool)
+        or not isinstance(gap_factor, (int, float, np.number))
+        or not math.isfinite(float(gap_factor))
+        or float(gap_factor) <= 1.0
+    ):
+        raise ArgumentError(
+            f"gap_factor={gap_factor!r} must be a finite number > 1 (a factor of the frame "
+            f"period 1/fps; the default is {DEFAULT_GAP_FACTOR:g})"
+        )
+    return float(gap_factor)
+
+
 def repair_timestamps(
     timestamp_s: NDArray[Any], frame_index: NDArray[Any], fps: float
 ) -> tuple[FloatArray, Repair | None]:
     """Return usable timestamps ``(T,)`` in seconds and the repair made, if any.
 
     A broken clock (:func:`timestamps_broken`) is replaced by ``frame_index / fps`` measured from
-    the episode's first frame index, so frame-index jumps still show as gaps. A sound clock is
+    the episode's first frame index, so frame-index jumps still show as gaps; the repair says
+    when ``frame_index`` has no jump, since gaps then cannot be detected at all (converter-made
+    leaves with a float32 epoch clock). A sound clock is
     returned as float64, measured from its first value.
     """
     ts = np.asarray(timestamp_s, dtype=np.float64)
@@ -194,9 +217,17 @@ def repair_timestamps(
         return (ts - ts[0]) if ts.size else ts.copy(), None
     fi = np.asarray(frame_index, dtype=np.int64)
     fixed = (fi - (fi[0] if fi.size else 0)).astype(np.float64) / float(fps)
+    jumps = int(np.sum(np.diff(fi) > 1)) if fi.size > 1 else 0
+    if jumps:
+        gaps = f"gaps are found only from the {jumps} frame_index jumps"
+    else:
+        gaps = (
+            "gaps could not be detected in this episode (frame_index runs 0..T-1 without a "
+            "jump, so a dropped run of frames is invisible)"
+        )
     return fixed, Repair(
         kind="timestamps_broken",
-        detail=f"{reason}; replaced by frame_index/fps",
+        detail=f"{reason}; replaced by frame_index/fps; {gaps}",
         count=int(ts.size),
     )
 
@@ -274,8 +305,7 @@ class Intervals:
             frame_index: Optional ``(T,)`` int frame indices.
             gap_factor: Threshold in frame periods (> 1).
         """
-        if gap_factor <= 1.0:
-            raise ValueError(f"gap_factor={gap_factor} must be > 1 (a factor of 1/fps)")
+        check_gap_factor(gap_factor)
         ts = np.asarray(timestamp_s, dtype=np.float64)
         if ts.size < 2:
             return cls.single(ts.size)
