@@ -49,8 +49,10 @@ def cohort_episodes(root: str | os.PathLike[str], cohort: str) -> tuple[Any, lis
 
     A cohort ``episode_manifest`` narrows the episodes to its keys.
     """
-    from openh_kin.cohorts import load_manifest, resolve_cohort, resolve_leaves
+    from openh_kin.cohorts import resolve_cohort
+    from openh_kin.inventory import resolve_leaves
     from openh_kin.io.lerobot import LeafReader
+    from openh_kin.manifests import load_manifest
 
     c = resolve_cohort(cohort)
     man = load_manifest(c.episode_manifest) if c.episode_manifest else None

@@ -113,7 +113,7 @@ def plot_episodes(
         ArgumentError: A key is not in the offsets file.
         OutputExistsError: A PNG exists and ``force`` is false.
     """
-    from openh_kin.cohorts import parse_episode_key
+    from openh_kin.manifests import parse_episode_key
     from openh_kin.files import check_output
 
     missing = [k for k in keys if k not in records]

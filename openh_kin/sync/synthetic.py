@@ -50,7 +50,7 @@ def ground_truth_landmarks(
     Returns:
         ``{"landmarks", "available", "mask_desc", "depth_desc", "score", "n_instances"}``.
     """
-    from openh_kin.perception.layout import DEPTH_DESC_NAMES, MASK_DESC_NAMES
+    from openh_kin.io.landmark_layout import DEPTH_DESC_NAMES, MASK_DESC_NAMES
 
     if noise_px < 0 or not 0.0 <= missing < 1.0:
         raise ArgumentError(f"noise_px={noise_px} must be >= 0 and missing={missing} in [0, 1)")
