@@ -113,8 +113,8 @@ def plot_episodes(
         ArgumentError: A key is not in the offsets file.
         OutputExistsError: A PNG exists and ``force`` is false.
     """
-    from openh_kin.manifests import parse_episode_key
     from openh_kin.files import check_output
+    from openh_kin.manifests import parse_episode_key
 
     missing = [k for k in keys if k not in records]
     if missing:

@@ -98,6 +98,7 @@ the default) or as a jump of ``frame_index`` and ``timestamp`` (generator 1.1 an
 
 _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 _STREAM_PLAN, _STREAM_SCENE, _STREAM_ARM0 = 0, 1, 2
+_STREAM_FRACTION = 300
 
 
 @dataclass(frozen=True)
@@ -119,6 +120,10 @@ class SynthConfig:
         gap_encoding: ``"timestamp"`` (``frame_index`` always ``0..T-1``, a gap is only a
             timestamp jump, as Open-H's converter writes) or ``"frame_index"`` (both jump).
         offset_range: ``(lo, hi)`` inclusive range of the video-to-kinematics offset ``k``.
+        fractional_offsets: Add a sub-frame part ``f`` uniform in ``[-0.5, 0.5)`` to each
+            offset (its own random stream: ``k`` and everything else stay as without it); the
+            video then shows the trajectory interpolated at ``row + k + f`` and the manifest
+            records ``offset_subframe = k + f``.
         quirks: Defects to inject after writing (:data:`QUIRKS`).
         episode_frames: Override of every leaf's ``(lo, hi)`` episode length (quick runs, tests).
         workers: Worker processes rendering episodes (1: in this process).
@@ -135,6 +140,7 @@ class SynthConfig:
     gap_share: float = 0.2
     gap_frames: tuple[int, int] = (2, 15)
     offset_range: tuple[int, int] = (-10, 10)
+    fractional_offsets: bool = False
     quirks: tuple[str, ...] = ()
     episode_frames: tuple[int, int] | None = None
     workers: int = 1
@@ -195,6 +201,7 @@ class SynthConfig:
             "gap_frames": list(self.gap_frames),
             "gap_encoding": self.gap_encoding,
             "offset_range": list(self.offset_range),
+            **({"fractional_offsets": True} if self.fractional_offsets else {}),
             "quirks": list(self.quirks),
             "episode_frames": list(self.episode_frames) if self.episode_frames else None,
         }
@@ -211,6 +218,7 @@ class EpisodePlan:
         episode_index: Index in the leaf.
         n_frames: Rows (and video frames) written.
         offset_frames: ``k`` (see the module docstring).
+        offset_fraction: Sub-frame part ``f`` of the offset (0 unless ``fractional_offsets``).
         gaps: ``(after_row, n_dropped)`` pairs: rows ``after_row`` and ``after_row + 1`` of the
             written episode are ``n_dropped + 1`` frame indices apart.
         lag_frames: How many frames the setpoints (``action``) lead the measured state.
@@ -234,6 +242,7 @@ class EpisodePlan:
     source_block: int | None
     scene_key: tuple[int, ...]
     gap_encoding: str = "timestamp"
+    offset_fraction: float = 0.0
 
     @property
     def n_dropped(self) -> int:
@@ -388,9 +397,44 @@ def plan_leaf(
                 source_block=block,
                 scene_key=scene_key,
                 gap_encoding=config.gap_encoding,
+                offset_fraction=(
+                    float(_rng(config.seed, ck, lk, e, _STREAM_FRACTION).uniform(-0.5, 0.5))
+                    if config.fractional_offsets
+                    else 0.0
+                ),
             )
         )
     return plans
+
+
+def _at(traj: ArmTrajectory, u: NDArray[np.float64]) -> ArmTrajectory:
+    """The trajectory at real sample positions ``u`` ``(T,)``.
+
+    Geometry, tip and jaw are interpolated linearly between the two neighbouring samples, the
+    orientation by normalised linear interpolation of the (hemisphere-continuous) quaternions;
+    the class is the nearer sample's.
+    """
+    i0 = np.floor(u).astype(np.int64)
+    w = (u - i0)[:, None]
+
+    def lerp(a: NDArray[Any]) -> NDArray[np.float64]:
+        ww = w.reshape(-1, *([1] * (a.ndim - 1)))
+        return np.asarray((1.0 - ww) * a[i0] + ww * a[i0 + 1])
+
+    q = np.asarray(quat.normalize(lerp(traj.quat_xyzw)), dtype=np.float64)
+    return replace(
+        traj,
+        wrist_m=lerp(traj.wrist_m),
+        hinge_m=lerp(traj.hinge_m),
+        jaw_bases_m=lerp(traj.jaw_bases_m),
+        jaw_tips_m=lerp(traj.jaw_tips_m),
+        tip_m=lerp(traj.tip_m),
+        rotation=np.asarray(quat.to_matrix(q)),
+        quat_xyzw=q,
+        jaw_rad=lerp(traj.jaw_rad[:, None])[:, 0],
+        motion_class=traj.motion_class[np.rint(u).astype(np.int64)],
+        phases=(),
+    )
 
 
 def _poses(traj: Sequence[ArmTrajectory], u: int) -> list[ArmPose | None]:
@@ -458,6 +502,12 @@ def synthesize_episode(
     u_rows = m + clock
     u_vid = u_rows + plan.offset_frames
     u_act = u_rows + plan.lag_frames
+    if plan.offset_fraction:  # the video shows the trajectory between two samples
+        u_frac = u_vid.astype(np.float64) + plan.offset_fraction
+        vtraj = [_at(tr, u_frac) for tr in traj]
+        v_idx = np.arange(plan.n_frames, dtype=np.int64)
+    else:
+        vtraj, v_idx = traj, u_vid
     arms: dict[str, ArmStates] = {}
     action = np.empty((plan.n_frames, 16))
     video_state = np.empty((plan.n_frames, 2, 8))
@@ -472,8 +522,9 @@ def synthesize_episode(
         action[:, 8 * a : 8 * a + 3] = pos_sp
         action[:, 8 * a + 3 : 8 * a + 7] = q_sp
         action[:, 8 * a + 7] = jaw_sp
-        pv, qv = _to_base(tr, u_vid, cam_to_base[a])
-        video_state[:, a] = np.concatenate([pv, qv, tr.jaw_rad[u_vid][:, None]], axis=1)
+        vt = vtraj[a]
+        pv, qv = _to_base(vt, v_idx, cam_to_base[a])
+        video_state[:, a] = np.concatenate([pv, qv, vt.jaw_rad[v_idx][:, None]], axis=1)
     ts = clock.astype(np.float64) / fps
     fi = plan.frame_index
     key = f"{plan.leaf}/episode_{e:06d}"
@@ -494,14 +545,14 @@ def synthesize_episode(
     # landmarks of what each video frame shows (vectorised), then render frame by frame
     lm = np.empty((plan.n_frames, 2, 6, 3))
     inview = np.empty((plan.n_frames, 2, 6), dtype=bool)
-    for a, tr in enumerate(traj):
+    for a, tr in enumerate(vtraj):
         lm[:, a], inview[:, a] = landmarks_3d(
             cam,
             tr.rcm_m,
-            tr.wrist_m[u_vid],
-            tr.hinge_m[u_vid],
-            tr.jaw_bases_m[u_vid],
-            tr.jaw_tips_m[u_vid],
+            tr.wrist_m[v_idx],
+            tr.hinge_m[v_idx],
+            tr.jaw_bases_m[v_idx],
+            tr.jaw_tips_m[v_idx],
         )
     h, w = cam.height, cam.width
     frames = np.empty((plan.n_frames, h, w, 3), dtype=np.uint8)
@@ -510,7 +561,11 @@ def synthesize_episode(
     visible = np.empty_like(inview)
     for t in range(plan.n_frames):
         u = int(u_vid[t])
-        rgb, lab, dep = renderer.render(_poses(traj, u), t_s=u / fps, frame_number=t)
+        rgb, lab, dep = renderer.render(
+            _poses(vtraj, int(v_idx[t])),
+            t_s=(u + plan.offset_fraction) / fps if plan.offset_fraction else u / fps,
+            frame_number=t,
+        )
         frames[t], labels[t], depth[t] = rgb, lab, dep
         for a in range(2):
             visible[t, a] = landmark_visibility(
@@ -526,13 +581,13 @@ def synthesize_episode(
         in_view=inview,
         visible=visible,
         motion_class=np.stack([tr.motion_class[u_rows] for tr in traj], axis=1),
-        video_motion_class=np.stack([tr.motion_class[u_vid] for tr in traj], axis=1),
+        video_motion_class=np.stack([tr.motion_class[v_idx] for tr in vtraj], axis=1),
         video_state=video_state,
         rcm_cam_m=np.stack([tr.rcm_m for tr in traj]),
-        wrist_cam_m=np.stack([tr.wrist_m[u_vid] for tr in traj], axis=1),
-        hinge_cam_m=np.stack([tr.hinge_m[u_vid] for tr in traj], axis=1),
-        jaw_bases_cam_m=np.stack([tr.jaw_bases_m[u_vid] for tr in traj], axis=1),
-        jaw_tips_cam_m=np.stack([tr.jaw_tips_m[u_vid] for tr in traj], axis=1),
+        wrist_cam_m=np.stack([tr.wrist_m[v_idx] for tr in vtraj], axis=1),
+        hinge_cam_m=np.stack([tr.hinge_m[v_idx] for tr in vtraj], axis=1),
+        jaw_bases_cam_m=np.stack([tr.jaw_bases_m[v_idx] for tr in vtraj], axis=1),
+        jaw_tips_cam_m=np.stack([tr.jaw_tips_m[v_idx] for tr in vtraj], axis=1),
         camera_to_base=cam_to_base,
         scene_depth_m=renderer.scene_depth_m.astype(np.float32),
         gaps=tuple(plan.gap_records(fps)),
@@ -577,6 +632,18 @@ class Manifest:
     def offsets(self) -> dict[str, int]:
         """``{episode_key: offset_frames}`` over the cohort."""
         return {ep["key"]: ep["offset_frames"] for lf in self.leaves for ep in lf["episodes"]}
+
+    def subframe_offsets(self) -> dict[str, float]:
+        """``{episode_key: true offset}`` in frames.
+
+        Fractional (``offset_subframe``) for cohorts made with ``fractional_offsets``, else
+        ``offset_frames``.
+        """
+        return {
+            ep["key"]: float(ep.get("offset_subframe", ep["offset_frames"]))
+            for lf in self.leaves
+            for ep in lf["episodes"]
+        }
 
     def gaps(self) -> dict[str, list[dict[str, Any]]]:
         """``{episode_key: gap records}`` for episodes with gaps."""
@@ -723,6 +790,7 @@ def make_cohort(
     episode_frames: tuple[int, int] | None = None,
     workers: int = 1,
     gap_encoding: str = "timestamp",
+    fractional_offsets: bool = False,
     force: bool = False,
     on_episode: Callable[[str], None] | None = None,
     progress: ProgressArg = None,
@@ -755,6 +823,7 @@ def make_cohort(
         gap_share=gap_share,
         gap_frames=(int(gap_frames[0]), int(gap_frames[1])),
         offset_range=(int(offset_range[0]), int(offset_range[1])),
+        fractional_offsets=bool(fractional_offsets),
         quirks=tuple(dict.fromkeys(quirks)),
         episode_frames=episode_frames,
         workers=workers,
@@ -914,6 +983,7 @@ def _episode_record(res: SynthEpisode, fps: float) -> dict[str, Any]:
         "key": res.episode.key,
         "n_frames": p.n_frames,
         "offset_frames": p.offset_frames,
+        **({"offset_subframe": p.offset_frames + p.offset_fraction} if p.offset_fraction else {}),
         "lag_frames": p.lag_frames,
         "gaps": p.gap_records(fps),
         "source_block": p.source_block,

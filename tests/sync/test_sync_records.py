@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from openh_kin.manifests import load_manifest
 from openh_kin.errors import FormatError, OutputExistsError
+from openh_kin.manifests import load_manifest
 from openh_kin.sync import (
     OFFSETS_SCHEMA,
     RETAINED_SCHEMA,

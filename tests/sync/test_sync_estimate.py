@@ -1,0 +1,205 @@
+"""Offset estimation: the shared-Gram CV against a naive oracle, the estimate on closed-form
+clips (shifts, base frames, gap encodings, sub-frame), and every release reason."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from sync_factories import make_clip
+
+from openh_kin.episode import ArmStates, Episode
+from openh_kin.errors import ArgumentError, SyncError
+from openh_kin.sync import SyncParams, apply_offsets, estimate_offset
+from openh_kin.sync.estimate import _minima_prominence, subframe_vertex
+from openh_kin.sync.ridge import cv_curve, cv_curve_naive, merge_masks
+
+
+@pytest.mark.parametrize("select_at", [None, 1])
+@pytest.mark.parametrize("score_ends", [True, False])
+def test_shared_gram_cv_equals_naive_refits(select_at: int | None, score_ends: bool) -> None:
+    rng = np.random.default_rng(3)
+    k, n, p, d = 3, 53, 5, 6
+    x = rng.normal(size=(k, n, p))
+    x[:, :, 0] = 1.0
+    y = x[1] @ rng.normal(size=(p, d)) + 0.3 * rng.normal(size=(n, d))
+    m = rng.random((n, d)) > 0.25
+    m[:, 1] = m[:, 0]
+    kw = dict(folds=7, penalties=(1e-4, 1e-2, 1.0), inner=3, select_at=select_at)
+    fast = cv_curve(x, y, m, score_ends=score_ends, **kw)  # type: ignore[arg-type]
+    slow = cv_curve_naive(x, y, m, score_ends=score_ends, **kw)  # type: ignore[arg-type]
+    np.testing.assert_allclose(fast.error, slow.error, rtol=1e-10)
+    np.testing.assert_allclose(fast.block_sse, slow.block_sse, rtol=1e-9, atol=1e-12)
+    np.testing.assert_array_equal(fast.penalty_index, slow.penalty_index)
+    assert fast.n_scored == slow.n_scored
+    assert np.argmin(fast.error) == 1  # the design that generated y
+
+
+def test_merge_masks_keeps_intersections() -> None:
+    rng = np.random.default_rng(0)
+    base = rng.random(100) > 0.2
+    a = base.copy()
+    b = base.copy()
+    b[np.flatnonzero(b)[:3]] = False  # 3 of ~80 frames differ: merged
+    c = rng.random(100) > 0.5  # unrelated: its own group
+    out = merge_masks(np.stack([a, b, c], axis=1), 0.9)
+    np.testing.assert_array_equal(out[:, 0], a & b)
+    np.testing.assert_array_equal(out[:, 1], a & b)
+    np.testing.assert_array_equal(out[:, 2], c)
+    np.testing.assert_array_equal(merge_masks(np.stack([a, b], 1), 1.0), np.stack([a, b], 1))
+
+
+def test_parabola_vertex_and_prominence() -> None:
+    for true in (-0.4, 0.0, 0.23):
+        e = [(x - true) ** 2 + 1.0 for x in (-1, 0, 1)]
+        assert subframe_vertex(*e) == pytest.approx(true)
+    assert subframe_vertex(1.0, 1.0, 1.0) == 0.0
+    e = np.array([5.0, 1.0, 4.0, 2.0, 6.0])
+    mins = dict(_minima_prominence(e))
+    assert mins[1] == np.inf  # the global minimum: nothing lower on either side
+    assert mins[3] == pytest.approx(2.0)  # rises to 4 before the curve drops below 2
+
+
+@pytest.mark.parametrize(
+    ("kw", "truth"),
+    [
+        ({"offset": 4}, 4),
+        ({"offset": -7, "base": True}, -7),  # states in a rotated, translated base frame
+        ({"offset": 5, "gaps": [(60, 6)], "encoding": "timestamp"}, 5),  # converter gaps
+        ({"offset": 5, "gaps": [(60, 6)], "encoding": "frame_index"}, 5),
+        ({"offset": 8, "seed": 5, "noise_px": 2.0}, 8),
+    ],
+)
+def test_estimates_the_true_offset(kw: dict[str, object], truth: int) -> None:
+    ep, lm = make_clip(**kw)  # type: ignore[arg-type]
+    ce = estimate_offset(ep, lm)
+    rec = ce.record
+    assert rec.status == "estimated", rec.reason
+    assert rec.offset_frames == truth
+    assert rec.offset_s == pytest.approx(rec.offset_subframe / 30.0)
+    assert rec.frames_used >= 40
+    # +-1 s at 30 fps, narrowed when a gap leaves too few frames pairable over all of it
+    assert len(rec.curve_offsets) == len(rec.curve_cv_error) == 2 * ce.search_range_frames + 1
+    assert ce.search_range_frames == (30 if "gaps" not in kw else ce.search_range_frames)
+    assert 12 <= ce.search_range_frames <= 30
+    assert rec.cv_error_at_offset is not None and rec.cv_error_at_zero is not None
+    assert rec.cv_error_at_offset <= rec.cv_error_at_zero
+
+
+@pytest.mark.parametrize(("offset", "seed"), [(2.6, 0), (-3.4, 3), (-2.2, 7)])
+def test_subframe_refinement(offset: float, seed: int) -> None:
+    ep, lm = make_clip(offset=offset, seed=seed)
+    rec = estimate_offset(ep, lm).record
+    assert rec.status == "estimated"
+    assert abs(rec.offset_subframe - offset) < 0.3
+
+
+@settings(max_examples=6, deadline=None)
+@given(j=st.integers(-6, 6))
+def test_shifting_kinematics_by_j_rows_moves_the_estimate_by_j(j: int) -> None:
+    ep0, lm = make_clip(offset=3, seed=11)
+    ep, lm_j = make_clip(offset=3, seed=11, shift_rows=j)
+    np.testing.assert_array_equal(lm["landmarks"], lm_j["landmarks"])
+    a = estimate_offset(ep0, lm).record
+    b = estimate_offset(ep, lm_j).record
+    assert a.status == b.status == "estimated"
+    assert b.offset_frames == a.offset_frames - j
+
+
+def test_applying_the_estimate_and_reestimating_gives_zero() -> None:
+    ep, lm = make_clip(offset=6, seed=2)
+    rec = estimate_offset(ep, lm).record
+    assert rec.offset_frames == 6
+    al = apply_offsets(ep, rec.offset_frames)
+    lm2 = {k: v[al.rows] for k, v in lm.items()}
+    again = estimate_offset(al.episode, lm2).record
+    assert again.status == "estimated"
+    assert again.offset_frames == 0
+
+
+def _with_arms(ep: Episode, fn) -> Episode:  # type: ignore[no-untyped-def]
+    arms = {a: fn(s) for a, s in ep.arms.items()}
+    return Episode(
+        key=ep.key,
+        leaf=ep.leaf,
+        episode_index=0,
+        fps=ep.fps,
+        timestamp_s=ep.timestamp_s,
+        frame_index=ep.frame_index,
+        arms=arms,
+        intervals=ep.intervals,
+    )
+
+
+def test_release_reasons() -> None:
+    ep, lm = make_clip(offset=3)
+    assert estimate_offset(ep, None).record.reason == "not_in_store"
+    none = {
+        **lm,
+        "available": np.zeros_like(lm["available"]),
+        "landmarks": np.full_like(lm["landmarks"], np.nan),
+    }
+    r = estimate_offset(ep, none).record
+    assert (r.status, r.reason) == ("released", "no_landmarks")
+    one = {**lm, "available": np.zeros_like(lm["available"])}
+    one["available"][70] = lm["available"][70]
+    r = estimate_offset(ep, one).record
+    assert (r.status, r.reason, r.frames_used) == ("released", "too_few_frames", 1)
+    still = _with_arms(
+        ep,
+        lambda s: ArmStates(
+            np.broadcast_to(s.position_m[0], s.position_m.shape),
+            np.broadcast_to(s.quat_xyzw[0], s.quat_xyzw.shape),
+            np.full_like(s.jaw_rad, s.jaw_rad[0]),
+            s.valid,
+        ),
+    )
+    assert estimate_offset(still, lm).record.reason == "constant_kinematics"
+    # every frame separated by gaps: no frame has a partner at any offset but 0
+    gappy, lm_g = make_clip(n=80, offset=0, gaps=[(t, 2) for t in range(79)])
+    assert gappy.intervals.n_intervals == 80
+    r = estimate_offset(gappy, lm_g).record
+    assert (r.status, r.reason) == ("released", "no_pairable_frames")
+    for r in (estimate_offset(ep, none).record, estimate_offset(gappy, lm_g).record):
+        assert r.offset_frames == 0 and r.applied_offset == 0.0
+
+
+def test_flat_and_boundary_curves_are_released() -> None:
+    ep, lm = make_clip(offset=3, seed=4)
+    rng = np.random.default_rng(0)
+    noise = {
+        **lm,
+        "landmarks": np.where(
+            lm["available"][..., None], rng.random(lm["landmarks"].shape), np.nan
+        ).astype(np.float32),
+    }
+    r = estimate_offset(ep, noise).record
+    assert r.status == "released"
+    assert r.reason in ("poor_fit", "flat_curve")
+    # true offset beyond a narrow range: the minimum sits on the edge
+    for off in (13, 16):
+        far, lm_far = make_clip(offset=off, seed=4)
+        r = estimate_offset(far, lm_far, SyncParams(max_offset_s=0.4, min_range_s=0.4)).record
+        assert (r.status, r.reason) == ("released", "boundary_minimum")
+
+
+def test_frame_count_mismatch_and_bad_params() -> None:
+    ep, lm = make_clip(offset=3)
+    with pytest.raises(SyncError, match="frames"):
+        estimate_offset(ep, {k: v[:-1] for k, v in lm.items()})
+    with pytest.raises(ArgumentError, match="folds"):
+        SyncParams(min_folds=2)
+    with pytest.raises(ArgumentError, match="unknown sync parameters"):
+        SyncParams.from_kwargs(max_ofset_s=1.0)
+
+
+def test_penalty_per_candidate_and_cross_arm_agree_on_easy_clips() -> None:
+    ep, lm = make_clip(offset=-5, seed=9)
+    for p in (
+        SyncParams(penalty_per_candidate=True),
+        SyncParams(cross_arm=True),
+        SyncParams(features="pose"),
+        SyncParams(criterion="mse", score_ends=True),
+    ):
+        assert estimate_offset(ep, lm, p).record.offset_frames == -5
