@@ -11,6 +11,7 @@ Hamlyn) get ``released`` with reason ``released_pairing_cohort`` unless ``all_co
 
 from __future__ import annotations
 
+import atexit
 import os
 from collections import Counter
 from collections.abc import Iterator, Mapping
@@ -83,6 +84,31 @@ def store_digest(path: str | os.PathLike[str]) -> str:
         return hash_bytes(dumps_json({"attrs": st.attrs, "keys": st.keys()}).encode("utf-8"))
 
 
+_STORES: dict[tuple[str, int, int], Any] = {}
+"""Landmark stores opened by this process (opening one reads every episode's flags), by path,
+modification time and size, so a rewritten store is opened afresh."""
+
+
+def _close_stores() -> None:
+    while _STORES:
+        _STORES.popitem()[1].close()
+
+
+atexit.register(_close_stores)
+
+
+def _store(path: str) -> Any:
+    from openh_kin.io.stores import LandmarkStore
+
+    st = os.stat(path)
+    key = (path, st.st_mtime_ns, st.st_size)
+    if key not in _STORES:
+        for old in [k for k in _STORES if k[0] == path]:
+            _STORES.pop(old).close()
+        _STORES[key] = LandmarkStore(path)
+    return _STORES[key]
+
+
 def _limit_threads() -> None:
     """One BLAS thread per process: the solves are small, and threads only contend."""
     from threadpoolctl import threadpool_limits
@@ -104,26 +130,25 @@ def _estimate_chunk(
     job: _Leaf, store_path: str, params: SyncParams
 ) -> list[tuple[str, dict[str, Any]]]:
     from openh_kin.io.lerobot import LeafReader
-    from openh_kin.io.stores import LandmarkStore
 
     out: list[tuple[str, dict[str, Any]]] = []
     reader = LeafReader(job.path, root=job.root, cohort=job.cohort)
-    with LandmarkStore(store_path) as store:
-        for i in job.indices:
-            key = reader.episode_key(i)
-            if i in reader.rejected:
-                out.append(
-                    (key, _rejected(f"reader rejected the episode: {reader.rejected[i]}").to_dict())
-                )
-                continue
-            try:
-                ep = reader.read_episode(i)
-                lm = store.episode(key) if key in store else None
-                ce: ClipEstimate = estimate_offset(ep, lm, params)
-                out.append((key, {**ce.record.to_dict(), **ce.extra(), "fps": ep.fps}))
-            except Exception as exc:  # one bad episode never stops the run
-                msg = str(exc).splitlines()[0] if str(exc) else ""
-                out.append((key, _rejected(f"{type(exc).__name__}: {msg}").to_dict()))
+    store = _store(store_path)
+    for i in job.indices:
+        key = reader.episode_key(i)
+        if i in reader.rejected:
+            out.append(
+                (key, _rejected(f"reader rejected the episode: {reader.rejected[i]}").to_dict())
+            )
+            continue
+        try:
+            ep = reader.read_episode(i)
+            lm = store.episode(key) if key in store else None
+            ce: ClipEstimate = estimate_offset(ep, lm, params)
+            out.append((key, {**ce.record.to_dict(), **ce.extra(), "fps": ep.fps}))
+        except Exception as exc:  # one bad episode never stops the run
+            msg = str(exc).splitlines()[0] if str(exc) else ""
+            out.append((key, _rejected(f"{type(exc).__name__}: {msg}").to_dict()))
     return out
 
 
@@ -260,33 +285,30 @@ def _review_chunk(
     sync_params: SyncParams,
 ) -> list[tuple[str, Any]]:
     from openh_kin.io.lerobot import LeafReader
-    from openh_kin.io.stores import LandmarkStore
 
     out: list[tuple[str, Any]] = []
     reader = LeafReader(job.path, root=job.root, cohort=job.cohort)
-    with LandmarkStore(store_path) as store:
-        for i in job.indices:
-            key = reader.episode_key(i)
-            status, offset = offsets.get(key, ("missing", 0.0))
-            try:
-                ep = reader.read_episode(i)
-            except Exception as exc:
-                out.append((key, ((), (DroppedRange(0, 0, f"unreadable: {exc}"),), 0, offset)))
-                continue
-            if status in ("rejected", "missing"):
-                reason = "offset_rejected" if status == "rejected" else "no_offset"
-                out.append(
-                    (key, ((), (DroppedRange(0, ep.n_frames, reason),), ep.n_frames, offset))
-                )
-                continue
-            try:
-                lm = store.episode(key) if key in store else None
-                res = review_episode(ep, lm, offset, params, sync_params)
-                out.append((key, (res.retained, res.dropped, ep.n_frames, offset)))
-            except Exception as exc:  # one bad episode never stops the run
-                msg = str(exc).splitlines()[0] if str(exc) else ""
-                drop = DroppedRange(0, ep.n_frames, f"review_failed: {type(exc).__name__}: {msg}")
-                out.append((key, ((), (drop,), ep.n_frames, offset)))
+    store = _store(store_path)
+    for i in job.indices:
+        key = reader.episode_key(i)
+        status, offset = offsets.get(key, ("missing", 0.0))
+        try:
+            ep = reader.read_episode(i)
+        except Exception as exc:
+            out.append((key, ((), (DroppedRange(0, 0, f"unreadable: {exc}"),), 0, offset)))
+            continue
+        if status in ("rejected", "missing"):
+            reason = "offset_rejected" if status == "rejected" else "no_offset"
+            out.append((key, ((), (DroppedRange(0, ep.n_frames, reason),), ep.n_frames, offset)))
+            continue
+        try:
+            lm = store.episode(key) if key in store else None
+            res = review_episode(ep, lm, offset, params, sync_params)
+            out.append((key, (res.retained, res.dropped, ep.n_frames, offset)))
+        except Exception as exc:  # one bad episode never stops the run
+            msg = str(exc).splitlines()[0] if str(exc) else ""
+            drop = DroppedRange(0, ep.n_frames, f"review_failed: {type(exc).__name__}: {msg}")
+            out.append((key, ((), (drop,), ep.n_frames, offset)))
     return out
 
 

@@ -65,7 +65,7 @@ from openh_kin.episode import ARMS, Episode
 from openh_kin.errors import ArgumentError, SyncError
 from openh_kin.sync.align import clock_lookup, recording_clock
 from openh_kin.sync.records import OffsetRecord
-from openh_kin.sync.ridge import cv_curve, heldout_predictions, merge_masks
+from openh_kin.sync.ridge import cv_curve, cv_curve_naive, heldout_predictions, merge_masks
 
 __all__ = [
     "ARM_FEATURE_SETS",
@@ -137,6 +137,9 @@ class SyncParams:
             by default they are chosen at the working offset and shared by the curve.
         reselect_coarse: Recompute the coarse curve with the penalties chosen at its argmin
             (first they are chosen at offset 0).
+        reference: Score with :func:`~openh_kin.sync.ridge.cv_curve_naive` (a fresh fit per
+            candidate, fold, inner fold, penalty and target; the same numbers, far slower; for
+            tests and the benchmark baseline).
         merge_availability: Landmarks whose availability patterns share at least this fraction
             of frames share one Gram (1: only identical patterns).
         min_frames: Fewer scored frames than this: ``too_few_frames``.
@@ -166,7 +169,8 @@ class SyncParams:
     inner_folds: int = 4
     penalties: tuple[float, ...] = (1e-4, 1e-3, 1e-2, 1e-1)
     penalty_per_candidate: bool = False
-    reselect_coarse: bool = True
+    reselect_coarse: bool = False
+    reference: bool = False
     merge_availability: float = 0.9
     min_frames: int = 40
     min_frame_share: float = 0.6
@@ -534,7 +538,7 @@ def _curve(
         ya = y[:, cols]
         ybar = np.where(ma, ya, 0.0).sum(axis=0) / np.maximum(ma.sum(axis=0), 1)
         yc = np.where(ma, ya - ybar, 0.0)
-        res = cv_curve(
+        res = (cv_curve_naive if params.reference else cv_curve)(
             x_rows[rows_k],
             yc,
             ma,
@@ -618,7 +622,11 @@ def estimate_offset(
     k_min = max(1, min(k_max, math.ceil(p.min_range_s * fps - 1e-9)))
     # widest range whose common frame set is large enough (min_frames, and a share of the
     # frames with landmarks); failing that, the widest with min_frames
-    counts = {r: int(_pairable(pr, np.arange(-r, r + 1)).sum()) for r in range(k_min, k_max + 1)}
+    run = pr.has_lm.copy()
+    counts: dict[int, int] = {}
+    for r in range(k_max + 1):  # frames pairable for every |k| <= r, by increasing r
+        run &= _pairable(pr, np.array([r, -r]))
+        counts[r] = int(run.sum())
     want = max(p.min_frames, p.min_frame_share * int(pr.has_lm.sum()))
     r_use = next((r for r in range(k_max, k_min - 1, -1) if counts[r] >= want), None)
     if r_use is None:

@@ -68,11 +68,11 @@ class ReviewParams:
         min_interval_s: Shortest retained interval (s).
     """
 
-    window_s: float = 0.5
+    window_s: float = 1.0
     min_coverage: float = 0.5
     min_motion: float = 0.006
     max_residual: float = 0.03
-    min_interval_s: float = 0.5
+    min_interval_s: float = 0.3
 
     def __post_init__(self) -> None:
         for name in ("window_s", "min_motion", "max_residual", "min_interval_s"):

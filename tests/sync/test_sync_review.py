@@ -12,27 +12,28 @@ from openh_kin.sync import ReviewParams, review_episode
 
 def test_idle_and_hidden_stretches_are_dropped() -> None:
     k = 4
-    ep, lm = make_clip(n=160, offset=k, seed=1, idle={0: (40, 80)}, hidden={1: (100, 125)})
+    n = 200
+    ep, lm = make_clip(n=n, offset=k, seed=1, idle={0: (30, 90)}, hidden={1: (110, 160)})
     res = review_episode(ep, lm, k)
     kept = res.kept
-    t = np.arange(160)
-    idle = (t + k >= 40) & (t + k < 80)
-    hidden = (t >= 100) & (t < 125)
-    half = 8  # the 0.5 s window reaches 7-8 frames into a stretch
-    core_idle = (t + k >= 40 + half) & (t + k < 80 - half)
+    t = np.arange(n)
+    idle = (t + k >= 30) & (t + k < 90)
+    hidden = (t >= 110) & (t < 160)
+    half = 15  # the default 1 s window reaches 15 frames into a stretch
+    core_idle = (t + k >= 30 + half) & (t + k < 90 - half)
     assert not kept[core_idle].any()
-    assert not kept[hidden].any()
+    assert not kept[(t >= 110 + half // 2) & (t < 160 - half // 2)].any()
     assert set(res.reason[core_idle]) == {"idle"}
-    assert set(res.reason[(t >= 100 + half) & (t < 125 - half)]) == {"low_coverage"}
+    assert set(res.reason[(t >= 110 + half) & (t < 160 - half)]) == {"low_coverage"}
     # the end frames have no partner state (offset 4: the last 4 frames)
     assert set(res.reason[-k:]) == {"no_partner_state"}
     # moving, visible frames are mostly kept
-    good = ~idle & ~hidden & (t < 160 - k)
-    assert kept[good].mean() > 0.8
+    good = ~idle & ~hidden & (t < n - k)
+    assert kept[good].mean() > 0.7
     # ranges: disjoint, sorted, cover the kept rows; dropped ranges carry reasons
-    cover = np.zeros(160, dtype=bool)
+    cover = np.zeros(n, dtype=bool)
     for a, b in res.retained:
-        assert 0 <= a < b <= 160
+        assert 0 <= a < b <= n
         assert not cover[a:b].any()
         cover[a:b] = True
     np.testing.assert_array_equal(cover, kept)
