@@ -137,7 +137,9 @@ def cmd_accuracy(a: argparse.Namespace) -> None:
         make(root, a.cohort, a.make, **kw)
     man = load_manifest(manifest_path(root, a.cohort))
     truth, sub = man.offsets(), man.subframe_offsets()
-    store = store_for(root, a.cohort, a.noise_px, a.missing, a.store_seed)
+    store = (
+        Path(a.store) if a.store else store_for(root, a.cohort, a.noise_px, a.missing, a.store_seed)
+    )
     out = root / f"offsets_{store.stem}.json"
     w0, c0 = time.perf_counter(), cpu_s()
     estimate_cohort(
@@ -157,9 +159,13 @@ def cmd_accuracy(a: argparse.Namespace) -> None:
     from collections import Counter
 
     reasons = Counter(r.reason for r in recs.values())
+    what = (
+        f"store {store.name}"
+        if a.store
+        else f"noise {a.noise_px:g} px at 320x180, {a.missing:.0%} missed detections"
+    )
     print(
-        f"{a.cohort} ({n} clips, noise {a.noise_px:g} px at 320x180, {a.missing:.0%} missed "
-        f"detections): within 1 frame {within}/{n} = {within / n:.1%}; estimated {len(est)}; "
+        f"{a.cohort} ({n} clips, {what}): within 1 frame {within}/{n} = {within / n:.1%}; estimated {len(est)}; "
         f"estimated off by > 3 frames: {off3}; MAE of estimated vs true (sub-frame) offset "
         f"{mae_sub:.3f} frames (integer estimate {mae_int:.3f}); reasons {dict(reasons)}; "
         f"{wall:.1f} s wall, {cpu:.1f} s CPU"
@@ -241,6 +247,9 @@ def main() -> None:
         sub.choices["review"].add_argument(opt, type=float)
     sub.choices["accuracy"].add_argument("--make", type=int, default=0, metavar="EPISODES")
     sub.choices["accuracy"].add_argument("--fractional", action="store_true")
+    sub.choices["accuracy"].add_argument(
+        "--store", help="an existing landmark store (e.g. of the classical segmenter)"
+    )
     sub.choices["accuracy"].add_argument("--episode-frames", type=int, nargs=2)
     a = ap.parse_args()
     a.func(a)
