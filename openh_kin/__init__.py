@@ -34,6 +34,7 @@ _LAZY = {
     "get_cohort": "openh_kin.cohorts",
     "load_splits": "openh_kin.splits",
     "make_splits": "openh_kin.splits",
+    "OpenHKinematics": "openh_kin.dataset",
 }
 """Public names imported on first use, so ``import openh_kin`` stays fast and torch-free."""
 
