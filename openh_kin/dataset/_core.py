@@ -6,9 +6,10 @@ Conventions (the sample schema is documented once, in ``docs/dataset.md``):
   gap (an interval boundary) or an episode. Its frames are the episode's video frames that keep a
   recorded partner after the sync module's :func:`~openh_kin.sync.apply_offsets` (offsets and
   retained intervals, applied exactly once, by that function only); ``video_frame`` says which.
-* Arrays are ``(T, ...)`` per frame or ``(2, T, ...)`` per arm (``ARMS`` order); timestamps stay
-  relative to the episode's first kept frame, so the calibration interval ``C`` (its first
-  second) and the scoring interval ``S`` are the episode's, also inside windows.
+* Arrays are ``(T, ...)`` per frame or ``(2, T, ...)`` per arm (``ARMS`` order). Timestamps are
+  the video frames' (seconds from the episode's first video frame, as ``apply_offsets`` keeps
+  them); the calibration interval ``C`` is the first second from the episode's first kept frame
+  and ``S`` the rest, so inside windows they are the episode's, not the window's.
 * Normalisation statistics are fitted on the training partition of the same fold only
   (``train``; ``trainval`` for ``split="trainval"``), never on validation or test episodes.
 """
@@ -247,6 +248,7 @@ class OpenHKinematics(Dataset[dict[str, Any]]):
         self.store_missing: dict[str, int] = {}
         keys = self._split_keys(split)
         self.keys: tuple[str, ...] = tuple(self._usable(keys))
+        self._check_review(self.keys)
         self._pos = {k: i for i, k in enumerate(self.keys)}
         self._memory: dict[int, _Aligned] = {}
         self._proc = _Process()
@@ -363,6 +365,22 @@ class OpenHKinematics(Dataset[dict[str, Any]]):
                 stacklevel=4,
             )
         return out
+
+    def _check_review(self, keys: Sequence[str]) -> None:
+        bad = self.pairing.review_mismatches(keys)
+        if not bad:
+            return
+        k = bad[0]
+        msg = (
+            f"{len(bad)} episodes' retained intervals ({self.pairing.retained_source}) were "
+            f"reviewed at other offsets than the ones applied, e.g. {k}: reviewed at "
+            f"{self.pairing.reviewed_offsets[k]:g} frames, applied {self.pairing.offset_of(k)[0]:g}"
+            f" ({self.pairing.offsets_source or 'no offsets given'}); pass the offsets file the "
+            "review used"
+        )
+        if self.strict:
+            raise FormatError(msg + " (strict=True)")
+        warnings.warn(msg, UserWarning, stacklevel=4)
 
     def _iter_progress(self, items: Iterable[Any], desc: str) -> Iterable[Any]:
         if not self.progress:
@@ -558,17 +576,7 @@ class OpenHKinematics(Dataset[dict[str, Any]]):
         fields: dict[str, NDArray[Any]] = {}
         feats: list[NDArray[np.float64]] = []
         for src in self.sources:
-            if key in src:
-                n_store = src.n_frames(key)
-                if n_store != ep.n_frames:
-                    raise FormatError(
-                        f"store {src.path}: episode {key} has {n_store} frames, the leaf "
-                        f"{ep.n_frames}; the store was made from another copy of the leaf: "
-                        "rebuild it"
-                    )
-                f = src.fields(key, rows)
-            else:
-                f = src.missing_fields(rows.size)
+            f = src.fields(key, rows, ep.n_frames) if key in src else src.missing_fields(rows.size)
             fields.update(f)
             feats.append(src.features(f))
         c, _ = calibration_masks(epi.timestamp_s)

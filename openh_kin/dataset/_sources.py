@@ -16,7 +16,7 @@ from __future__ import annotations
 import json
 import os
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -38,16 +38,12 @@ __all__ = [
 LANDMARKS_SCHEMA_ID = "openh_kin.stores.landmarks"
 """Schema id of the perception module's landmark store (contract, docs/dataset.md)."""
 
-LANDMARK_NAMES_FALLBACK = ("centroid", "distal", "entry", "wrist", "left_gripper", "right_gripper")
-
 
 def sync_module() -> Any:
     """``openh_kin.sync``, or an :class:`ArgumentError` saying it is not in this build."""
-    import importlib
-
     try:
-        sync = importlib.import_module("openh_kin.sync")
-    except ImportError as exc:
+        import openh_kin.sync as sync
+    except ImportError as exc:  # pragma: no cover - a build without the sync stage
         raise ArgumentError(
             "offsets= and retained= are applied by openh_kin.sync.apply_offsets, and this "
             "openh-kin has no openh_kin.sync module yet; leave offsets and retained as None "
@@ -66,6 +62,9 @@ class Pairing:
         offsets_hash: Hash of the offsets' content (cache key), ``None`` without offsets.
         retained_hash: Hash of the retained intervals, ``None`` without them.
         offsets_source: File (or ``"<mapping>"``) named in messages.
+        retained_source: File (or ``"<mapping>"``) named in messages.
+        reviewed_offsets: ``key -> offset`` the retained intervals were reviewed at (from a
+            retained file; empty for a mapping).
     """
 
     offsets: Mapping[str, tuple[float, str]] | None = None
@@ -73,6 +72,8 @@ class Pairing:
     offsets_hash: str | None = None
     retained_hash: str | None = None
     offsets_source: str = ""
+    retained_source: str = ""
+    reviewed_offsets: Mapping[str, float] = field(default_factory=dict)
 
     @property
     def active(self) -> bool:
@@ -93,7 +94,8 @@ class Pairing:
         off: dict[str, tuple[float, str]] | None = None
         ret: dict[str, tuple[tuple[int, int], ...]] | None = None
         off_hash = ret_hash = None
-        source = ""
+        source = ret_source = ""
+        reviewed: dict[str, float] = {}
         if offsets is not None:
             sync = sync_module()
             if isinstance(offsets, (str, os.PathLike)):
@@ -122,9 +124,13 @@ class Pairing:
         if retained is not None:
             sync = sync_module()
             if isinstance(retained, (str, os.PathLike)):
-                loaded = sync.load_retained(Path(retained).expanduser())
+                rf = sync.read_retained(Path(retained).expanduser())
+                loaded = rf.retained
+                reviewed = {str(k): float(v) for k, v in rf.offsets.items()}
+                ret_source = str(Path(retained).expanduser())
             elif isinstance(retained, Mapping):
                 loaded = retained
+                ret_source = "<mapping>"
             else:
                 raise ArgumentError(
                     f"retained={retained!r} must be None, a retained-intervals file "
@@ -139,7 +145,21 @@ class Pairing:
             ret_hash = hash_bytes(
                 dumps_json({k: [list(x) for x in v] for k, v in sorted(ret.items())}).encode()
             )
-        return cls(off, ret, off_hash, ret_hash, source)
+        return cls(off, ret, off_hash, ret_hash, source, ret_source, reviewed)
+
+    def review_mismatches(self, keys: Sequence[str], tol: float = 1e-6) -> list[str]:
+        """Keys whose applied offset differs from the one their retained rows were reviewed at.
+
+        Retained intervals are video-frame rows chosen under one pairing; applied under another
+        they keep frames the review never checked.
+        """
+        out = []
+        for k in keys:
+            if k in self.reviewed_offsets:
+                off, _ = self.offset_of(k)
+                if abs(off - self.reviewed_offsets[k]) > tol:
+                    out.append(k)
+        return out
 
     def offset_of(self, key: str) -> tuple[float, str]:
         """``(offset_frames, status)`` of ``key``.
@@ -211,12 +231,12 @@ class StoreSource:
         """Hash of what the store holds (cache key of the statistics)."""
         raise NotImplementedError
 
-    def n_frames(self, key: str) -> int:
-        """Video frames stored for ``key``."""
-        raise NotImplementedError
+    def fields(self, key: str, rows: NDArray[np.int64], n_frames: int) -> dict[str, NDArray[Any]]:
+        """Sample fields of ``key`` at video-frame ``rows``, each ``(2, N, ...)``.
 
-    def fields(self, key: str, rows: NDArray[np.int64]) -> dict[str, NDArray[Any]]:
-        """Sample fields of ``key`` at video-frame ``rows``, each ``(2, N, ...)``."""
+        Raises:
+            FormatError: the store holds another number of frames than the leaf's ``n_frames``.
+        """
         raise NotImplementedError
 
     def missing_fields(self, n: int) -> dict[str, NDArray[Any]]:
@@ -226,18 +246,6 @@ class StoreSource:
     def features(self, fields: Mapping[str, NDArray[Any]]) -> NDArray[np.float64]:
         """``(2, N, F)`` raw features (NaN where unavailable) from :meth:`fields`' output."""
         raise NotImplementedError
-
-
-def _names(module: str, attr: str, prefix: str, n: int) -> tuple[str, ...]:
-    try:
-        import importlib
-
-        names = tuple(getattr(importlib.import_module(module), attr))
-    except (ImportError, AttributeError):
-        names = ()
-    if len(names) != n:
-        names = tuple(str(i) for i in range(n))
-    return tuple(f"{prefix}.{x}" for x in names)
 
 
 class LandmarkSource(StoreSource):
@@ -263,8 +271,10 @@ class LandmarkSource(StoreSource):
         super().__init__(path)
         lm = _landmark_names()
         self.landmark_names = lm
-        mask = _names("openh_kin.perception", "MASK_DESC_NAMES", "mask", 46)
-        depth = _names("openh_kin.perception", "DEPTH_DESC_NAMES", "depth", 41)
+        from openh_kin.perception.layout import DEPTH_DESC_NAMES, MASK_DESC_NAMES
+
+        mask = tuple(f"mask.{n}" for n in MASK_DESC_NAMES)
+        depth = tuple(f"depth.{n}" for n in DEPTH_DESC_NAMES)
         coords = tuple(f"landmark.{n}.{c}" for n in lm for c in ("x", "y"))
         avail = tuple(f"available.{n}" for n in lm)
         self.feature_names = coords + avail + mask + depth
@@ -280,10 +290,9 @@ class LandmarkSource(StoreSource):
         self._digest: str | None = None
 
     def _open(self) -> Any:
-        import importlib
+        from openh_kin.io.stores import LandmarkStore
 
-        store_cls = importlib.import_module("openh_kin.io.stores").LandmarkStore
-        return store_cls(self.path)
+        return LandmarkStore(self.path)
 
     def keys(self) -> frozenset[str]:
         """Complete episodes of the store."""
@@ -305,23 +314,15 @@ class LandmarkSource(StoreSource):
             self._digest = hash_bytes(json.dumps(body, sort_keys=True, default=str).encode())
         return self._digest
 
-    def _arrays(self, key: str) -> dict[str, NDArray[Any]]:
-        arrays: dict[str, NDArray[Any]] = self.handle().episode(key)
-        return arrays
-
-    def n_frames(self, key: str) -> int:
-        """Video frames of ``key`` in the store."""
-        return int(np.asarray(self._arrays(key)["landmarks"]).shape[0])
-
-    def fields(self, key: str, rows: NDArray[np.int64]) -> dict[str, NDArray[Any]]:
+    def fields(self, key: str, rows: NDArray[np.int64], n_frames: int) -> dict[str, NDArray[Any]]:
         """Fields at ``rows`` (see the class docstring); store arrays are ``(T, 2, ...)``."""
-        arr = self._arrays(key)
+        arr = self.handle().episode(key)
         t = int(np.asarray(arr["landmarks"]).shape[0])
-        if rows.size and (int(rows.max()) >= t or int(rows.min()) < 0):
+        if t != n_frames:
             raise FormatError(
-                f"{self.path}: episode {key} has {t} frames in the store, but video-frame row "
-                f"{int(rows.max())} was asked for; the store was built from a different copy of "
-                "the leaf: rebuild it (openh-kin landmarks --force)"
+                f"store {self.path}: episode {key} has {t} frames, the leaf {n_frames}; the "
+                "store was made from another copy of the leaf: rebuild it "
+                "(openh-kin landmarks --force)"
             )
 
         def take(name: str, dtype: Any) -> NDArray[Any]:
@@ -364,12 +365,9 @@ class LandmarkSource(StoreSource):
 
 
 def _landmark_names() -> tuple[str, ...]:
-    import importlib
+    from openh_kin.perception.layout import LANDMARK_NAMES
 
-    try:
-        return tuple(importlib.import_module("openh_kin.perception").LANDMARK_NAMES)
-    except (ImportError, AttributeError):
-        return LANDMARK_NAMES_FALLBACK
+    return tuple(LANDMARK_NAMES)
 
 
 def _jsonable(v: Any) -> Any:
