@@ -71,7 +71,9 @@ def _arr(x: Any, like: Any) -> Any:
         import torch
 
         dtype = like.dtype if like.is_floating_point() else torch.float32
-        return torch.as_tensor(np.array(x, copy=True), dtype=dtype, device=like.device)
+        if isinstance(x, torch.Tensor):
+            return x.to(device=like.device, dtype=dtype)
+        return torch.as_tensor(np.array(x, dtype=np.float64), dtype=dtype, device=like.device)
     return np.asarray(x, dtype=np.float64)
 
 
