@@ -15,7 +15,7 @@ from openh_kin.cli._common import Formatter, run_main
 
 __all__ = ["build_parser", "main"]
 
-SUBCOMMANDS: tuple[str, ...] = ("inspect", "synth", "evaluate", "landmarks")
+SUBCOMMANDS: tuple[str, ...] = ("inspect", "synth", "evaluate", "landmarks", "demo")
 """Modules ``openh_kin.cli.<name>`` that register a subcommand, in ``--help`` order."""
 
 EPILOG = """\

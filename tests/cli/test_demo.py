@@ -1,0 +1,123 @@
+"""``openh-kin demo`` in a tiny configuration, in-process: every stage, the report, reuse."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+import openh_kin.sync as sync
+from openh_kin.cli.demo import DemoConfig, demo_dir, run_demo
+from openh_kin.cli.main import main
+from openh_kin.errors import ArgumentError, OutputExistsError
+
+TINY = DemoConfig(episodes=9, resolution=(96, 54), episode_frames=(45, 60), workers=1)
+
+
+@pytest.fixture(autouse=True)
+def _private_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+
+
+@pytest.fixture(scope="module")
+def first_run(tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
+    out = tmp_path_factory.mktemp("demo") / "run"
+    lines: list[str] = []
+    res = run_demo(out, config=TINY, progress=False, echo=lines.append)
+    return out, res, lines
+
+
+def test_demo_runs_every_available_stage(first_run):  # type: ignore[no-untyped-def]
+    out, res, lines = first_run
+    assert res.workdir == out
+    assert res.stages["synthetic cohort"].startswith("generated 9 episodes")
+    assert res.stages["landmarks"].startswith("written landmarks/main.h5")
+    for stage in ("sync estimate", "sync review"):
+        want_available = hasattr(
+            sync, "estimate_cohort" if "estimate" in stage else "review_cohort"
+        )
+        assert res.stages[stage].startswith("written") == want_available
+        assert (res.stages[stage] == "skipped (not available)") == (not want_available)
+    assert res.stages["splits"].startswith("made splits/main.json")
+    assert "ridge baseline" in res.stages and res.stages["ridge baseline"].startswith("fitted")
+    assert (out / "report.md").read_text() == res.report
+    assert "\n".join(lines) + "\n" == res.report
+    for p in res.figures:
+        assert p.is_file() and p.stat().st_size > 1000
+    assert {p.name for p in res.figures} >= {"paired_calibrated_cm.png", "trajectory_psm1.png"}
+    stamp = json.loads((out / "demo.json").read_text())
+    assert stamp["schema"] == "openh_kin.demo" and stamp["parameters"]["episodes"] == 9
+
+
+def test_demo_report_sections(first_run):  # type: ignore[no-untyped-def]
+    _, res, _ = first_run
+    md = res.report
+    for heading in (
+        "## Stages",
+        "## Episodes per split (fold 1)",
+        "## Offsets recovered vs true",
+        "## Repairs and rejections",
+        "## One sample",
+        "## Landmark-to-state ridge baseline",
+        "## Instrument-state reconstruction",
+    ):
+        assert heading in md, heading
+    assert "| `position_m` | (2, " in md and "| `features` | (2, " in md
+    assert "| `pad_mask`" not in md  # a sample, not a batch
+    rows = {r["split"]: r for r in res.summary["splits"]}
+    assert rows["train"]["episodes"] + rows["val"]["episodes"] == rows["trainval"]["episodes"]
+    assert sum(rows[s]["episodes"] for s in ("trainval", "test")) == 9
+    methods = res.summary["baseline"]["methods"]
+    assert set(methods) == {"training mean state", "ridge (landmark features)"}
+    for m in methods.values():
+        assert m["calibrated_cm"] >= 0 and m["orientation_deg"] >= 0
+
+
+def test_demo_second_run_reuses_everything(first_run):  # type: ignore[no-untyped-def]
+    out, res, _ = first_run
+    again = run_demo(out, config=TINY, progress=False, plots=False, echo=None)
+    assert again.stages["synthetic cohort"].startswith("reused 9 episodes")
+    assert again.stages["landmarks"].startswith("reused")
+    assert again.stages["splits"].startswith("reused")
+    assert again.summary["baseline"]["methods"] == res.summary["baseline"]["methods"]
+
+
+def test_demo_refuses_other_settings_in_an_explicit_folder(first_run):  # type: ignore[no-untyped-def]
+    out, _, _ = first_run
+    other = DemoConfig(episodes=10, resolution=(96, 54), episode_frames=(45, 60), workers=1)
+    with pytest.raises(OutputExistsError, match="other settings"):
+        run_demo(out, config=other, progress=False, echo=None)
+    foreign = out.parent / "foreign"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("mine")
+    with pytest.raises(OutputExistsError, match="not a demo folder"):
+        run_demo(foreign, config=TINY, progress=False, echo=None)
+    with pytest.raises(ArgumentError, match="at least 6 episodes"):
+        run_demo(out, config=DemoConfig(episodes=3), progress=False, echo=None)
+
+
+def test_demo_default_folder_is_the_cache(tmp_path: Path):
+    assert demo_dir(None) == tmp_path / "xdg" / "openh-kin" / "demo"
+
+
+def test_demo_skips_stages_that_are_not_available(tmp_path: Path, monkeypatch, first_run):  # type: ignore[no-untyped-def]
+    out, _, _ = first_run
+    for name in ("estimate_cohort", "review_cohort"):
+        monkeypatch.delattr(sync, name, raising=False)
+    res = run_demo(out, config=TINY, progress=False, plots=False, echo=None)
+    assert res.stages["sync estimate"] == "skipped (not available)"
+    assert res.stages["sync review"] == "skipped (not available)"
+    if "offsets" not in res.summary:
+        assert "the released pairing (offset 0) is used" in res.report
+
+
+def test_demo_cli(first_run, capsys):  # type: ignore[no-untyped-def]
+    out, _, _ = first_run
+    args = ["demo", "--out", str(out), "--episodes", "9", "--resolution", "96x54"]
+    args += ["--episode-frames", "45", "60", "--workers", "1", "--quiet", "--no-plots"]
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    assert printed.startswith("# openh-kin demo") and "| synthetic cohort | reused 9" in printed
+    assert main([*args[:4], "10", *args[5:]]) == 1  # other settings in an explicit folder
+    assert "other settings" in capsys.readouterr().err

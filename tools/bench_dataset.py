@@ -1,0 +1,353 @@
+"""Benchmark OpenHKinematics through a DataLoader against bare pyarrow + h5py (and lerobot).
+
+Writes (or reuses, ``--data DIR``) a synthetic main cohort of ``--episodes`` (default 930)
+episodes over the three main leaves with LeafWriter: smooth two-arm kinematics, ~20 % of the
+episodes with a recording gap, lengths drawn around the paper's mean (134 frames), a tiny
+(16x16) H.264 camera per episode so the cohort's camera check passes, a landmark store with every
+episode (LandmarkStoreWriter; values are synthetic, shapes and dtypes are the real ones) and the
+splits file. Then, in one run:
+
+1. **ours**: ``OpenHKinematics(split="all", stores=[landmarks])`` (normalised, store fields and
+   features) through ``DataLoader(batch_size=8, num_workers=2, collate_fn=ds.collate)``: every
+   sample of one epoch, best of ``--repeat``, worker start-up included;
+2. **bare**: the same arrays with no library: per episode ``pyarrow.parquet.read_table`` of the
+   state, timestamp and frame-index columns converted to numpy, and ``h5py`` reads of the four
+   store arrays the sample uses, in one process (the target's baseline) and split over two
+   processes (``multiprocessing``, for a like-for-like core count);
+3. **ours, one process**: the same samples with ``ds[i]`` in a plain loop;
+4. **lerobot** (when ``import lerobot`` works, in a lerobot venv): its fastest whole-episode
+   state path, a slice ``hf_dataset.select_columns([state, timestamp])[a:b]`` per episode of one
+   leaf (not per-frame ``ds[i]``), against ours on the same leaf and episodes in one process.
+
+Peak RSS of this process and of its children (DataLoader workers) is printed at the end.
+
+Run: ``python tools/bench_dataset.py`` (``--quick``: 120 episodes, one pass).
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import os
+import resource
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+from torch.utils.data import DataLoader
+
+from openh_kin.cohorts import get_cohort, parse_episode_key
+from openh_kin.dataset import OpenHKinematics
+from openh_kin.episode import ARMS, ArmStates, Episode, Intervals
+from openh_kin.io.lerobot import LeafReader, LeafWriter
+from openh_kin.io.stores import LandmarkStoreWriter
+from openh_kin.quaternion import from_rotvec
+from openh_kin.splits import make_splits
+
+CAM = "observation.images.endoscope.left"
+BARE_COLUMNS = ["observation.state", "timestamp", "frame_index"]
+STORE_ARRAYS = ("landmarks", "available", "mask_desc", "depth_desc")
+SHARES = (620, 200, 110)  # cholecystectomy, porcine, cautery: roughly the paper's main mix
+
+
+def episode(n: int, seed: int, gap: bool, fps: float = 30.0) -> Episode:
+    """Smooth two-arm kinematics; with ``gap`` a recording gap of 5 frames mid-episode."""
+    rng = np.random.default_rng(seed)
+    steps = np.ones(n - 1, dtype=np.int64)
+    if gap:
+        steps[n // 2] = 6
+    fi = np.concatenate([[0], np.cumsum(steps)]).astype(np.int64)
+    t = fi / fps
+    arms = {}
+    for a in ARMS:
+        pos = 0.05 * np.sin(t[:, None] * rng.uniform(0.5, 2.0, 3) + rng.uniform(0, 6, 3))
+        quat = from_rotvec(rng.normal(size=3) + 0.2 * np.sin(t[:, None] + rng.uniform(0, 6, 3)))
+        jaw = 0.5 + 0.5 * np.sin(t * rng.uniform(0.5, 2))
+        arms[a] = ArmStates(pos + np.array([0, 0, 0.1]), quat, jaw, np.ones(n, bool))
+    return Episode(
+        key="k",
+        leaf="l",
+        episode_index=0,
+        fps=fps,
+        timestamp_s=t,
+        frame_index=fi,
+        arms=arms,
+        intervals=Intervals.from_timestamps(t, fps, frame_index=fi),
+        task="cholecystectomy",
+        tools={"psm1": "Large Needle Driver", "psm2": "Maryland Bipolar Forceps"},
+    )
+
+
+def store_arrays(n: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    lm = rng.uniform(0.1, 0.9, (n, 2, 6, 2)).astype(np.float32)
+    av = rng.random((n, 2, 6)) > 0.1
+    lm[~av] = np.nan
+    mask = rng.normal(size=(n, 2, 46)).astype(np.float32)
+    mask[rng.random(n) < 0.05] = np.nan
+    return {
+        "landmarks": lm,
+        "available": av,
+        "mask_desc": mask,
+        "depth_desc": rng.normal(size=(n, 2, 41)).astype(np.float32),
+        "score": rng.random((n, 2)).astype(np.float32),
+        "n_instances": np.full(n, 2, np.uint8),
+    }
+
+
+def write_cohort(root: Path, n_episodes: int, version: str, seed: int = 0) -> None:
+    cohort = get_cohort("main")
+    rng = np.random.default_rng(seed)
+    total = sum(SHARES)
+    counts = [max(1, round(n_episodes * s / total)) for s in SHARES]
+    counts[0] += n_episodes - sum(counts)
+    t0 = time.perf_counter()
+    frame = np.zeros((16, 16, 3), np.uint8)
+    k = 0
+    for spec, n_leaf in zip(cohort.leaves, counts, strict=True):
+        with LeafWriter(
+            root / spec.path, version=version, cameras={CAM: (16, 16)}, codec="libx264"
+        ) as w:
+            for _ in range(n_leaf):
+                n = int(np.clip(rng.normal(134, 35), 40, 300))
+                w.add_episode(episode(n, k, gap=rng.random() < 0.2), frames={CAM: [frame] * n})
+                k += 1
+    splits = make_splits(root, "main")
+    splits.save(root / "splits" / "main.json", force=True)
+    with LandmarkStoreWriter(
+        root / "landmarks" / "main.h5", parameters={"bench": True}, inputs={}, segmenter="bench"
+    ) as sw:
+        for key, a in splits.episodes.items():
+            sw.add_episode(key, store_arrays(a.n_frames, rng))
+    print(
+        f"wrote {k} episodes ({sum(a.n_frames for a in splits.episodes.values())} frames), "
+        f"splits and landmark store in {time.perf_counter() - t0:.1f} s"
+    )
+
+
+def to_numpy(table: pa.Table) -> dict[str, np.ndarray]:
+    out = {}
+    for name in table.column_names:
+        col = table.column(name).combine_chunks()
+        if pa.types.is_fixed_size_list(col.type) or pa.types.is_list(col.type):
+            out[name] = col.flatten().to_numpy().reshape(len(col), -1)
+        else:
+            out[name] = col.to_numpy(zero_copy_only=False)
+    return out
+
+
+def bare_items(root: Path, keys: Sequence[str]) -> list[tuple[str, str, int, int]]:
+    """``(key, data file, row start, row stop)`` per episode, resolved before timing."""
+    items = []
+    readers: dict[str, LeafReader] = {}
+    for key in keys:
+        leaf, idx = parse_episode_key(key)
+        r = readers.setdefault(leaf, LeafReader(root / leaf, root=root))
+        m = r.meta(idx)
+        items.append((key, str(m.data_file), int(m.row_range[0]), int(m.row_range[1])))
+    return items
+
+
+def bare_pass(items: Sequence[tuple[str, str, int, int]], store: str, v3: bool) -> int:
+    """Read every episode's state columns (pyarrow) and store arrays (h5py); returns frames."""
+    frames = 0
+    with h5py.File(store, "r") as f:
+        for key, path, _a, _b in items:
+            if v3:
+                idx = parse_episode_key(key)[1]
+                tbl = pq.read_table(
+                    path, columns=BARE_COLUMNS, filters=[("episode_index", "==", idx)]
+                )
+            else:
+                tbl = pq.read_table(path, columns=BARE_COLUMNS)
+            cols = to_numpy(tbl)
+            g = f[key]
+            arrs = [np.asarray(g[name][()]) for name in STORE_ARRAYS]
+            if arrs[0].shape[0] != cols["timestamp"].shape[0]:
+                raise SystemExit(f"{key}: store and parquet frame counts differ")
+            frames += arrs[0].shape[0]
+    return frames
+
+
+def _bare_worker(args: tuple[list[tuple[str, str, int, int]], str, bool]) -> int:
+    return bare_pass(*args)
+
+
+def timed(fn: Callable[[], Any], repeat: int) -> tuple[float, Any]:
+    best, out = float("inf"), None
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t0)
+    return best, out
+
+
+def loader_pass(ds: OpenHKinematics, workers: int) -> int:
+    loader = DataLoader(
+        ds,
+        batch_size=8,
+        sampler=ds.sampler(shuffle=False),
+        collate_fn=ds.collate,
+        num_workers=workers,
+        multiprocessing_context=mp.get_context("fork") if workers else None,
+    )
+    n = 0
+    for batch in loader:
+        n += len(batch["key"])
+    return n
+
+
+def bench_ours_vs_bare(root: Path, repeat: int, version: str) -> None:
+    store = root / "landmarks" / "main.h5"
+    t0 = time.perf_counter()
+    ds = OpenHKinematics(root, "main", 1, "all", stores=[store], stats_cache=False, progress=False)
+    build = time.perf_counter() - t0
+    n = len(ds)
+    print(
+        f"\nOpenHKinematics(split='all', stores=[landmarks]): {n} episodes, "
+        f"{int(ds.lengths.sum())} frames, {len(ds.feature_names)} features; built (statistics "
+        f"fitted on {ds.stats.n_episodes if ds.stats else 0} training episodes) in {build:.2f} s"
+    )
+    items = bare_items(root, ds.keys)
+    v3 = version == "v3.0"
+    s = ds[0]
+    ref = to_numpy(pq.read_table(items[0][1], columns=["observation.state"]))
+    if v3:
+        ref = {"observation.state": ref["observation.state"][items[0][2] : items[0][3]]}
+    if not np.array_equal(s["position_m"][0].numpy(), ref["observation.state"][:, :3]):
+        raise SystemExit("OpenHKinematics and pyarrow disagree on the first episode")
+    halves = [items[0::2], items[1::2]]
+    ctx = mp.get_context("fork")
+    rows = []
+    # interleave the passes so every method sees the same machine load
+    best = {
+        "loader": float("inf"),
+        "bare": float("inf"),
+        "bare2": float("inf"),
+        "ours1": float("inf"),
+    }
+    with ctx.Pool(2) as pool:
+        for _ in range(repeat):
+            for name, fn in (
+                ("loader", lambda: loader_pass(ds, 2)),
+                ("bare", lambda: bare_pass(items, str(store), v3)),
+                (
+                    "bare2",
+                    lambda: sum(pool.map(_bare_worker, [(h, str(store), v3) for h in halves])),
+                ),
+                ("ours1", lambda: sum(1 for i in range(n) if ds[i] is not None)),
+            ):
+                dt, _ = timed(fn, 1)
+                best[name] = min(best[name], dt)
+    rate = {k: n / v for k, v in best.items()}
+    rows = [
+        ("OpenHKinematics, DataLoader batch 8, 2 workers", rate["loader"]),
+        ("bare pyarrow + h5py loop, 1 process", rate["bare"]),
+        ("bare pyarrow + h5py loop, 2 processes", rate["bare2"]),
+        ("OpenHKinematics ds[i], 1 process", rate["ours1"]),
+    ]
+    print(f"{'access (' + str(n) + ' episodes, best of ' + str(repeat) + ')':52}{'episodes/s':>12}")
+    for name, r in rows:
+        print(f"{name:52}{r:12.1f}")
+    print(
+        f"ratio DataLoader / bare 1-process: {rate['loader'] / rate['bare']:.2f}x (target >= 0.5x); "
+        f"/ bare 2-process: {rate['loader'] / rate['bare2']:.2f}x; "
+        f"ours 1-process / bare 1-process: {rate['ours1'] / rate['bare']:.2f}x"
+    )
+
+
+def bench_lerobot(root: Path, repeat: int, version: str) -> None:
+    print("\n== whole-episode states: OpenHKinematics vs lerobot hf_dataset slices ==")
+    try:
+        import lerobot
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    except Exception as exc:  # lerobot absent or broken here
+        print(f"lerobot not importable here ({type(exc).__name__}: {exc}); skipped")
+        return
+    lv = getattr(lerobot, "__version__", "?")
+    reads = "v2.1" if str(lv).startswith("0.3") else "v3.0"
+    if reads != version:
+        print(f"lerobot {lv} reads {reads}; the data are {version}: rerun with --version {reads}")
+        return
+    leaf = get_cohort("main").leaves[0].path
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    lr = LeRobotDataset(f"bench/{leaf.rsplit('/', 1)[-1]}", root=root / leaf, video_backend="pyav")
+    hf = lr.hf_dataset.select_columns(["observation.state", "timestamp"])
+    reader = LeafReader(root / leaf, root=root)
+    bounds = []
+    start = 0
+    for m in reader.episodes:
+        bounds.append((start, start + m.length))
+        start += m.length
+    ds = OpenHKinematics(root, "main", 1, "all", stats_cache=False, progress=False)
+    pos = {k: i for i, k in enumerate(ds.keys)}
+    mine = [pos[reader.episode_key(m.episode_index)] for m in reader.episodes]
+    n = len(mine)
+
+    def theirs() -> int:
+        rows = 0
+        for a, b in bounds:
+            sl = hf[a:b]
+            st = sl["observation.state"]
+            st = torch.stack(st) if isinstance(st, list) else st
+            rows += int(st.shape[0])
+        return rows
+
+    def ours() -> int:
+        return sum(int(ds[i]["timestamp_s"].shape[0]) for i in mine)
+
+    a0, b0 = bounds[0]
+    lst = hf[a0:b0]["observation.state"]
+    lst = torch.stack(lst) if isinstance(lst, list) else lst
+    if not np.array_equal(lst[:, :3].numpy(), ds[mine[0]]["position_m"][0].numpy()):
+        raise SystemExit("lerobot and OpenHKinematics disagree on the first episode")
+    to, _ = timed(ours, repeat)
+    tl, _ = timed(theirs, repeat)
+    print(f"lerobot {lv}, {version}, leaf {leaf}: {n} episodes, one process, best of {repeat}")
+    print(f"{'OpenHKinematics ds[i] (normalised samples)':52}{n / to:12.1f} episodes/s")
+    print(f"{'LeRobotDataset.hf_dataset[a:b] (state, timestamp)':52}{n / tl:12.1f} episodes/s")
+    print(f"ratio ours / lerobot: {tl / to:.1f}x (target >= 10x)")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--episodes", type=int, default=930)
+    p.add_argument("--version", choices=("v2.1", "v3.0"), default="v2.1")
+    p.add_argument("--repeat", type=int, default=3)
+    p.add_argument("--data", type=Path, default=None, help="write or reuse the cohort here")
+    p.add_argument("--quick", action="store_true", help="120 episodes, one pass")
+    args = p.parse_args(argv)
+    if args.quick:
+        args.episodes, args.repeat = 120, 1
+    torch.set_num_threads(1)
+    print(
+        f"python {sys.version.split()[0]}, torch {torch.__version__}, pyarrow {pa.__version__}, "
+        f"h5py {h5py.__version__}, numpy {np.__version__}, {os.cpu_count()} cores, "
+        f"load average {os.getloadavg()[0]:.2f}"
+    )
+    with tempfile.TemporaryDirectory(prefix="bench_dataset_") as d:
+        root = args.data or Path(d) / f"main_{args.version}_{args.episodes}"
+        if not (root / "splits" / "main.json").is_file():
+            write_cohort(root, args.episodes, args.version)
+        else:
+            print(f"reusing the cohort in {root}")
+        bench_ours_vs_bare(root, args.repeat, args.version)
+        bench_lerobot(root, args.repeat, args.version)
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    print(
+        f"\npeak RSS: this process {own:.1f} MiB, largest child (DataLoader worker or pool) "
+        f"{kids:.1f} MiB; load average {os.getloadavg()[0]:.2f}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
