@@ -1,8 +1,10 @@
 """Benchmark OpenHKinematics through a DataLoader against bare pyarrow + h5py (and lerobot).
 
 Writes (or reuses, ``--data DIR``) a synthetic main cohort of ``--episodes`` (default 930)
-episodes over the three main leaves with LeafWriter: smooth two-arm kinematics, ~20 % of the
-episodes with a recording gap, lengths drawn around the paper's mean (134 frames), a tiny
+episodes over the three main leaves with LeafWriter: smooth two-arm kinematics, a recording gap
+in 40 % of the porcine and cautery episodes (the cholecystectomy leaf stays gap-free, because
+lerobot 0.3.3 refuses a leaf with timestamp gaps), lengths drawn around the paper's mean (134
+frames), a tiny
 (16x16) H.264 camera per episode so the cohort's camera check passes, a landmark store with every
 episode (LandmarkStoreWriter; values are synthetic, shapes and dtypes are the real ones) and the
 splits file. Then, in one run:
@@ -111,13 +113,15 @@ def write_cohort(root: Path, n_episodes: int, version: str, seed: int = 0) -> No
     t0 = time.perf_counter()
     frame = np.zeros((16, 16, 3), np.uint8)
     k = 0
-    for spec, n_leaf in zip(cohort.leaves, counts, strict=True):
+    for li, (spec, n_leaf) in enumerate(zip(cohort.leaves, counts, strict=True)):
+        gap_share = 0.0 if li == 0 else 0.4
         with LeafWriter(
             root / spec.path, version=version, cameras={CAM: (16, 16)}, codec="libx264"
         ) as w:
             for _ in range(n_leaf):
                 n = int(np.clip(rng.normal(134, 35), 40, 300))
-                w.add_episode(episode(n, k, gap=rng.random() < 0.2), frames={CAM: [frame] * n})
+                gap = bool(rng.random() < gap_share)
+                w.add_episode(episode(n, k, gap=gap), frames={CAM: [frame] * n})
                 k += 1
     splits = make_splits(root, "main")
     splits.save(root / "splits" / "main.json", force=True)
@@ -323,6 +327,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--data", type=Path, default=None, help="write or reuse the cohort here")
     p.add_argument("--quick", action="store_true", help="120 episodes, one pass")
+    p.add_argument(
+        "--only",
+        choices=("all", "loader", "lerobot"),
+        default="all",
+        help="run only the DataLoader-vs-bare part or only the lerobot part",
+    )
     args = p.parse_args(argv)
     if args.quick:
         args.episodes, args.repeat = 120, 1
@@ -338,8 +348,10 @@ def main(argv: list[str] | None = None) -> int:
             write_cohort(root, args.episodes, args.version)
         else:
             print(f"reusing the cohort in {root}")
-        bench_ours_vs_bare(root, args.repeat, args.version)
-        bench_lerobot(root, args.repeat, args.version)
+        if args.only in ("all", "loader"):
+            bench_ours_vs_bare(root, args.repeat, args.version)
+        if args.only in ("all", "lerobot"):
+            bench_lerobot(root, args.repeat, args.version)
     own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     print(
