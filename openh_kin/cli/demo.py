@@ -220,12 +220,13 @@ def _store_complete(work: Path, store: Path) -> bool:
 
 def _reader_summary(work: Path) -> dict[str, Any]:
     from openh_kin.cohorts import iter_cohort_leaves
+    from openh_kin.io.inspect import summarize_leaf
 
     repairs: Counter[str] = Counter()
     rejected = 0
     gaps = 0
     for reader in iter_cohort_leaves(work, COHORT):
-        s = reader.summary(read_data=True)
+        s = summarize_leaf(reader, read_data=True)
         repairs.update(s["repairs"])
         rejected += len(s["rejected"])
         gaps += int((s.get("gaps") or {}).get("total", 0))
