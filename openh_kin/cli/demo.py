@@ -210,7 +210,7 @@ def _store_complete(work: Path, store: Path) -> bool:
     """Whether ``store`` holds every usable episode of the cohort (nothing to run)."""
     if not store.is_file():
         return False
-    from openh_kin.cohorts import scan_cohort
+    from openh_kin.inventory import scan_cohort
     from openh_kin.io.stores import LandmarkStore
 
     with LandmarkStore(store) as s:
@@ -219,7 +219,7 @@ def _store_complete(work: Path, store: Path) -> bool:
 
 
 def _reader_summary(work: Path) -> dict[str, Any]:
-    from openh_kin.cohorts import iter_cohort_leaves
+    from openh_kin.inventory import iter_cohort_leaves
     from openh_kin.io.inspect import summarize_leaf
 
     repairs: Counter[str] = Counter()
@@ -460,9 +460,9 @@ def run_demo(
         ArgumentError: an invalid setting.
     """
     cfg = config or DemoConfig()
-    if cfg.episodes < 6:
+    if cfg.episodes < 9:
         raise ArgumentError(
-            f"episodes={cfg.episodes}: the demo needs at least 6 episodes (3 folds with "
+            f"episodes={cfg.episodes}: the demo needs at least 9 episodes (3 folds, each with "
             "training, validation and test episodes)"
         )
     work = demo_dir(out)

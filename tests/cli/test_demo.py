@@ -93,7 +93,7 @@ def test_demo_refuses_other_settings_in_an_explicit_folder(first_run):  # type: 
     (foreign / "notes.txt").write_text("mine")
     with pytest.raises(OutputExistsError, match="not a demo folder"):
         run_demo(foreign, config=TINY, progress=False, echo=None)
-    with pytest.raises(ArgumentError, match="at least 6 episodes"):
+    with pytest.raises(ArgumentError, match="at least 9 episodes"):
         run_demo(out, config=DemoConfig(episodes=3), progress=False, echo=None)
 
 

@@ -62,7 +62,7 @@ def root(tmp_path_factory: pytest.TempPathFactory) -> Path:
         "name": "interop",
         "policy": "kfold",
         "n_folds": 3,
-        "val_every": 5,
+        "val_every": 2,
         "grouping": "episode",
         "balance": "none",
         "camera_key": CAM,
