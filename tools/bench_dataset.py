@@ -29,6 +29,7 @@ Run: ``python tools/bench_dataset.py`` (``--quick``: 120 episodes, one pass).
 from __future__ import annotations
 
 import argparse
+import gc
 import multiprocessing as mp
 import os
 import resource
@@ -184,6 +185,22 @@ def _bare_worker(args: tuple[list[tuple[str, str, int, int]], str, bool]) -> int
     return bare_pass(*args)
 
 
+def _cpu_s() -> float:
+    """CPU seconds of this process and of its children that have exited."""
+    me = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def timed_cpu(fn: Callable[[], Any]) -> tuple[float, float]:
+    """``(wall s, CPU s)`` of one call (children must have exited when it returns)."""
+    gc.collect()
+    c0, t0 = _cpu_s(), time.perf_counter()
+    fn()
+    gc.collect()  # the DataLoader's workers are joined when its iterator is collected
+    return time.perf_counter() - t0, _cpu_s() - c0
+
+
 def timed(fn: Callable[[], Any], repeat: int) -> tuple[float, Any]:
     best, out = float("inf"), None
     for _ in range(repeat):
@@ -203,8 +220,10 @@ def loader_pass(ds: OpenHKinematics, workers: int) -> int:
         multiprocessing_context=mp.get_context("fork") if workers else None,
     )
     n = 0
-    for batch in loader:
+    it = iter(loader)
+    for batch in it:
         n += len(batch["key"])
+    it._shutdown_workers()  # join the workers now, so their CPU time is counted
     return n
 
 
@@ -229,41 +248,38 @@ def bench_ours_vs_bare(root: Path, repeat: int, version: str) -> None:
         raise SystemExit("OpenHKinematics and pyarrow disagree on the first episode")
     halves = [items[0::2], items[1::2]]
     ctx = mp.get_context("fork")
-    rows = []
-    # interleave the passes so every method sees the same machine load
-    best = {
-        "loader": float("inf"),
-        "bare": float("inf"),
-        "bare2": float("inf"),
-        "ours1": float("inf"),
+
+    def bare2() -> int:
+        with ctx.Pool(2) as pool:  # a fresh pool per pass: start-up counted, as for the loader
+            return sum(pool.map(_bare_worker, [(h, str(store), v3) for h in halves]))
+
+    methods = {
+        "loader": ("OpenHKinematics, DataLoader batch 8, 2 workers", lambda: loader_pass(ds, 2)),
+        "bare": ("bare pyarrow + h5py loop, 1 process", lambda: bare_pass(items, str(store), v3)),
+        "bare2": ("bare pyarrow + h5py loop, 2 processes", bare2),
+        "ours1": ("OpenHKinematics ds[i], 1 process", lambda: sum(1 for i in range(n) if ds[i])),
     }
-    with ctx.Pool(2) as pool:
-        for _ in range(repeat):
-            for name, fn in (
-                ("loader", lambda: loader_pass(ds, 2)),
-                ("bare", lambda: bare_pass(items, str(store), v3)),
-                (
-                    "bare2",
-                    lambda: sum(pool.map(_bare_worker, [(h, str(store), v3) for h in halves])),
-                ),
-                ("ours1", lambda: sum(1 for i in range(n) if ds[i] is not None)),
-            ):
-                dt, _ = timed(fn, 1)
-                best[name] = min(best[name], dt)
-    rate = {k: n / v for k, v in best.items()}
-    rows = [
-        ("OpenHKinematics, DataLoader batch 8, 2 workers", rate["loader"]),
-        ("bare pyarrow + h5py loop, 1 process", rate["bare"]),
-        ("bare pyarrow + h5py loop, 2 processes", rate["bare2"]),
-        ("OpenHKinematics ds[i], 1 process", rate["ours1"]),
-    ]
-    print(f"{'access (' + str(n) + ' episodes, best of ' + str(repeat) + ')':52}{'episodes/s':>12}")
-    for name, r in rows:
-        print(f"{name:52}{r:12.1f}")
+    wall = dict.fromkeys(methods, float("inf"))
+    cpu = dict.fromkeys(methods, float("inf"))
+    for _ in range(repeat):  # interleaved: every method sees the same machine load
+        for name, (_, fn) in methods.items():
+            dt, dc = timed_cpu(fn)
+            wall[name] = min(wall[name], dt)
+            cpu[name] = min(cpu[name], dc)
+    head = f"access ({n} episodes, best of {repeat})"
+    print(f"{head:52}{'episodes/s':>12}{'CPU ms/episode':>16}")
+    for name, (label, _) in methods.items():
+        print(f"{label:52}{n / wall[name]:12.1f}{1e3 * cpu[name] / n:16.2f}")
+    r = {k: wall["bare"] / v for k, v in wall.items()}
     print(
-        f"ratio DataLoader / bare 1-process: {rate['loader'] / rate['bare']:.2f}x (target >= 0.5x); "
-        f"/ bare 2-process: {rate['loader'] / rate['bare2']:.2f}x; "
-        f"ours 1-process / bare 1-process: {rate['ours1'] / rate['bare']:.2f}x"
+        f"ratio DataLoader / bare 1-process: {r['loader']:.2f}x (target >= 0.5x); "
+        f"/ bare 2-process: {wall['bare2'] / wall['loader']:.2f}x; "
+        f"ours 1-process / bare 1-process: {r['ours1']:.2f}x (CPU per episode "
+        f"{cpu['bare'] / cpu['ours1']:.2f}x)"
+    )
+    print(
+        "CPU ms/episode counts this process and its children (DataLoader workers, pool "
+        "processes), so it does not depend on the load; episodes/s is wall clock."
     )
 
 
