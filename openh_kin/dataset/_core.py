@@ -97,7 +97,7 @@ class _Aligned:
     offset_frames: float
     offset_status: str
     fields: dict[str, NDArray[Any]] = field(default_factory=dict)
-    features_raw: NDArray[np.float64] | None = None
+    features_raw: NDArray[np.float32] | None = None
 
     @property
     def n_frames(self) -> int:
@@ -574,7 +574,7 @@ class OpenHKinematics(Dataset[dict[str, Any]]):
             epi = ep
             rows = np.arange(ep.n_frames, dtype=np.int64)
         fields: dict[str, NDArray[Any]] = {}
-        feats: list[NDArray[np.float64]] = []
+        feats: list[NDArray[np.float32]] = []
         for src in self.sources:
             f = src.fields(key, rows, ep.n_frames) if key in src else src.missing_fields(rows.size)
             fields.update(f)

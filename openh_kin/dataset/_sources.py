@@ -243,7 +243,7 @@ class StoreSource:
         """The fields of an episode the store lacks: NaN values, nothing available."""
         raise NotImplementedError
 
-    def features(self, fields: Mapping[str, NDArray[Any]]) -> NDArray[np.float64]:
+    def features(self, fields: Mapping[str, NDArray[Any]]) -> NDArray[np.float32]:
         """``(2, N, F)`` raw features (NaN where unavailable) from :meth:`fields`' output."""
         raise NotImplementedError
 
@@ -349,16 +349,19 @@ class LandmarkSource(StoreSource):
             "depth_desc": np.full((2, n, 41), nan, np.float32),
         }
 
-    def features(self, fields: Mapping[str, NDArray[Any]]) -> NDArray[np.float64]:
-        """``(2, N, 105)``: centred coordinates, availability, mask and depth descriptors."""
-        lm = np.asarray(fields["landmarks"], np.float64)
+    def features(self, fields: Mapping[str, NDArray[Any]]) -> NDArray[np.float32]:
+        """``(2, N, 105)`` float32: centred coordinates, availability, mask, depth descriptors.
+
+        The statistics accumulate them in float64.
+        """
+        lm = np.asarray(fields["landmarks"], np.float32)
         a, n = lm.shape[:2]
         return np.concatenate(
             [
-                (lm - 0.5).reshape(a, n, -1),
-                np.asarray(fields["landmarks_available"], np.float64),
-                np.asarray(fields["mask_desc"], np.float64),
-                np.asarray(fields["depth_desc"], np.float64),
+                (lm - np.float32(0.5)).reshape(a, n, -1),
+                np.asarray(fields["landmarks_available"], np.float32),
+                np.asarray(fields["mask_desc"], np.float32),
+                np.asarray(fields["depth_desc"], np.float32),
             ],
             axis=-1,
         )

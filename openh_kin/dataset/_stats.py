@@ -125,6 +125,8 @@ class NormStats:
     fit_split: str = "train"
     fold: int = 1
     inputs: Mapping[str, Any] = field(default_factory=dict)
+    _mean32: NDArray[np.float32] = field(init=False, repr=False, compare=False)
+    _inv_std32: NDArray[np.float32] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         for name in (
@@ -141,6 +143,8 @@ class NormStats:
             a.setflags(write=False)
             object.__setattr__(self, name, a)
         object.__setattr__(self, "feature_names", tuple(self.feature_names))
+        object.__setattr__(self, "_mean32", self.feature_mean.astype(np.float32))
+        object.__setattr__(self, "_inv_std32", (1.0 / self.feature_std).astype(np.float32))
 
     # -- transforms ---------------------------------------------------------------------
     def normalize_position(self, position_m: Any, center_m: Any) -> Any:
@@ -175,12 +179,14 @@ class NormStats:
             raw: ``(..., F)`` features in store units, NaN where unavailable.
 
         Returns:
-            ``(features (..., F) float32, available (..., F) bool)``; imputed entries are 0.
+            ``(features (..., F) float32, available (..., F) bool)``; imputed entries are 0
+            (the standardised training mean). Computed in float32.
         """
-        x = np.asarray(raw, dtype=np.float64)
+        x = np.asarray(raw, dtype=np.float32)
         ok = np.isfinite(x)
-        x = np.where(ok, x, self.feature_mean)
-        return ((x - self.feature_mean) / self.feature_std).astype(np.float32), ok
+        z = (x - self._mean32) * self._inv_std32
+        z[~ok] = 0.0
+        return z, ok
 
     def denormalize_features(self, features: Any) -> Any:
         """Store units from standardised features (imputed entries come back as the mean)."""

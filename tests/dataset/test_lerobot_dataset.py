@@ -85,9 +85,7 @@ def test_openhkinematics_equals_lerobot_dataset(root: Path) -> None:
         stats_cache=False,
         progress=False,
     )
-    theirs = lerobot_dataset.LeRobotDataset(
-        "local/interop", root=root / LEAF, video_backend="pyav"
-    )
+    theirs = lerobot_dataset.LeRobotDataset("local/interop", root=root / LEAF, video_backend="pyav")
     assert len(theirs) == sum(LENGTHS) and len(ds) == len(LENGTHS)
     starts = np.concatenate([[0], np.cumsum(LENGTHS)])
     for i in range(len(ds)):

@@ -317,7 +317,8 @@ def test_feature_statistics_are_training_only(synth_main: Path, paired):
     std = np.nanstd(x, axis=0)
     std = np.where(std < 1e-9, 1.0, std)
     sel = np.r_[0:12, 18:105]
-    np.testing.assert_allclose(st.feature_mean[sel], mean[sel], rtol=1e-9, atol=1e-12)
+    # features are float32 (landmarks - 0.5 rounded there): agreement to float32 precision
+    np.testing.assert_allclose(st.feature_mean[sel], mean[sel], rtol=1e-6, atol=1e-7)
     np.testing.assert_allclose(st.feature_std[sel], std[sel], rtol=1e-6)
     assert np.all(st.feature_std[12:18] == 1) and np.all(st.feature_mean[12:18] == 0)
     s = ds[0]
