@@ -112,7 +112,10 @@ def collate(batch: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
             )
     lengths = [_length(s) for s in batch]
     t_max = max(lengths)
+    b = len(batch)
     out: dict[str, Any] = {}
+    # plan every tensor field: (name, values, output shape, time axis or None, fill)
+    plan: list[tuple[str, list[torch.Tensor], tuple[int, ...], int | None, float | int | bool]] = []
     for name in names:
         vals = [s[name] for s in batch]
         if not isinstance(vals[0], torch.Tensor):
@@ -126,30 +129,63 @@ def collate(batch: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
                     f"collate: field {name!r} has shapes {sorted(shapes)}; name a time field "
                     "or return equal shapes from the transform"
                 )
-            out[name] = torch.stack(vals)
+            plan.append((name, vals, (b, *vals[0].shape), None, 0))
             continue
-        target = t_max - 1 if name in PAIR_TIME_FIELDS else t_max
-        target = max(target, 0)
+        target = max(t_max - 1 if name in PAIR_TIME_FIELDS else t_max, 0)
+        fill: float | int | bool
         if vals[0].dtype == torch.bool:
-            fill: float | int | bool = False
+            fill = False
         elif vals[0].is_floating_point():
             fill = 0.0
         else:
             fill = _INT_PAD.get(name, 0)
-        padded = []
-        for v in vals:
-            n = v.shape[axis]
-            if n == target:
-                padded.append(v)
-                continue
-            shape = list(v.shape)
-            shape[axis] = target - n
-            padded.append(torch.cat([v, torch.full(shape, fill, dtype=v.dtype)], dim=axis))
-        out[name] = torch.stack(padded)
+        shape = list(vals[0].shape)
+        shape[axis] = target
+        plan.append((name, vals, (b, *shape), axis, fill))
     ln = torch.as_tensor(lengths, dtype=torch.int64)
-    out["length"] = ln
-    out["pad_mask"] = torch.arange(t_max)[None, :] < ln[:, None]
+    plan.append(("length", [], (b,), None, 0))
+    plan.append(("pad_mask", [], (b, t_max), None, False))
+    views = _allocate([(p[2], p[1][0].dtype if p[1] else _EXTRA[p[0]]) for p in plan])
+    for (name, vals, _shape, axis, fill), dst in zip(plan, views, strict=True):
+        if name == "length":
+            dst.copy_(ln)
+        elif name == "pad_mask":
+            torch.lt(torch.arange(t_max)[None, :], ln[:, None], out=dst)
+        elif axis is None:
+            torch.stack(vals, out=dst)
+        else:
+            dst.fill_(fill)
+            for k, v in enumerate(vals):
+                dst[k].narrow(axis, 0, v.shape[axis]).copy_(v)
+        out[name] = dst
     return out
+
+
+_EXTRA = {"length": torch.int64, "pad_mask": torch.bool}
+
+
+def _allocate(specs: Sequence[tuple[tuple[int, ...], torch.dtype]]) -> list[torch.Tensor]:
+    """Output tensors of the given shapes and dtypes, as views into one buffer per dtype.
+
+    In a DataLoader worker the buffers are allocated in shared memory, so a batch crosses to
+    the main process as one shared segment per dtype instead of one per field (what
+    ``default_collate`` does for a single tensor).
+    """
+    in_worker = torch.utils.data.get_worker_info() is not None
+    totals: dict[torch.dtype, int] = {}
+    for shape, dtype in specs:
+        totals[dtype] = totals.get(dtype, 0) + int(np.prod(shape, dtype=np.int64))
+    flat: dict[torch.dtype, torch.Tensor] = {}
+    for dtype, numel in totals.items():
+        buf = torch.empty(max(numel, 1), dtype=dtype)
+        flat[dtype] = buf.share_memory_() if in_worker else buf  # type: ignore[no-untyped-call]
+    offset = dict.fromkeys(totals, 0)
+    views = []
+    for shape, dtype in specs:
+        n = int(np.prod(shape, dtype=np.int64))
+        views.append(flat[dtype][offset[dtype] : offset[dtype] + n].view(shape))
+        offset[dtype] += n
+    return views
 
 
 def _length(sample: Mapping[str, Any]) -> int:
