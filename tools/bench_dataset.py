@@ -194,10 +194,9 @@ def _cpu_s() -> float:
 
 def timed_cpu(fn: Callable[[], Any]) -> tuple[float, float]:
     """``(wall s, CPU s)`` of one call (children must have exited when it returns)."""
-    gc.collect()
+    gc.collect()  # outside the timed region
     c0, t0 = _cpu_s(), time.perf_counter()
-    fn()
-    gc.collect()  # the DataLoader's workers are joined when its iterator is collected
+    fn()  # joins its worker processes before returning
     return time.perf_counter() - t0, _cpu_s() - c0
 
 

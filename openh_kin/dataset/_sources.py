@@ -329,12 +329,10 @@ class LandmarkSource(StoreSource):
             a = np.asarray(arr[name])[rows]
             return np.ascontiguousarray(np.moveaxis(a, 1, 0)).astype(dtype, copy=False)
 
-        lm = take("landmarks", np.float32)
-        av = take("available", bool)
-        lm = np.where(av[..., None], lm, np.float32(np.nan))
+        # the store guarantees landmarks are NaN exactly where ``available`` is false
         return {
-            "landmarks": lm,
-            "landmarks_available": av,
+            "landmarks": take("landmarks", np.float32),
+            "landmarks_available": take("available", bool),
             "mask_desc": take("mask_desc", np.float32),
             "depth_desc": take("depth_desc", np.float32),
         }
