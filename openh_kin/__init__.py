@@ -7,8 +7,7 @@ metrics. See README.md and docs/ for the user guide.
 
 from __future__ import annotations
 
-__version__ = "0.1.0"
-
+from openh_kin._version import __version__
 from openh_kin.episode import ARMS, ArmStates, Episode, Intervals, Repair
 from openh_kin.errors import (
     DatasetNotFoundError,
@@ -34,6 +33,10 @@ _LAZY = {
     "get_cohort": "openh_kin.cohorts",
     "load_splits": "openh_kin.splits",
     "make_splits": "openh_kin.splits",
+    "Prediction": "openh_kin.predictions",
+    "read_predictions": "openh_kin.predictions",
+    "write_predictions": "openh_kin.predictions",
+    "evaluate_fold": "openh_kin.evaluate",
     "OpenHKinematics": "openh_kin.dataset",
 }
 """Public names imported on first use, so ``import openh_kin`` stays fast and torch-free."""

@@ -36,8 +36,9 @@ examples:
 
 A leaf is any folder with meta/info.json (LeRobot v2.1 or v3.0). A leaf that cannot be read
 (e.g. a broken info.json) is reported as unreadable with its reason and the others are still
-inspected. Exit status 1 when PATH holds no leaf, when any leaf is unreadable, or with --strict
-when a leaf needs a repair (--strict stops at that leaf).
+inspected. Exit status 1 when PATH holds no leaf, when any leaf is unreadable, when a
+synthetic leaf has no cohort manifest (its synth run was stopped), or with --strict when a leaf
+needs a repair (--strict stops at that leaf).
 """
 
 
@@ -147,6 +148,8 @@ def run(args: argparse.Namespace) -> int:
         quat_order=args.quat_order,
         arm_map=args.arm_map,
     )
+    from openh_kin.io.inspect import plural
+
     bad = [s for s in summaries if "error" in s]
     good = [s for s in summaries if "error" not in s]
     if args.json:
@@ -161,13 +164,23 @@ def run(args: argparse.Namespace) -> int:
             rej = sum(len(s["rejected"]) for s in good)
             tail = f", {len(bad)} unreadable" if bad else ""
             print(
-                f"\n{len(summaries)} leaves, {eps} episodes, {frames} frames, {rej} rejected{tail}"
+                f"\n{plural(len(summaries), 'leaf', 'leaves')}, {plural(eps, 'episode')}, "
+                f"{plural(frames, 'frame')}, {rej} rejected{tail}"
             )
         sys.stdout.flush()
     if bad:
         print(
             f"openh-kin: error: {len(bad)} of {len(summaries)} leaves unreadable: "
             + ", ".join(s["leaf"] for s in bad),
+            file=sys.stderr,
+        )
+        return 1
+    partial = [s for s in good if s.get("incomplete")]
+    if partial:
+        print(
+            f"openh-kin: error: {len(partial)} synthetic "
+            f"{'leaf is' if len(partial) == 1 else 'leaves are'} incomplete (no cohort "
+            "manifest; rerun openh-kin synth --force): " + ", ".join(s["leaf"] for s in partial),
             file=sys.stderr,
         )
         return 1

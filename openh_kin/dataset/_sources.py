@@ -271,7 +271,7 @@ class LandmarkSource(StoreSource):
         super().__init__(path)
         lm = _landmark_names()
         self.landmark_names = lm
-        from openh_kin.perception.layout import DEPTH_DESC_NAMES, MASK_DESC_NAMES
+        from openh_kin.io.landmark_layout import DEPTH_DESC_NAMES, MASK_DESC_NAMES
 
         mask = tuple(f"mask.{n}" for n in MASK_DESC_NAMES)
         depth = tuple(f"depth.{n}" for n in DEPTH_DESC_NAMES)
@@ -366,7 +366,7 @@ class LandmarkSource(StoreSource):
 
 
 def _landmark_names() -> tuple[str, ...]:
-    from openh_kin.perception.layout import LANDMARK_NAMES
+    from openh_kin.io.landmark_layout import LANDMARK_NAMES
 
     return tuple(LANDMARK_NAMES)
 

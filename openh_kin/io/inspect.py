@@ -16,7 +16,7 @@ from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any, Protocol, TypeVar
 
-from openh_kin.episode import DEFAULT_GAP_FACTOR
+from openh_kin.episode import DEFAULT_GAP_FACTOR, check_gap_factor
 from openh_kin.errors import DatasetNotFoundError, OpenHError, RepairError
 from openh_kin.io._text import index_runs
 from openh_kin.io.episode_table import EpisodeMeta
@@ -24,7 +24,13 @@ from openh_kin.io.leaf_meta import find_leaves
 from openh_kin.io.lerobot import LeafReader
 from openh_kin.io.parquet_rows import EpisodeRejectedError
 
-__all__ = ["ProgressBar", "format_summary", "inspect_path", "summarize_leaf"]
+__all__ = [
+    "ProgressBar",
+    "format_summary",
+    "inspect_path",
+    "summarize_leaf",
+    "synthetic_incomplete",
+]
 
 T = TypeVar("T")
 
@@ -171,7 +177,8 @@ def inspect_path(
 
     A leaf whose reading raises an :class:`~openh_kin.errors.OpenHError` (other than the
     :class:`~openh_kin.errors.RepairError` of ``strict``) gives ``{"leaf": name, "path": str,
-    "error": message}`` in its place; the other leaves are still read.
+    "error": message}`` in its place; the other leaves are still read. A synthetic leaf whose
+    cohort manifest is missing gets ``"incomplete"`` (:func:`synthetic_incomplete`).
 
     Args:
         path: A leaf, or a folder holding leaves (searched with
@@ -187,10 +194,12 @@ def inspect_path(
             ``None``: no bar.
 
     Raises:
+        ArgumentError: ``gap_factor`` is not a finite number > 1 (before any leaf is read).
         DatasetNotFoundError: ``path`` does not exist or holds no leaf.
         RepairError: ``strict`` and a leaf needs a repair (the message names the leaf).
     """
     root = Path(path).expanduser()
+    check_gap_factor(gap_factor)
     leaves = find_leaves(root)
     if not leaves:
         raise DatasetNotFoundError(
@@ -209,14 +218,16 @@ def inspect_path(
                 quat_order=quat_order,
                 arm_map=arm_map,
             ) as reader:
-                out.append(
-                    summarize_leaf(
-                        reader,
-                        check_videos=check_videos,
-                        read_data=read_data,
-                        progress=_episode_bar(bar, reader.leaf, len(reader.episodes)),
-                    )
+                summary = summarize_leaf(
+                    reader,
+                    check_videos=check_videos,
+                    read_data=read_data,
+                    progress=_episode_bar(bar, reader.leaf, len(reader.episodes)),
                 )
+                incomplete = synthetic_incomplete(leaf)
+                if incomplete is not None:
+                    summary["incomplete"] = incomplete
+                out.append(summary)
         except RepairError as exc:
             if strict:
                 label = _leaf_label(leaf, root)
@@ -225,6 +236,35 @@ def inspect_path(
         except OpenHError as exc:
             out.append(_unreadable(leaf, root, exc))
     return out
+
+
+def synthetic_incomplete(leaf: str | os.PathLike[str]) -> str | None:
+    """Why a synthetic leaf's cohort is incomplete, or ``None`` (also for leaves not synthetic).
+
+    A leaf written by ``openh-kin synth`` has ``synth/ground_truth.h5``; its cohort is complete
+    only once ``<root>/synth/<cohort>.manifest.json`` names it (the manifest is written last,
+    so a run killed before the end leaves none).
+    """
+    from openh_kin.io.lerobot import open_h_root
+
+    p = Path(leaf).resolve()
+    if not (p / "synth" / "ground_truth.h5").exists():
+        return None
+    root = open_h_root(p)
+    if root is None:
+        return None
+    rel = p.relative_to(root).as_posix()
+    for m in sorted((root / "synth").glob("*.manifest.json")):
+        try:
+            if f'"{rel}"' in m.read_text(encoding="utf-8"):
+                return None
+        except (OSError, UnicodeDecodeError):
+            continue
+    return (
+        f"synthetic leaf without a cohort manifest: no {root / 'synth'}/<cohort>.manifest.json "
+        f"names {rel} (the synth run was stopped before it finished); rerun openh-kin synth "
+        "with --force"
+    )
 
 
 def _no_bar(items: Iterable[T], *, total: int, desc: str) -> Iterable[T]:
@@ -259,6 +299,20 @@ def _duration(seconds: float) -> str:
     return f"{h}h{m:02d}m{sec:02d}s" if h else f"{m}m{sec:02d}s"
 
 
+def plural(n: int, word: str, many: str | None = None) -> str:
+    """``"1 episode"``, ``"2 episodes"`` (``many`` for irregular plurals)."""
+    return f"{n} {word if n == 1 else (many or word + 's')}"
+
+
+ARM_SOURCES: dict[str, str] = {
+    "names": "located from the feature names in info.json",
+    "modality.json": "located from the slices in meta/modality.json",
+    "layout": "a known layout whose quaternion order was given (--quat-order)",
+    "override": "given by an arm map (--arm-map)",
+}
+"""What the ``(source)`` marker of the ``arms`` lines means, per :attr:`ArmMap.source`."""
+
+
 def format_summary(s: Mapping[str, Any]) -> str:
     """The text block ``openh-kin inspect`` prints for one leaf summary.
 
@@ -267,11 +321,13 @@ def format_summary(s: Mapping[str, Any]) -> str:
     if "error" in s:
         return f"{s['leaf']}  unreadable: {s['error']}"
     lines = [f"{s['leaf']}  [LeRobot {s['format_version']}, robot {s['robot_type']}]  {s['path']}"]
+    if s.get("incomplete"):
+        lines.append(f"  INCOMPLETE {s['incomplete']}")
     fps = s["fps"]
     fps_text = f"{int(fps)}" if float(fps).is_integer() else f"{fps:g}"
     lines.append(
         f"  episodes  {s['episodes']} (declared {s['declared_episodes']}; table "
-        f"{s['episode_table']}), {s['frames']} frames, {fps_text} fps, "
+        f"{s['episode_table']}), {plural(s['frames'], 'frame')}, {fps_text} fps, "
         f"{_duration(s['duration_s'])}"
     )
     cams = s["cameras"]
@@ -280,7 +336,8 @@ def format_summary(s: Mapping[str, Any]) -> str:
             head = "  cameras   " if i == 0 else "            "
             lines.append(
                 f"{head}{key}: {c['codec'] or '?'} {c['width']}x{c['height']} "
-                f"{c['pix_fmt'] or ''}, {c['files_present']}/{s['episodes']} episodes with a file"
+                f"{c['pix_fmt'] or ''}, {c['files_present']}/{plural(s['episodes'], 'episode')} "
+                "with a file"
             )
     else:
         lines.append("  cameras   none")
@@ -288,21 +345,25 @@ def format_summary(s: Mapping[str, Any]) -> str:
     if "error" in arms:
         lines.append(f"  arms      NOT FOUND: {arms['error']}")
     else:
+        marker = f"({arms['source']}) "
         for i, (arm, text) in enumerate(arms["fields"].items()):
-            head = (
-                f"  arms      ({arms['source']}) " if i == 0 else " " * (13 + len(arms["source"]))
-            )
+            head = "  arms      " + (marker if i == 0 else " " * len(marker))
             lines.append(f"{head}{arm}: {text}")
+        meaning = ARM_SOURCES.get(str(arms["source"]), "where the arm fields were found")
+        lines.append(f"            {marker.strip()}: {meaning}")
     if s["gaps"] is None:
         lines.append("  gaps      not read (--metadata-only)")
     else:
         g = s["gaps"]
-        lines.append(f"  gaps      {g['total']} gaps in {g['episodes_with_gaps']} episodes")
+        lines.append(
+            f"  gaps      {plural(g['total'], 'gap')} in "
+            f"{plural(g['episodes_with_gaps'], 'episode')}"
+        )
     reps = s["repairs"]  # counts are in each kind's own unit (rows, columns, quaternions)
     if reps:
         per_ep = s.get("repaired_episodes", {})
         parts = [
-            f"{k}: {v}" + (f" in {per_ep[k]} episodes" if k in per_ep else " (leaf)")
+            f"{k}: {v}" + (f" in {plural(per_ep[k], 'episode')}" if k in per_ep else " (leaf)")
             for k, v in sorted(reps.items())
         ]
         lines.append("  repairs   " + "; ".join(parts))
@@ -325,7 +386,7 @@ def format_summary(s: Mapping[str, Any]) -> str:
             by_flag.setdefault(f, []).append(int(idx))
     lines.append(f"  flagged   {len(flagged)}" + (":" if flagged else ""))
     for f, idxs in sorted(by_flag.items()):
-        lines.append(f"    {f}: {len(idxs)} episodes ({index_runs(idxs)})")
+        lines.append(f"    {f}: {plural(len(idxs), 'episode')} ({index_runs(idxs)})")
     if "video_mismatches" in s:
         vm = s["video_mismatches"]
         if not cams:
@@ -341,10 +402,22 @@ def format_summary(s: Mapping[str, Any]) -> str:
                 )
         else:
             n = sum(len(v) for v in vm.values())
-            lines.append(f"  videos    {n} frame-count mismatches in {len(vm)} episodes:")
+            lines.append(
+                f"  videos    {plural(n, 'frame-count mismatch', 'frame-count mismatches')} in "
+                f"{plural(len(vm), 'episode')}:"
+            )
             for idx, cams_bad in list(vm.items())[:10]:
                 for cam, d in cams_bad.items():
-                    lines.append(
-                        f"    episode {idx} {cam}: {d['video_frames']} frames, {d['rows']} rows"
-                    )
+                    if d.get("unreadable") or d["video_frames"] == -1:
+                        detail = d["message"].split(": ", 1)[-1]
+                        lines.append(f"    episode {idx} {cam}: unreadable ({detail})")
+                    elif d["video_frames"] == d["rows"]:
+                        lines.append(
+                            f"    episode {idx} {cam}: {d['video_frames']} frames and "
+                            f"{d['rows']} rows, but {d['message'].split('; ', 1)[-1]}"
+                        )
+                    else:
+                        lines.append(
+                            f"    episode {idx} {cam}: {d['video_frames']} frames, {d['rows']} rows"
+                        )
     return "\n".join(lines)

@@ -23,7 +23,6 @@ Conventions:
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import warnings
@@ -42,10 +41,18 @@ from openh_kin.episode import (
     ArmStates,
     Episode,
     Repair,
+    check_gap_factor,
     episode_key,
 )
-from openh_kin.errors import ArgumentError, DatasetNotFoundError, FormatError, RepairError
+from openh_kin.errors import (
+    ArgumentError,
+    DatasetNotFoundError,
+    FormatError,
+    OpenHError,
+    RepairError,
+)
 from openh_kin.io._errors import LeafArgumentError
+from openh_kin.io._text import index_runs
 from openh_kin.io.arm_locate import locate_arms
 from openh_kin.io.arm_map import ArmMap, ArmSource, FieldRef
 from openh_kin.io.episode_rows import EpisodeClock, RowDecoder, first_str
@@ -64,6 +71,7 @@ from openh_kin.io.parquet_rows import (
     where_of,
 )
 from openh_kin.quaternion import ZERO_NORM_TOL
+from openh_kin.user_files import is_present, read_user_json
 
 if TYPE_CHECKING:
     from openh_kin.io.video import VideoReader
@@ -85,6 +93,7 @@ __all__ = [
     "VideoSpec",
     "find_leaves",
     "flatten_names",
+    "open_h_root",
 ]
 
 QUAT_NORM_TOL = 1e-3
@@ -104,7 +113,9 @@ class LeafReader:
         gap_factor: A timestamp step above ``gap_factor / fps`` is a recording gap.
         arm_map: Explicit column mapping (:class:`ArmMap`, its JSON ``dict`` form, or a path
             to a JSON file) for leaves whose names say nothing.
-        root: Open-H root; ``leaf`` is then the path relative to it.
+        root: Open-H root; ``leaf`` is then the path relative to it. Without it, a leaf below
+            a ``Surgical`` folder is named relative to that folder's parent (the Open-H root,
+            :func:`open_h_root`), so keys match splits and manifests whatever folder is opened.
         cohort: Cohort name stamped on every episode.
         quat_order: Stored quaternion order (``"xyzw"`` or ``"wxyz"``) to use where the names
             locate the quaternion but do not say its order.
@@ -120,7 +131,8 @@ class LeafReader:
 
     Attributes:
         info: Validated ``info.json``.
-        leaf: Leaf name (relative to ``root``, posix), else the folder name.
+        leaf: Leaf name (relative to ``root``, posix); without ``root``, relative to the Open-H
+            root above the leaf (:func:`open_h_root`), else the folder name.
         episodes: Episode table sorted by ``episode_index`` (may be non-contiguous), including
             episodes rejected so far.
         repairs: Leaf-level repairs (fps, splits, missing episode table, duplicates).
@@ -144,15 +156,7 @@ class LeafReader:
         quat_order: str | None = None,
         quat_norm_tol: float = QUAT_NORM_TOL,
     ) -> None:
-        if (
-            isinstance(gap_factor, bool)
-            or not isinstance(gap_factor, (int, float, np.number))
-            or not math.isfinite(gap_factor)
-            or gap_factor <= 1.0
-        ):
-            raise ArgumentError(
-                f"gap_factor={gap_factor!r} must be a finite number > 1 (a factor of 1/fps)"
-            )
+        check_gap_factor(gap_factor)
         if (
             isinstance(quat_norm_tol, bool)
             or not isinstance(quat_norm_tol, (int, float, np.number))
@@ -229,7 +233,11 @@ class LeafReader:
                 rel = None
             if rel is not None and rel.parts:
                 return rel.as_posix()
-        return self.path.resolve().name
+        resolved = self.path.resolve()
+        found = open_h_root(resolved)
+        if found is not None:
+            return resolved.relative_to(found).as_posix()
+        return resolved.name
 
     def episode_key(self, episode_index: int) -> str:
         """``f"{leaf}/episode_{episode_index:06d}"`` (:func:`openh_kin.episode.episode_key`)."""
@@ -244,14 +252,14 @@ class LeafReader:
     # -- metadata ---------------------------------------------------------------------------
     def _read_modality(self) -> Mapping[str, Any] | None:
         p = self.path / "meta" / "modality.json"
-        if not p.is_file():
+        if not is_present(p):
             return None
         try:
-            obj = json.loads(p.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as exc:
+            obj = read_user_json(p, what="modality file")
+        except OpenHError as exc:
             raise FormatError(
-                f"{p} is not valid JSON: {exc}; restore it from the dataset source, or remove "
-                "it and pass an arm map (--arm-map)"
+                f"{exc}; restore it from the dataset source, or remove it and pass an arm map "
+                "(--arm-map)"
             ) from exc
         return obj if isinstance(obj, dict) else None
 
@@ -587,10 +595,15 @@ class LeafReader:
     def open_video(self, episode_index: int, key: str | None = None) -> VideoReader:
         """A :class:`~openh_kin.io.video.VideoReader` over one episode's frames of one camera.
 
+        Where the mp4 is missing but the converter left the frames as PNG files under
+        ``images/`` (flag ``video_from_images:<key>``), an
+        :class:`~openh_kin.io.video.reader.ImageSequenceReader` over them.
+
         Raises:
             DatasetNotFoundError: no such episode, camera, or video file (``missing_video``).
         """
         from openh_kin.io.video import VideoReader
+        from openh_kin.io.video.reader import ImageSequenceReader
 
         meta = self.meta(episode_index)
         cam = key or self.default_camera()
@@ -604,6 +617,8 @@ class LeafReader:
                 f"{self.episode_key(meta.episode_index)}: video of {cam} is missing "
                 f"(flag missing_video:{cam})"
             )
+        if ref.images:
+            return ImageSequenceReader(ref.path, fps=self.info.fps)
         return VideoReader(
             ref.path,
             fps=self.info.fps,
@@ -644,6 +659,9 @@ class LeafReader:
             except (OSError, pa.ArrowException):
                 continue
             for cam, ref in meta.videos.items():
+                if ref.images:
+                    self._check_images(out, meta.episode_index, cam, ref, rows)
+                    continue
                 res = check_frame_count(
                     ref.path,
                     rows,
@@ -659,9 +677,42 @@ class LeafReader:
                         "video_frames": -1 if bad else res.n_frames,
                         "window": -1 if bad else res.n_window,
                         "rows": rows,
+                        "unreadable": bad,
                         "message": res.message,
                     }
         return out
+
+    def _check_images(
+        self,
+        out: dict[int, dict[str, dict[str, Any]]],
+        idx: int,
+        cam: str,
+        ref: VideoRef,
+        rows: int,
+    ) -> None:
+        """The frame-count check of a PNG folder (files counted, the first decoded)."""
+        from openh_kin.errors import OpenHError
+        from openh_kin.io.video.reader import ImageSequenceReader
+
+        try:
+            with ImageSequenceReader(ref.path, fps=self.info.fps) as r:
+                n, found, missing = len(r), r.n_found, r.missing
+        except OpenHError as exc:
+            out.setdefault(idx, {})[cam] = {
+                "video_frames": -1, "window": -1, "rows": rows, "unreadable": True,
+                "message": f"{self.episode_key(idx)}: {cam} images unreadable: {exc}",
+            }  # fmt: skip
+            return
+        if found == n == rows:
+            return
+        gaps = f"; frames {index_runs(missing)} have no file" if missing else ""
+        out.setdefault(idx, {})[cam] = {
+            "video_frames": found, "window": n, "rows": rows, "unreadable": False,
+            "message": (
+                f"{self.episode_key(idx)}: {cam} has {found} PNG frames under {ref.path} for "
+                f"{rows} parquet rows{gaps}"
+            ),
+        }  # fmt: skip
 
     # -- summary (deprecated) -----------------------------------------------------------------
     def summary(
@@ -686,6 +737,19 @@ class LeafReader:
         return summarize_leaf(
             self, check_videos=check_videos, read_data=read_data, progress=progress
         )
+
+
+def open_h_root(path: str | os.PathLike[str]) -> Path | None:
+    """The Open-H root above ``path`` (the parent of its ``Surgical`` folder), else ``None``.
+
+    Used so that a leaf opened by its own path keys its episodes as a reader opened from the
+    root does (``Surgical/jhu/.../episode_000012``), whatever folder the user opened.
+    """
+    p = Path(path)
+    for parent in (p, *p.parents):
+        if parent.name == "Surgical" and parent != p:
+            return parent.parent
+    return None
 
 
 def _coerce_arm_map(arm_map: ArmMap | Mapping[str, Any] | str | os.PathLike[str]) -> ArmMap:

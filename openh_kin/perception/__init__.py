@@ -17,7 +17,7 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from openh_kin.perception.layout import (
+from openh_kin.io.landmark_layout import (
     ARMS,
     DEPTH_DESC_LAYOUT,
     DEPTH_DESC_NAMES,

@@ -5,14 +5,15 @@ segmentation scores and mask availability" and "At each landmark, we take the me
 nearby pixels within the instrument mask, when available. The descriptor ``x^depth`` combines
 landmark depths, ratios to median image depth, interlandmark differences, instrument and scene
 statistics, products of depth and image-centered coordinates, and availability indicators."
-Entry by entry layouts: :data:`~openh_kin.perception.layout.MASK_DESC_LAYOUT`,
-:data:`~openh_kin.perception.layout.DEPTH_DESC_LAYOUT` (tables in ``docs/perception.md``).
+Entry by entry layouts: :data:`~openh_kin.io.landmark_layout.MASK_DESC_LAYOUT`,
+:data:`~openh_kin.io.landmark_layout.DEPTH_DESC_LAYOUT` (tables in ``docs/perception.md``).
 
 Choices where the paper is silent: the sampling radius of landmark depths is
 ``depth_radius_frac`` (2%) of the image diagonal; scene statistics are taken over the frame's
-full depth map (``image_median``) and over pixels outside every instance of the frame
-(``background_median``); when no pixel of the instrument lies within the radius of a landmark
-(or the landmark is unavailable) its depth is unavailable.
+depth map (``image_median``) and over pixels outside every instance of the frame
+(``background_median``), both on every second row and column (:data:`SCENE_STRIDE`); when no
+pixel of the instrument lies within the radius of a landmark (or the landmark is unavailable)
+its depth is unavailable.
 """
 
 from __future__ import annotations
@@ -22,16 +23,17 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-from openh_kin.perception.geometry import InstanceGeometry
-from openh_kin.perception.layout import (
+from openh_kin.io.landmark_layout import (
     DEPTH_DESC_NAMES,
     DEPTH_DIFF_PAIRS,
     LANDMARK_NAMES,
     MASK_DESC_NAMES,
 )
+from openh_kin.perception.geometry import InstanceGeometry
 
 __all__ = [
     "DEPTH_RADIUS_FRAC",
+    "SCENE_STRIDE",
     "FrameDepth",
     "depth_descriptor",
     "frame_depth",
@@ -40,6 +42,9 @@ __all__ = [
 
 DEPTH_RADIUS_FRAC = 0.02
 """Radius of the landmark depth neighbourhood, fraction of the image diagonal."""
+
+SCENE_STRIDE = 2
+"""Row and column stride of the scene medians (``image_median``, ``background_median``)."""
 
 _M = {n: i for i, n in enumerate(MASK_DESC_NAMES)}
 _D = {n: i for i, n in enumerate(DEPTH_DESC_NAMES)}
@@ -122,27 +127,64 @@ def mask_descriptor(geom: InstanceGeometry | None, n_instances: int) -> NDArray[
 class FrameDepth:
     """One frame's depth map and its scene statistics (computed once for both arms).
 
+    The scene medians are taken over every ``stride``-th row and column (default 2: a quarter
+    of the pixels), which changes them by far less than the depth varies across a frame and
+    keeps the descriptor cheap.
+
     Args:
         depth: ``(H, W)`` depth (larger is farther), any unit.
         instruments: ``(H, W)`` bool union of the frame's instance masks (``None``: none).
+        stride: Subsampling of the scene statistics.
 
     Attributes:
         depth: The map (float32).
-        image_median: Median over the whole map.
-        background_median: Median over pixels outside every instance (NaN if none).
+        image_median: Median over the (subsampled) map.
+        background_median: Median over (subsampled) pixels outside every instance (NaN if
+            none).
     """
 
-    def __init__(self, depth: NDArray[np.floating], instruments: NDArray[np.bool_] | None) -> None:
+    def __init__(
+        self,
+        depth: NDArray[np.floating],
+        instruments: NDArray[np.bool_] | None,
+        stride: int = SCENE_STRIDE,
+    ) -> None:
         self.depth = np.asarray(depth, dtype=np.float32)
-        flat = self.depth.reshape(-1)
-        finite = np.isfinite(flat)
-        self.image_median = float(np.median(flat[finite])) if finite.any() else math.nan
+        st = max(int(stride), 1)
+        sub = self.depth[::st, ::st].reshape(-1)
+        finite = np.isfinite(sub)
+        self.image_median = _median(sub[finite]) if not finite.all() else _median(sub)
         if instruments is None:
-            bg = flat[finite]
+            self.background_median = self.image_median
         else:
-            sel = finite & ~np.asarray(instruments, dtype=bool).reshape(-1)
-            bg = flat[sel]
-        self.background_median = float(np.median(bg)) if bg.size else math.nan
+            inst = np.asarray(instruments, dtype=bool)[::st, ::st].reshape(-1)
+            self.background_median = _median(sub[finite & ~inst])
+
+
+def _median(v: NDArray[np.floating]) -> float:
+    """Median of a 1-D array (NaN when empty); ``np.median`` without its overhead."""
+    n = int(v.size)
+    if n == 0:
+        return math.nan
+    k = n // 2
+    if n % 2:
+        return float(np.partition(v, k)[k])
+    p = np.partition(v, (k - 1, k))
+    return 0.5 * (float(p[k - 1]) + float(p[k]))
+
+
+def _quantiles(v: NDArray[np.floating], qs: tuple[float, ...]) -> list[float]:
+    """``np.percentile(v, qs)`` (linear interpolation) with one partition."""
+    n = int(v.size)
+    pos = [q / 100.0 * (n - 1) for q in qs]
+    kth = sorted({math.floor(p) for p in pos} | {math.ceil(p) for p in pos})
+    part = np.partition(v, kth)
+    out = []
+    for p in pos:
+        lo, hi = math.floor(p), math.ceil(p)
+        a, b = float(part[lo]), float(part[hi])
+        out.append(a + (b - a) * (p - lo))
+    return out
 
 
 def frame_depth(
@@ -157,6 +199,7 @@ def depth_descriptor(
     frame: FrameDepth | None,
     *,
     radius_frac: float = DEPTH_RADIUS_FRAC,
+    mask: NDArray[np.bool_] | None = None,
 ) -> NDArray[np.float32]:
     """``x^depth`` (41,) of one arm in one frame.
 
@@ -164,6 +207,8 @@ def depth_descriptor(
         geom: The assigned instance's geometry, or ``None``.
         frame: The frame's depth (:func:`frame_depth`), or ``None`` for no depth.
         radius_frac: Landmark neighbourhood radius, fraction of the image diagonal.
+        mask: The instance's ``(H, W)`` mask, when at hand: landmark depths are then read
+            from small windows of the map instead of from every mask pixel (same values).
 
     Returns:
         float32 ``(41,)``: NaN where unavailable, availability indicators 0/1.
@@ -180,19 +225,42 @@ def depth_descriptor(
         out[_D["background_median"]] = frame.background_median / med
     if geom is None:
         return out.astype(np.float32)
-    d_inst = frame.depth[geom.rows, geom.cols].astype(np.float64)
-    fin = np.isfinite(d_inst)
-    px = geom.cols + 0.5
-    py = geom.rows + 0.5
+    d_all = frame.depth[geom.rows, geom.cols]
+    fin = np.isfinite(d_all)
+    d_inst = (d_all if fin.all() else d_all[fin]).astype(np.float64)
     r = radius_frac * math.hypot(geom.width, geom.height)
     pts, ok = geom.landmarks_px()
     depths = np.full(len(LANDMARK_NAMES), np.nan)
-    for k in range(len(LANDMARK_NAMES)):
-        if not ok[k]:
-            continue
-        sel = fin & ((px - pts[k, 0]) ** 2 + (py - pts[k, 1]) ** 2 <= r * r)
-        if sel.any():
-            depths[k] = float(np.median(d_inst[sel]))
+    if mask is not None:
+        # windows of the depth map around each landmark (no pass over every mask pixel)
+        h, w = frame.depth.shape
+        for k in np.flatnonzero(ok):
+            # pixel (row, col) has centre (col + 0.5, row + 0.5) in edge coordinates
+            c0 = max(math.ceil(pts[k, 0] - 0.5 - r), 0)
+            c1 = min(math.floor(pts[k, 0] - 0.5 + r), w - 1)
+            r0 = max(math.ceil(pts[k, 1] - 0.5 - r), 0)
+            r1 = min(math.floor(pts[k, 1] - 0.5 + r), h - 1)
+            if c1 < c0 or r1 < r0:
+                continue
+            yy = np.arange(r0, r1 + 1, dtype=np.float64)[:, None] + 0.5 - pts[k, 1]
+            xx = np.arange(c0, c1 + 1, dtype=np.float64)[None, :] + 0.5 - pts[k, 0]
+            win = mask[r0 : r1 + 1, c0 : c1 + 1] & (xx * xx + yy * yy <= r * r)
+            vals = frame.depth[r0 : r1 + 1, c0 : c1 + 1][win]
+            vals = vals[np.isfinite(vals)]
+            if vals.size:
+                depths[k] = _median(vals.astype(np.float64))
+    else:
+        px = (geom.cols if fin.all() else geom.cols[fin]) + 0.5
+        py = (geom.rows if fin.all() else geom.rows[fin]) + 0.5
+        for k in np.flatnonzero(ok):
+            lx, ly = float(pts[k, 0]), float(pts[k, 1])
+            box = (np.abs(px - lx) <= r) & (np.abs(py - ly) <= r)
+            if not box.any():
+                continue
+            bx, by, bd = px[box] - lx, py[box] - ly, d_inst[box]
+            sel = bx * bx + by * by <= r * r
+            if sel.any():
+                depths[k] = _median(bd[sel])
     has = np.isfinite(depths)
     out[_D["depth_centroid"] : _D["depth_centroid"] + 6] = depths
     out[avail0 : avail0 + 6] = has.astype(np.float64)
@@ -202,8 +270,8 @@ def depth_descriptor(
     out[_D["ratio_centroid"] : _D["ratio_centroid"] + 6] = ratio
     for a, b in DEPTH_DIFF_PAIRS:
         out[_D[f"diff_{a}_{b}"]] = ratio[_LM[a]] - ratio[_LM[b]]
-    if fin.any():
-        q = np.percentile(d_inst[fin], [10.0, 50.0, 90.0])
+    if d_inst.size:
+        q = _quantiles(d_inst, (10.0, 50.0, 90.0))
         out[_D["instrument_p10"]] = q[0] / med
         out[_D["instrument_median"]] = q[1] / med
         out[_D["instrument_p90"]] = q[2] / med

@@ -110,7 +110,12 @@ class EpisodeAccumulator:
                 self.available[t, a] = ok
                 self.score[t, a] = g.score
             self.mask_desc[t, a] = mask_descriptor(g, n)
-            self.depth_desc[t, a] = depth_descriptor(g, fd, radius_frac=self.depth_radius_frac)
+            self.depth_desc[t, a] = depth_descriptor(
+                g,
+                fd,
+                radius_frac=self.depth_radius_frac,
+                mask=None if idx is None else np.asarray(instances[idx].mask, dtype=bool),
+            )
         self._filled[t] = True
         return out
 
@@ -145,10 +150,12 @@ def cohort_episodes(
 ) -> tuple[list[CohortEpisode], dict[str, str]]:
     """The cohort's readable episodes under ``root`` sorted by key, and per-leaf input hashes.
 
-    Leaves come from the cohort registry (``openh_kin.cohorts``); episodes the leaf reader
-    rejects are left out. The hash of a leaf covers its ``meta/`` files.
+    Leaves come from the cohort registry (``openh_kin.cohorts``, resolved on disk by
+    ``openh_kin.inventory.resolve_leaves``); episodes the leaf reader rejects are left out.
+    The hash of a leaf covers its ``meta/`` files.
     """
-    from openh_kin.cohorts import resolve_cohort, resolve_leaves
+    from openh_kin.cohorts import resolve_cohort
+    from openh_kin.inventory import resolve_leaves
     from openh_kin.io.lerobot import LeafReader
 
     c = resolve_cohort(cohort)
@@ -157,7 +164,7 @@ def cohort_episodes(
     hashes: dict[str, str] = {}
     for spec, path in resolve_leaves(base, c):
         reader = LeafReader(path, root=base, cohort=c.name)
-        cam = spec.camera_key or reader.default_camera()
+        cam = spec.camera_key or c.camera_of(spec.path) or reader.default_camera()
         meta_files = [p for p in sorted((path / "meta").rglob("*")) if p.is_file()]
         hashes[spec.path] = hash_files(meta_files, root=path)
         rejected = reader.rejected
@@ -283,6 +290,7 @@ def run_landmarks(
     tracker: TrackerConfig | None = None,
     segmenter_options: Mapping[str, Any] | None = None,
     depth_options: Mapping[str, Any] | None = None,
+    check_sides: bool = False,
 ) -> Path:
     """Write the landmark store of one cohort (or one shard of it).
 
@@ -306,6 +314,9 @@ def run_landmarks(
         tracker: Tracking parameters (``sides`` overrides its sides).
         segmenter_options: More keyword arguments of the segmenter.
         depth_options: More keyword arguments of the depth source.
+        check_sides: Also check each episode's assignment against its recorded kinematics
+            (:func:`~openh_kin.perception.tracking.side_check`); the verdict goes to the
+            episode attribute ``side_check`` and disagreements to ``tracking_events``.
 
     Returns:
         The path written.
@@ -345,6 +356,7 @@ def run_landmarks(
         "tracker": cfg.to_dict(),
         "depth_radius_frac": DEPTH_RADIUS_FRAC,
         "shard": list(shard) if shard is not None else None,
+        "check_sides": bool(check_sides),
     }
     inputs: dict[str, Any] = {
         "leaves": leaf_hashes,
@@ -383,6 +395,10 @@ def run_landmarks(
                 readers.clear()  # leaves come in key order: one reader open at a time
                 readers[ep.leaf_dir] = LeafReader(ep.leaf_dir)
             arrays, attrs = process_episode(ep, seg, dep, cfg, reader=readers[ep.leaf_dir])
+            if check_sides:
+                attrs["side_check"] = _side_check(readers[ep.leaf_dir], ep, arrays)
+                if attrs["side_check"]["agree"] is False:
+                    attrs["tracking_events"].append({"frame": -1, "event": "side_disagreement"})
             writer.add_episode(ep.key, arrays, attrs)
     finally:
         writer.close()
@@ -391,6 +407,17 @@ def run_landmarks(
             if callable(close):
                 close()
     return target
+
+
+def _side_check(reader: Any, ep: CohortEpisode, arrays: Mapping[str, np.ndarray]) -> Any:
+    """:func:`side_check` of one episode against its recorded positions."""
+    from openh_kin.io.landmark_layout import ARMS
+    from openh_kin.perception.tracking import side_check
+
+    episode = reader.read_episode(ep.episode_index)
+    pos = [episode.arms[a].position_m for a in ARMS]
+    valid = [episode.arms[a].valid for a in ARMS]
+    return side_check(arrays["landmarks"], arrays["available"], pos, valid)
 
 
 def merge_stores(
