@@ -55,6 +55,7 @@ __all__ = [
     "BALANCES",
     "COHORTS",
     "COHORTS_SCHEMA",
+    "PAIRINGS",
     "POLICIES",
     "SPLIT_NAMES",
     "Cohort",
@@ -82,6 +83,10 @@ POLICIES: tuple[str, ...] = ("kfold", "evaluate_only", "fixed")
 """``kfold``: grouped K-fold CV; ``evaluate_only``: every episode is test data for networks
 fitted on another cohort's split (``fit_on``); ``fixed``: one fixed train/val/test partition
 of groups with given counts."""
+
+PAIRINGS: tuple[str, ...] = ("estimate", "released")
+"""How a cohort pairs video frames with states: offsets estimated by ``openh-sync estimate``,
+or the released pairing kept (the paper: "CAO and Hamlyn keep released pairings")."""
 
 BALANCES: tuple[str, ...] = ("setting", "task", "none")
 """What the stratum of a leaf means and whether folds balance it (``none``: they do not)."""
@@ -180,6 +185,8 @@ class Cohort:
         default_stratum: Stratum of leaves derived from manifest keys (cohorts without leaves).
         paper: What the paper reports for the cohort (``episodes``, ``frames``, ``section``).
         source: Where the definition came from (``"builtin"`` or a file path).
+        pairing: ``"estimate"``: video-to-state offsets are estimated (``openh-sync``);
+            ``"released"``: the released pairing is kept (the paper's CAO and Hamlyn).
     """
 
     name: str
@@ -197,6 +204,7 @@ class Cohort:
     default_stratum: str | None = None
     paper: Mapping[str, Any] = field(default_factory=dict)
     source: str = "builtin"
+    pairing: str = "estimate"
 
     @property
     def block_size(self) -> int | None:
@@ -275,12 +283,15 @@ class Cohort:
             out["partition"] = dict(self.partition)
         if self.default_stratum is not None:
             out["default_stratum"] = self.default_stratum
+        if self.pairing != "estimate":
+            out["pairing"] = self.pairing
         return out
 
     def definition_hash(self) -> str:
         """``sha256:`` of the canonical JSON of :meth:`to_dict` (the manifest path excluded)."""
         d = self.to_dict()
         d.pop("episode_manifest")
+        d.pop("pairing", None)  # how videos are paired does not change which episodes split how
         return hash_bytes(dumps_json(d).encode("utf-8"))
 
     @classmethod
@@ -332,6 +343,7 @@ class Cohort:
             default_stratum=m.default_stratum,
             paper=dict(m.paper),
             source=source,
+            pairing=m.pairing,
         )
 
 
@@ -461,6 +473,7 @@ class CohortModel(BaseModel):
     partition: PartitionModel | None = Field(default=None, validate_default=True)
     default_stratum: str | None = None
     paper: dict[str, Any] = Field(default_factory=dict)
+    pairing: Annotated[str, _choice("pairing", PAIRINGS)] = "estimate"
 
     @field_validator("name")
     @classmethod

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from openh_kin.cohorts import load_manifest
+from openh_kin.manifests import load_manifest
 from openh_kin.errors import FormatError, OutputExistsError
 from openh_kin.sync import (
     OFFSETS_SCHEMA,
