@@ -19,13 +19,14 @@ stage.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import math
 import shutil
 import sys
 import time
 from collections import Counter
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -71,6 +72,8 @@ class DemoConfig:
         resolution: ``(width, height)`` of the synthetic video.
         episode_frames: ``(lo, hi)`` frames per episode.
         workers: Processes rendering the synthetic episodes.
+        apply_review: Build the dataset on the review's retained intervals (else on every
+            frame that keeps a partner under the estimated offsets).
     """
 
     episodes: int = 24
@@ -79,11 +82,13 @@ class DemoConfig:
     resolution: tuple[int, int] = (160, 90)
     episode_frames: tuple[int, int] = (90, 150)
     workers: int = 2
+    apply_review: bool = False
 
     def data_key(self) -> dict[str, Any]:
         """What the synthetic data depend on (the fold does not)."""
         d = asdict(self)
         d.pop("fold")
+        d.pop("apply_review")
         d.pop("workers")  # never changes a byte of the output
         d["resolution"] = list(self.resolution)
         d["episode_frames"] = list(self.episode_frames)
@@ -133,6 +138,22 @@ def _optional(module: str, name: str) -> Any:
         return getattr(importlib.import_module(module), name)
     except (ImportError, AttributeError):
         return None
+
+
+@contextlib.contextmanager
+def _review_hint(cfg: DemoConfig) -> Iterator[None]:
+    """With ``apply_review``, say how to go on when the review leaves a partition empty."""
+    from openh_kin.errors import SplitError
+
+    try:
+        yield
+    except SplitError as exc:
+        if not cfg.apply_review:
+            raise
+        raise SplitError(
+            f"{exc} (--apply-review: the review's retained intervals leave this partition "
+            "without frames; run without --apply-review or with more --episodes)"
+        ) from exc
 
 
 class _Timer:
@@ -216,6 +237,24 @@ def _store_complete(work: Path, store: Path) -> bool:
     with LandmarkStore(store) as s:
         have = set(s.keys())
     return all(r.key in have for r in scan_cohort(work, COHORT).rows)
+
+
+def _review_summary(retained: Path) -> dict[str, Any]:
+    """Retained episodes and frames and the frames dropped by reason, from the review file."""
+    from openh_kin.sync import read_retained
+
+    rf = read_retained(retained)
+    frames = sum(b - a for runs in rf.retained.values() for a, b in runs)
+    dropped: Counter[str] = Counter()
+    for ranges in rf.dropped.values():
+        for d in ranges:
+            dropped[d.reason] += d.stop - d.start
+    return {
+        "episodes": len(rf.retained),
+        "episodes_retained": sum(1 for runs in rf.retained.values() if runs),
+        "frames_retained": frames,
+        "frames_dropped": dict(sorted(dropped.items())),
+    }
 
 
 def _reader_summary(work: Path) -> dict[str, Any]:
@@ -372,7 +411,7 @@ def _baseline(
 
     train = ds("train")
     val = ds("val", stats=train.stats)
-    grid = (0.1, 1.0, 10.0, 100.0, 1000.0, 10000.0)
+    grid = (0.1, 1.0, 10.0, 100.0, 1e3, 1e4, 1e5, 1e6)
     scores: dict[float, float] = {}
     if len(val):
         val_d = _designs(val)
@@ -526,7 +565,7 @@ def run_demo(
     pairing: dict[str, Any] = {}
     if offsets.is_file():
         pairing["offsets"] = offsets
-    if retained.is_file():
+    if retained.is_file() and cfg.apply_review:
         pairing["retained"] = retained
     # -- splits
     from openh_kin.splits import load_splits, make_splits
@@ -537,19 +576,19 @@ def run_demo(
             splits = load_splits(splits_path)
             res.stages["splits"] = f"reused {splits_path.relative_to(work)}"
         else:
-            manifest = retained if retained.is_file() else None
-            splits = make_splits(work, COHORT, seed=cfg.seed, manifest=manifest)
+            # over every episode: the review's retained intervals are applied (apply_review) by
+            # the dataset, which leaves out the episodes the review dropped entirely
+            splits = make_splits(work, COHORT, seed=cfg.seed)
             splits.save(splits_path)
             res.stages["splits"] = (
-                f"made {splits_path.relative_to(work)} ({splits.n_folds} folds, seed {cfg.seed}"
-                + (", retained intervals as manifest)" if manifest else ")")
+                f"made {splits_path.relative_to(work)} ({splits.n_folds} folds, seed {cfg.seed})"
             )
     # -- dataset
     from openh_kin.dataset import OpenHKinematics
 
     stats_dir = work / "stats"
     stores = [store] if have_store else []
-    with _Timer(res, "dataset"):
+    with _Timer(res, "dataset"), _review_hint(cfg):
         train = OpenHKinematics(
             work,
             COHORT,
@@ -568,7 +607,7 @@ def run_demo(
         )
     # -- baseline
     md_metrics = ""
-    with _Timer(res, "ridge baseline"):
+    with _Timer(res, "ridge baseline"), _review_hint(cfg):
         if not have_store:
             res.stages["ridge baseline"] = "skipped (no landmark store: landmarks not available)"
         else:
@@ -586,8 +625,15 @@ def run_demo(
     res.summary["reader"] = _reader_summary(work)
     if offsets.is_file():
         res.summary["offsets"] = _offsets_vs_truth(work, offsets)
+    if retained.is_file():
+        res.summary["review"] = _review_summary(retained)
     res.summary["excluded"] = dict(train.excluded)
-    res.summary["sample"] = _sample_rows(train)
+    # show a sample whose offset was estimated, when there is one
+    shown = next(
+        (i for i, k in enumerate(train.keys) if train.pairing.offset_of(k)[1] == "estimated"), 0
+    )
+    res.summary["sample_index"] = shown
+    res.summary["sample"] = _sample_rows(train, shown)
     train.close()
     res.report = _render(res, cfg, md_metrics)
     if out is not None:
@@ -615,10 +661,10 @@ def _split_rows(splits: Any, fold: int) -> list[dict[str, Any]]:
     return rows
 
 
-def _sample_rows(ds: OpenHKinematics) -> list[dict[str, str]]:
+def _sample_rows(ds: OpenHKinematics, i: int) -> list[dict[str, str]]:
     import torch
 
-    s = ds[0]
+    s = ds[i]
     rows = []
     for name, v in s.items():
         if isinstance(v, torch.Tensor):
@@ -691,9 +737,27 @@ def _render(res: DemoResult, cfg: DemoConfig, metrics_md: str) -> str:
         )
     else:
         out.append("- dataset: no training episode left out.")
-    if "retained" not in res.stages.get("dataset", ""):
+    rv = res.summary.get("review")
+    if rv is None:
         out.append(f"- review: {res.stages.get('sync review', 'skipped (not available)')}.")
-    out += ["", "## One sample (`OpenHKinematics(...)[0]`, fold train split)", ""]
+    else:
+        drops = ", ".join(f"{k} {v}" for k, v in rv["frames_dropped"].items()) or "none"
+        used = (
+            "applied to the dataset (--apply-review)"
+            if cfg.apply_review
+            else "reported, not applied to the dataset (pass --apply-review to apply them)"
+        )
+        out.append(
+            f"- review: {rv['episodes_retained']} of {rv['episodes']} episodes keep frames, "
+            f"{rv['frames_retained']} frames retained; frames dropped by reason: {drops}; "
+            f"the retained intervals are {used}."
+        )
+    out += [
+        "",
+        f"## One sample (`OpenHKinematics(work, 'main', {cfg.fold}, 'train', ...)"
+        f"[{res.summary['sample_index']}]`)",
+        "",
+    ]
     out += ["| field | shape | dtype |", "|---|---|---|"]
     for r in res.summary["sample"]:
         shape = r["shape"] or f"value {r['value']}"
@@ -760,6 +824,11 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
         help="frames per episode, lowest and highest",
     )
     p.add_argument("--workers", type=int, default=d.workers, help="rendering processes")
+    p.add_argument(
+        "--apply-review",
+        action="store_true",
+        help="train and score on the review's retained intervals only",
+    )
     p.add_argument("--no-plots", action="store_true", help="write no PNGs (with --out)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--force", action="store_true", help="replace a folder made otherwise")
@@ -776,6 +845,7 @@ def run(args: argparse.Namespace) -> int:
         resolution=tuple(args.resolution),
         episode_frames=(int(args.episode_frames[0]), int(args.episode_frames[1])),
         workers=max(1, args.workers),
+        apply_review=args.apply_review,
     )
     run_demo(
         args.out,

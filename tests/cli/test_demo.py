@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -81,6 +82,36 @@ def test_demo_second_run_reuses_everything(first_run):  # type: ignore[no-untype
     assert again.stages["landmarks"].startswith("reused")
     assert again.stages["splits"].startswith("reused")
     assert again.summary["baseline"]["methods"] == res.summary["baseline"]["methods"]
+
+
+def test_demo_reports_the_sync_stage_against_the_truth(first_run):  # type: ignore[no-untyped-def]
+    out, res, _ = first_run
+    if not hasattr(sync, "estimate_cohort"):
+        pytest.skip("this build has no openh_kin.sync.estimate_cohort")
+    off = res.summary["offsets"]
+    assert off["episodes"] == 9 and sum(off["status"].values()) == 9
+    assert 0 <= off["within_one_frame"] <= off["estimated"] <= 9
+    assert "estimated offsets within one frame of the truth" in res.report
+    rv = res.summary["review"]
+    assert rv["episodes"] == 9 and rv["frames_retained"] >= 0
+    assert "(pass --apply-review to apply them)" in res.report
+    assert "offsets" in res.stages["dataset"] and "retained" not in res.stages["dataset"]
+    from openh_kin.errors import SplitError
+    from openh_kin.splits import load_splits
+    from openh_kin.sync import load_retained
+
+    kept = load_retained(out / "sync" / "retained.json")
+    train = load_splits(out / "splits" / "main.json").keys(1, "train")
+    cfg = replace(TINY, apply_review=True)
+    if not any(kept.get(k) for k in train):  # the review dropped every training frame
+        with pytest.raises(SplitError, match="run without --apply-review or with more"):
+            run_demo(out, config=cfg, progress=False, plots=False, echo=None)
+        return
+    applied = run_demo(out, config=cfg, progress=False, plots=False, echo=None)
+    assert applied.stages["synthetic cohort"].startswith("reused")  # not a data setting
+    assert "retained intervals" in applied.stages["dataset"]
+    assert "applied to the dataset (--apply-review)" in applied.report
+    assert all("retained" in v for v in applied.summary["excluded"].values())
 
 
 def test_demo_refuses_other_settings_in_an_explicit_folder(first_run):  # type: ignore[no-untyped-def]
