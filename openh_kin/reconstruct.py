@@ -34,6 +34,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 from numpy.typing import ArrayLike
+from torch.autograd.function import once_differentiable
 
 from openh_kin import quaternion as quat
 from openh_kin.errors import SolverError
@@ -139,7 +140,8 @@ def _lapack_solve(f: _LapackFactors, rhs: torch.Tensor) -> torch.Tensor:
     x = x[: n * t]
     if info != 0:  # pragma: no cover - only argument errors are possible here
         raise SolverError(f"LAPACK pttrs failed with info={info}")
-    out = torch.from_numpy(np.ascontiguousarray(x).reshape(n, t, k))
+    # pttrs returns Fortran order; keep it (a component-major view) rather than copy.
+    out = torch.from_numpy(x.reshape(n, t, k))
     return out.to(device=rhs.device, dtype=rhs.dtype)
 
 
@@ -612,6 +614,328 @@ def _incr_scale(x: float | ArrayLike | torch.Tensor, like: torch.Tensor, k: int)
     return s.reshape(-1).broadcast_to((k,))
 
 
+# ----------------------------------------------------------------------------------------------
+# Fused reconstructions. The assembly of eq:normal, the change of variables of eq:quaternion and
+# their gradients are written out by hand on component-major buffers ``(K, N, T)`` (every
+# coordinate a contiguous block, the layout the joined LAPACK call reads without a copy), so
+# that forward+backward costs a few passes over the data next to the factorisation and the two
+# solves, instead of the dozens of autograd nodes of the composite expression. Both are
+# first-order differentiable (``once_differentiable``); the composite building blocks
+# (:func:`tridiagonal_system`, :func:`cumulative_rotations`, :func:`transform_observations`,
+# :func:`solve_tridiagonal`) stay available for double backward and as test oracles.
+# ----------------------------------------------------------------------------------------------
+
+
+def _qmul_cm(
+    p: torch.Tensor,
+    q: torch.Tensor,
+    *,
+    conj_p: bool = False,
+    conj_q: bool = False,
+    out: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Hamilton product ``p ⊗ q`` of component-major quaternions ``(4, ...)`` (xyzw).
+
+    ``conj_p`` / ``conj_q`` use ``conj(p)`` / ``conj(q)`` instead; 4 products and 12 fused
+    multiply-adds on contiguous blocks. ``out`` must not alias ``p`` or ``q``.
+    """
+    x1, y1, z1, w1 = p[0], p[1], p[2], p[3]
+    x2, y2, z2, w2 = q[0], q[1], q[2], q[3]
+    sp = -1.0 if conj_p else 1.0
+    sq = -1.0 if conj_q else 1.0
+    spq = sp * sq
+    if out is None:
+        shape = p.shape if p.shape == q.shape else (p + q).shape  # rare: small operands
+        out = torch.empty(shape, dtype=p.dtype, device=p.device)
+    ox, oy, oz, ow = out[0], out[1], out[2], out[3]
+    torch.mul(w1, x2, out=ox)
+    if sq < 0:
+        ox.neg_()
+    ox.addcmul_(x1, w2, value=sp).addcmul_(y1, z2, value=spq).addcmul_(z1, y2, value=-spq)
+    torch.mul(w1, y2, out=oy)
+    if sq < 0:
+        oy.neg_()
+    oy.addcmul_(x1, z2, value=-spq).addcmul_(y1, w2, value=sp).addcmul_(z1, x2, value=spq)
+    torch.mul(w1, z2, out=oz)
+    if sq < 0:
+        oz.neg_()
+    oz.addcmul_(x1, y2, value=spq).addcmul_(y1, x2, value=-spq).addcmul_(z1, w2, value=sp)
+    torch.mul(w1, w2, out=ow)
+    ow.addcmul_(x1, x2, value=-spq).addcmul_(y1, y2, value=-spq).addcmul_(z1, z2, value=-spq)
+    return out
+
+
+def _dot_cm(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``Σ_c a_c b_c`` over the leading (component) axis, as contiguous multiply-adds."""
+    out = a[0] * b[0]
+    for c in range(1, a.shape[0]):
+        out.addcmul_(a[c], b[c])
+    return out
+
+
+def _norm_cm(x: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
+    """Euclidean norm over the leading axis, clamped below at ``eps``."""
+    return _dot_cm(x, x).sqrt_().clamp_min_(eps)
+
+
+_SCAN_BLOCK = 16
+
+
+def _prefix_products_cm(d: torch.Tensor) -> torch.Tensor:
+    """Inclusive prefix products ``d_0 ⊗ d_1 ⊗ ... ⊗ d_j`` along the last axis of ``(4, N, P)``.
+
+    Blocked scan: sequential inside blocks of ``_SCAN_BLOCK`` steps (each step vectorised over
+    all blocks and systems), the same scan recursively over the block totals, and one product
+    that applies each block's exclusive prefix: ``O(P)`` work in ``O(B log_B P)`` vector steps.
+    """
+    p = d.shape[-1]
+    b = _SCAN_BLOCK
+    if p <= b:
+        out = torch.empty_like(d)
+        out[..., 0] = d[..., 0]
+        for j in range(1, p):
+            _qmul_cm(out[..., j - 1], d[..., j], out=out[..., j])
+        return out
+    nb = -(-p // b)
+    n = d.shape[1]
+    padded = d.new_zeros((4, n, nb * b))
+    padded[3] = 1.0  # identity increments after the end
+    padded[..., :p] = d
+    # Step-major layout (4, b, N, nb): the operands of every sequential step are contiguous.
+    steps = padded.view(4, n, nb, b).permute(0, 3, 1, 2).contiguous()
+    local = torch.empty_like(steps)
+    local[:, 0] = steps[:, 0]
+    for j in range(1, b):
+        _qmul_cm(local[:, j - 1], steps[:, j], out=local[:, j])
+    pre = _prefix_products_cm(local[:, b - 1].contiguous())  # (4, N, nb) inclusive, per block
+    result = torch.empty_like(local)
+    result[..., 0] = local[..., 0]
+    # Block m >= 1 is multiplied on the left by the inclusive prefix up to block m - 1.
+    _qmul_cm(pre[:, None, :, :-1], local[..., 1:], out=result[..., 1:])
+    return result.permute(0, 2, 3, 1).reshape(4, n, nb * b)[..., :p]
+
+
+def _interval_bounds(pm: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Interval bounds of every frame from ``(N, T-1)`` pairs.
+
+    Returns ``(first, after)``, both ``(N, T)`` int64: the index of the frame's interval start,
+    and of the first frame after its interval (``T`` for the last interval).
+    """
+    n, p = pm.shape
+    t = p + 1
+    starts = torch.cat([pm.new_ones((n, 1)), ~pm], dim=-1)
+    idx = torch.arange(t, device=pm.device).expand(n, t)
+    first = torch.cummax(torch.where(starts, idx, torch.zeros_like(idx)), dim=-1).values
+    ends = torch.cat([~pm, pm.new_ones((n, 1))], dim=-1)  # frame is the last of its interval
+    after = torch.where(ends, idx + 1, torch.full_like(idx, t))
+    nxt = torch.flip(torch.cummin(torch.flip(after, [-1]), dim=-1).values, [-1])
+    return first, nxt
+
+
+def _gather_t(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """``x[c, n, index[n, t]]`` for component-major ``x`` ``(C, N, T')`` and ``index (N, T)``."""
+    return torch.gather(x, -1, index.expand(x.shape[0], *index.shape))
+
+
+class _EuclideanWLS(torch.autograd.Function):
+    """``U* = (W + BᵀVB)⁻¹ (W o + BᵀV d)`` per coordinate, with its adjoint written out.
+
+    Flat inputs: ``w (N, T)`` (> 0; 1 at padding), ``v (N, T-1)`` (``λ v_i``, 0 off pairs),
+    ``inv_s2 (K,)`` (``1 / s_k²``), ``obs (N, T, K)``, ``incr (N, T-1, K)`` (any values off
+    frames / pairs), masks ``fm (N, T)``, ``pm (N, T-1)`` or ``None`` (nothing to mask).
+    Gradients (``λ = A⁻¹ g`` per coordinate, ``Δ`` the forward difference over pairs):
+    ``∂o = w λ``, ``∂d = V Δλ``, ``∂w = Σ_k λ (o - U)``, ``∂V = Δλ (d - ΔU)``.
+    """
+
+    @staticmethod
+    def forward(
+        ctx: Any,
+        w: torch.Tensor,
+        v: torch.Tensor,
+        inv_s2: torch.Tensor,
+        obs: torch.Tensor,
+        incr: torch.Tensor,
+        fm: torch.Tensor | None,
+        pm: torch.Tensor | None,
+        kernel: str,
+        batch: tuple[int, ...],
+    ) -> torch.Tensor:
+        n, t, k = obs.shape
+        o, d = obs.permute(2, 0, 1), incr.permute(2, 0, 1)  # (K, N, T), (K, N, T-1) views
+        om = torch.empty((k, n, t), dtype=obs.dtype, device=obs.device)
+        dm = torch.empty((k, n, t - 1), dtype=obs.dtype, device=obs.device)
+        zero = obs.new_zeros(())
+        if fm is None:
+            om.copy_(o)
+        else:
+            torch.where(fm, o, zero, out=om)
+        if pm is None:
+            dm.copy_(d)
+        else:
+            torch.where(pm, d, zero, out=dm)
+        vk = v * inv_s2[:, None, None]  # (K, N, T-1): V_ii = λ v_i / s_k²
+        diag = torch.empty((k, n, t), dtype=obs.dtype, device=obs.device)
+        diag.copy_(w.expand(k, n, t))
+        diag[..., 1:] += vk
+        diag[..., :-1] += vk
+        rhs = om * w  # W o + BᵀV d
+        rhs[..., 1:].addcmul_(vk, dm)
+        rhs[..., :-1].addcmul_(vk, dm, value=-1.0)
+        factors = _FACTOR[kernel](diag.view(k * n, t), vk.neg().view(k * n, t - 1), (k, *batch))
+        x = _SOLVE[kernel](factors, rhs.view(k * n, t, 1)).view(k, n, t)
+        ctx.factors, ctx.kernel, ctx.fm, ctx.pm = factors, kernel, fm, pm
+        ctx.save_for_backward(w, v, inv_s2, om, dm, vk, x)
+        return x.permute(1, 2, 0)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        w, v, inv_s2, om, dm, vk, x = ctx.saved_tensors
+        k, n, t = x.shape
+        g = torch.empty_like(x)
+        g.copy_(grad.permute(2, 0, 1))
+        lam = _SOLVE[ctx.kernel](ctx.factors, g.view(k * n, t, 1)).view(k, n, t)
+        need = ctx.needs_input_grad
+        g_w = g_v = g_s = g_o = g_d = None
+        dlam = lam[..., 1:] - lam[..., :-1]
+        if need[3]:
+            o = lam * w
+            if ctx.fm is not None:
+                o.masked_fill_(~ctx.fm, 0.0)
+            g_o = o.permute(1, 2, 0)
+        if need[4]:
+            g_d = (vk * dlam).permute(1, 2, 0)
+        if need[0]:
+            g_w = _dot_cm(lam, om - x)
+        if need[1] or need[2]:
+            r = dm - (x[..., 1:] - x[..., :-1])
+            r.mul_(dlam)  # ∂L/∂V_ii per coordinate
+            if need[1]:
+                g_v = torch.einsum("knt,k->nt", r, inv_s2)
+            if need[2]:
+                g_s = (r * v).sum((1, 2))
+        return g_w, g_v, g_s, g_o, g_d, None, None, None, None
+
+
+class _QuaternionWLS(torch.autograd.Function):
+    """Everything of ``eq:quaternion`` after the weights, with its adjoint written out.
+
+    Normalisation of ``o`` and ``d``, cumulative rotations, change of variables and sign
+    alignment, one shared factorisation with four right-hand sides, ``N(Z* ⊗ C)``.
+
+    Flat inputs: ``wq (N, T)`` (``4 w / s_q²``, 1 at padding), ``vq (N, T-1)`` (``4 λ v /
+    s_Δq²``, 0 off pairs), ``obs (N, T, 4)``, ``incr (N, T-1, 4)``, masks ``fm``, ``pm`` (``None``
+    = all true). The backward of the prefix product uses, for unit ``C``, ``H_t = Ḡ_t ⊗ C_t⁻¹``:
+    the total adjoint of ``C_t`` is ``(Σ_{s>=t in its interval} H_s) ⊗ C_t``, a reverse cumulative
+    sum, so no backward scan is needed.
+    """
+
+    @staticmethod
+    def forward(
+        ctx: Any,
+        wq: torch.Tensor,
+        vq: torch.Tensor,
+        obs: torch.Tensor,
+        incr: torch.Tensor,
+        fm: torch.Tensor | None,
+        pm: torch.Tensor | None,
+        kernel: str,
+        batch: tuple[int, ...],
+    ) -> torch.Tensor:
+        n, t, _ = obs.shape
+        om = torch.empty((4, n, t), dtype=obs.dtype, device=obs.device)
+        om.copy_(obs.permute(2, 0, 1))
+        if fm is not None:
+            om.masked_fill_(~fm, 0.0)
+        no = _dot_cm(om, om).sqrt_()
+        zero = no < 1e-12
+        if bool((zero if fm is None else zero & fm).any()):
+            raise ValueError(
+                "quaternion_wls: an observed quaternion on a real frame has zero norm; mark that "
+                "frame out with frame_mask (or give it weight via a valid observation)"
+            )
+        no.clamp_min_(1e-12)
+        on = om / no
+        dn = torch.empty((4, n, t - 1), dtype=obs.dtype, device=obs.device)
+        dn.copy_(incr.permute(2, 0, 1))
+        if pm is not None:
+            dn[:3].masked_fill_(~pm, 0.0)
+            dn[3].masked_fill_(~pm, 1.0)
+        nd = _norm_cm(dn)
+        dn.div_(nd)
+        c = torch.empty((4, n, t), dtype=obs.dtype, device=obs.device)
+        c[:3, :, 0] = 0.0
+        c[3, :, 0] = 1.0
+        if t > 1:
+            c[..., 1:] = _prefix_products_cm(dn)
+        first = nxt = None
+        if pm is not None:
+            first, nxt = _interval_bounds(pm)
+            # C_t = P_s⁻¹ ⊗ P_t with s the interval start: the product restarts at every gap.
+            c = _qmul_cm(_gather_t(c, first), c, conj_p=True)
+        raw = _qmul_cm(on, c, conj_q=True)  # o ⊗ C⁻¹
+        ref = raw[..., :1] if first is None else _gather_t(raw, first)
+        eps = torch.where(_dot_cm(raw, ref) < 0, -1.0, 1.0).to(obs.dtype)
+        ot = raw.mul_(eps)  # õ = ε (o ⊗ C⁻¹)
+        diag = wq.clone()
+        diag[..., 1:] += vq
+        diag[..., :-1] += vq
+        factors = _FACTOR[kernel](diag, vq.neg(), batch)
+        z = _SOLVE[kernel](factors, (ot * wq).permute(1, 2, 0)).permute(2, 0, 1).contiguous()
+        y = _qmul_cm(z, c)
+        ny = _norm_cm(y)
+        qh = y.div_(ny)
+        if fm is not None:
+            qh.masked_fill_(~fm, 0.0)
+        ctx.factors, ctx.kernel, ctx.fm, ctx.pm, ctx.nxt = factors, kernel, fm, pm, nxt
+        ctx.save_for_backward(wq, on, no, dn, nd, c, eps, ot, z, ny, qh)
+        return qh.permute(1, 2, 0)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        wq, on, no, dn, nd, c, eps, ot, z, ny, qh = ctx.saved_tensors
+        _, n, t = z.shape
+        need = ctx.needs_input_grad
+        gq = torch.empty_like(z)
+        gq.copy_(grad.permute(2, 0, 1))
+        if ctx.fm is not None:
+            gq.masked_fill_(~ctx.fm, 0.0)
+        gy = gq.sub_(qh * _dot_cm(qh, gq)).div_(ny)  # through N(y)
+        gz = _qmul_cm(gy, c, conj_q=True)  # y = Z ⊗ C
+        lam = _SOLVE[ctx.kernel](ctx.factors, gz.permute(1, 2, 0)).permute(2, 0, 1)
+        g_wq = _dot_cm(lam, ot - z) if need[0] else None
+        g_vq = None
+        if need[1]:
+            g_vq = _dot_cm(lam[..., 1:] - lam[..., :-1], z[..., 1:] - z[..., :-1]).neg_()
+        g_obs = g_incr = None
+        if need[2] or need[3]:
+            g_raw = lam.mul(wq).mul_(eps)  # ∂õ = W λ, then through ε
+            if need[2]:
+                g_on = _qmul_cm(g_raw, c)  # raw = o ⊗ C⁻¹
+                g_on.sub_(on * _dot_cm(on, g_on)).div_(no)
+                if ctx.fm is not None:
+                    g_on.masked_fill_(~ctx.fm, 0.0)
+                g_obs = g_on.permute(1, 2, 0)
+            if need[3] and t > 1:
+                # H_t = Ḡ_t ⊗ C_t⁻¹ with Ḡ = Z* ⊗ ∂y + ∂raw* ⊗ o: Ḡ ⊗ C⁻¹ = Z* ⊗ ∂Z + ∂raw* ⊗ raw.
+                h = _qmul_cm(z, gz, conj_p=True)
+                h.add_(_qmul_cm(g_raw, ot * eps, conj_p=True))  # ε õ = raw
+                rev = h.cumsum(-1).neg_().add_(h).add_(h.sum(-1, keepdim=True))  # Σ_{s>=t}
+                if ctx.nxt is not None:  # restart the sums at every gap
+                    rev_ext = torch.cat([rev, rev.new_zeros((4, n, 1))], dim=-1)
+                    rev = rev - _gather_t(rev_ext, ctx.nxt)
+                g_next = _qmul_cm(rev[..., 1:], c[..., 1:])  # total adjoint of C_{t+1}
+                g_d = _qmul_cm(c[..., :-1], g_next, conj_p=True)  # C_{t+1} = C_t ⊗ d_t
+                g_d.sub_(dn * _dot_cm(dn, g_d)).div_(nd)
+                if ctx.pm is not None:
+                    g_d.masked_fill_(~ctx.pm, 0.0)
+                g_incr = g_d.permute(1, 2, 0)
+            elif need[3]:
+                g_incr = torch.zeros((n, 0, 4), dtype=z.dtype, device=z.device)
+        return g_wq, g_vq, g_obs, g_incr, None, None, None, None
+
+
 def euclidean_wls(
     obs: torch.Tensor,
     incr: torch.Tensor,
@@ -658,27 +982,38 @@ def euclidean_wls(
     """
     _check_shapes("euclidean_wls", obs, incr, w, v, 0)
     t, k = obs.shape[-2], obs.shape[-1]
-    batch_t = (*obs.shape[:-2], t)
+    batch = tuple(obs.shape[:-2])
+    batch_t = (*batch, t)
+    if obs.dtype not in _DTYPES:
+        raise ValueError(f"euclidean_wls: dtype {obs.dtype} is not supported; use float32/64")
     pm, fm = _masks(batch_t, obs.device, pair_mask, frame_mask)
-    # Padding and gap pairs are replaced (not multiplied) first, so that any value there, even
-    # NaN, reaches neither the solution nor the gradients.
+    # Padding and gap pairs are replaced (not multiplied), so that any value there, even NaN,
+    # reaches neither the solution nor the gradients (obs / incr are masked inside the solve).
     w = _fill(w.to(obs.dtype).broadcast_to(batch_t), fm, 1.0)
-    v = _fill(v.to(obs.dtype).broadcast_to((*batch_t[:-1], max(t - 1, 0))), pm, 0.0)
-    obs = _fill(obs, fm[..., None], 0.0)
-    incr = _fill(incr.to(obs.dtype).broadcast_to((*pm.shape, k)), pm[..., None], 0.0)
+    v = _fill(v.to(obs.dtype).broadcast_to((*batch, max(t - 1, 0))), pm, 0.0)
     if normalize:
         w, v = normalize_weights(w, v, frame_mask=fm, bounds=bounds)
     lam_t = _as_batch_scalar(lam, obs, "lam")  # (..., 1)
     s = _incr_scale(incr_scale, obs, k)
-    zero_v = torch.zeros_like(v)
-    v_eff = torch.where(pm, lam_t * v, zero_v)  # (..., T-1)
-    vk = v_eff[..., None, :] / (s * s)[:, None]  # (..., K, T-1): V_ii = λ v_i / s_k²
-    o = obs.movedim(-1, -2)  # (..., K, T)
-    d = incr.movedim(-1, -2)
-    wk = w[..., None, :].expand((*vk.shape[:-1], t))
-    diag, off, rhs = tridiagonal_system(wk, vk, o, d)
-    u = solve_tridiagonal(diag, off, rhs, kernel=kernel)  # (..., K, T)
-    return u.movedim(-2, -1)
+    v_eff = torch.where(pm, lam_t * v, torch.zeros_like(v))  # (..., T-1)
+    n = math.prod(batch)
+    if n == 0 or t == 0 or k == 0:
+        return torch.zeros((*batch, t, k), dtype=obs.dtype, device=obs.device)
+    masked = pair_mask is not None or frame_mask is not None
+    fm_f = fm.reshape(n, t) if frame_mask is not None else None
+    pm_f = pm.reshape(n, t - 1) if masked else None
+    u: torch.Tensor = _EuclideanWLS.apply(  # type: ignore[no-untyped-call]
+        w.reshape(n, t),
+        v_eff.reshape(n, t - 1),
+        1.0 / (s * s),
+        obs.reshape(n, t, k),
+        incr.to(obs.dtype).broadcast_to((*batch, t - 1, k)).reshape(n, t - 1, k),
+        fm_f,
+        pm_f,
+        select_kernel(obs.device, kernel),
+        batch,
+    )
+    return u.reshape(*batch, t, k)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -809,34 +1144,33 @@ def quaternion_wls(
             raise ValueError(f"{name}={val} must be > 0")
     t = obs_q_xyzw.shape[-2]
     dtype, device = obs_q_xyzw.dtype, obs_q_xyzw.device
-    batch_t = (*obs_q_xyzw.shape[:-2], t)
+    if dtype not in _DTYPES:
+        raise ValueError(f"quaternion_wls: dtype {dtype} is not supported; use float32/64")
+    batch = tuple(obs_q_xyzw.shape[:-2])
+    batch_t = (*batch, t)
     pm, fm = _masks(batch_t, device, pair_mask, frame_mask)
     w = _fill(w.to(dtype).broadcast_to(batch_t), fm, 1.0)
-    v = _fill(v.to(dtype).broadcast_to((*batch_t[:-1], max(t - 1, 0))), pm, 0.0)
-    incr = incr_q_xyzw.to(dtype).broadcast_to((*batch_t[:-1], max(t - 1, 0), 4))
-    ident = torch.zeros_like(incr)
-    ident[..., 3] = 1.0
-    incr = torch.where(pm[..., None], incr, ident)  # padded / gap increments are never used
-    obs = _fill(obs_q_xyzw, fm[..., None], 0.0)
-    # Only the direction of an observation is meaningful (the paper's o_t^q is N(.)-normalised):
-    # a non-unit o_t would otherwise pull with weight |o_t|. Normalise, and reject zero ones.
-    norm = torch.linalg.vector_norm(obs.detach(), dim=-1)
-    if bool(((norm < 1e-12) & fm).any()):
-        raise ValueError(
-            "quaternion_wls: an observed quaternion on a real frame has zero norm; mark that "
-            "frame out with frame_mask (or give it weight via a valid observation)"
-        )
-    obs = quat.normalize(obs)
+    v = _fill(v.to(dtype).broadcast_to((*batch, max(t - 1, 0))), pm, 0.0)
     if normalize:
         w, v = normalize_weights(w, v, frame_mask=fm, bounds=bounds)
     lam_t = _as_batch_scalar(lam, obs_q_xyzw, "lam")
-    sq = _as_tensor(s_q, obs)
-    sdq = _as_tensor(s_dq, obs)
-    c = cumulative_rotations(incr, pm)
-    o_tilde, _ = transform_observations(obs, c, pm)
+    sq = _as_tensor(s_q, obs_q_xyzw)
+    sdq = _as_tensor(s_dq, obs_q_xyzw)
     w_q = torch.where(fm, 4.0 * w / (sq * sq), torch.ones_like(w))  # W_tt = 4 w_t / s_q²
     v_q = torch.where(pm, 4.0 * lam_t * v / (sdq * sdq), torch.zeros_like(v))  # V_ii
-    diag, off, rhs = tridiagonal_system(w_q, v_q, o_tilde, None)
-    z = solve_tridiagonal(diag, off, rhs, kernel=kernel)  # (..., T, 4), four rhs
-    q_hat = quat.normalize(quat.multiply(z, c))
-    return torch.where(fm[..., None], q_hat, torch.zeros_like(q_hat))
+    n = math.prod(batch)
+    if n == 0 or t == 0:
+        return torch.zeros((*batch, t, 4), dtype=dtype, device=device)
+    fm_f = None if bool(fm.all()) else fm.reshape(n, t)
+    pm_f = None if bool(pm.all()) else pm.reshape(n, t - 1)
+    q_hat: torch.Tensor = _QuaternionWLS.apply(  # type: ignore[no-untyped-call]
+        w_q.reshape(n, t),
+        v_q.reshape(n, t - 1),
+        obs_q_xyzw.reshape(n, t, 4),
+        incr_q_xyzw.to(dtype).broadcast_to((*batch, t - 1, 4)).reshape(n, t - 1, 4),
+        fm_f,
+        pm_f,
+        select_kernel(device, kernel),
+        batch,
+    )
+    return q_hat.reshape(*batch, t, 4)

@@ -687,3 +687,109 @@ def test_quaternion_observations_are_normalised_only_their_direction_counts() ->
         frame_mask=torch.tensor(np.arange(8) != 3),
     )
     assert torch.all(out[3] == 0)
+
+
+# ------------------------------------------------------- fused paths vs composite references
+def composite_euclidean(obs, incr, w, v, lam, s, pm, fm):
+    """eq:normal assembled with tridiagonal_system and solved by solve_tridiagonal (autograd)."""
+    w_n, v_n = normalize_weights(
+        torch.where(fm, w, torch.ones_like(w)),
+        torch.where(pm, v, torch.zeros_like(v)),
+        frame_mask=fm,
+    )
+    pm2 = pm & fm[..., :-1] & fm[..., 1:]
+    vk = torch.where(pm2, lam * v_n, torch.zeros_like(v_n))[..., None, :] / (s * s)[:, None]
+    o = torch.where(fm[..., None], obs, torch.zeros_like(obs)).movedim(-1, -2)
+    d = torch.where(pm2[..., None], incr, torch.zeros_like(incr)).movedim(-1, -2)
+    wk = w_n[..., None, :].expand((*vk.shape[:-1], obs.shape[-2]))
+    diag, off, rhs = tridiagonal_system(wk, vk, o, d)
+    return solve_tridiagonal(diag, off, rhs).movedim(-2, -1)
+
+
+def composite_quaternion(obs, incr, w, v, lam, s_q, s_dq, pm):
+    """eq:quaternion from the public building blocks, differentiated by autograd."""
+    w_n, v_n = normalize_weights(w, torch.where(pm, v, torch.zeros_like(v)))
+    ident = torch.zeros_like(incr)
+    ident[..., 3] = 1.0
+    c = cumulative_rotations(torch.where(pm[..., None], incr, ident), pm)
+    o_tilde, _ = transform_observations(obs / obs.norm(dim=-1, keepdim=True), c, pm)
+    vq = torch.where(pm, 4 * lam * v_n / s_dq**2, torch.zeros_like(v_n))
+    diag, off, rhs = tridiagonal_system(4 * w_n / s_q**2, vq, o_tilde, None)
+    z = solve_tridiagonal(diag, off, rhs)
+    y = quat_mul_torch(z, c)
+    return y / y.norm(dim=-1, keepdim=True)
+
+
+def quat_mul_torch(p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+    from openh_kin import quaternion as quat
+
+    return quat.multiply(p, q)
+
+
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_fused_euclidean_matches_composite_values_and_gradients(kernel: str) -> None:
+    gen = torch.Generator().manual_seed(50)
+    obs, incr, w, v, pm = euclid_case(gen, batch=(3, 2), t=40, k=3)
+    fm = torch.ones((3, 2, 40), dtype=torch.bool)
+    fm[1, :, 29:] = False
+    s = torch.tensor([0.5, 1.0, 2.0], dtype=F64, requires_grad=True)
+    lam = torch.tensor(0.7, dtype=F64, requires_grad=True)
+    leaves = [x.clone().requires_grad_() for x in (obs, incr, w, v)]
+    g = torch.randn((3, 2, 40, 3), generator=gen, dtype=F64)
+    out = euclidean_wls(
+        *leaves,
+        lam=lam,
+        incr_scale=s,
+        pair_mask=pm,
+        frame_mask=fm,
+        kernel=kernel,  # type: ignore[arg-type]
+    )
+    ref = composite_euclidean(*leaves, lam, s, pm, fm)
+    torch.testing.assert_close(out[fm], ref[fm], rtol=1e-10, atol=1e-10)
+    ga = torch.autograd.grad(out, [*leaves, lam, s], grad_outputs=g * fm[..., None])
+    gb = torch.autograd.grad(ref, [*leaves, lam, s], grad_outputs=g * fm[..., None])
+    for a, b in zip(ga, gb, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-10)
+
+
+def test_prefix_products_match_sequential_loop() -> None:
+    from openh_kin.reconstruct import _prefix_products_cm
+
+    rng = np.random.default_rng(51)
+    for p in (1, 2, 15, 16, 17, 70, 300):
+        d = Rotation.from_rotvec(0.3 * rng.normal(size=(2, p, 3))).as_quat()  # (2, p, 4)
+        want = np.zeros_like(d)
+        for n in range(2):
+            acc = np.array([0.0, 0.0, 0.0, 1.0])
+            for j in range(p):
+                acc = quat_mul_plain(acc, d[n, j])
+                want[n, j] = acc
+        got = _prefix_products_cm(torch.tensor(d).permute(2, 0, 1).contiguous())
+        np.testing.assert_allclose(got.permute(1, 2, 0).numpy(), want, atol=1e-12)
+
+
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_fused_quaternion_matches_composite_values_and_gradients(kernel: str) -> None:
+    cases = [quat_case(60 + i, t=70) for i in range(3)]
+    obs, incr, w, v, pm = (torch.tensor(np.stack([c[j] for c in cases])) for j in range(1, 6))
+    pm[1, [20, 21, 50]] = False  # gaps, one of them a single-frame interval
+    leaves = [x.clone().requires_grad_() for x in (obs, incr, w, v)]
+    lam = torch.tensor(0.9, dtype=F64, requires_grad=True)
+    out = quaternion_wls(*leaves, lam=lam, s_q=0.4, s_dq=0.1, pair_mask=pm, kernel=kernel)  # type: ignore[arg-type]
+    ref = composite_quaternion(*leaves, lam, 0.4, 0.1, pm)
+    torch.testing.assert_close(out, ref, rtol=1e-10, atol=1e-10)
+    g = torch.randn(out.shape, generator=torch.Generator().manual_seed(61), dtype=F64)
+    ga = torch.autograd.grad(out, [*leaves, lam], grad_outputs=g)
+    gb = torch.autograd.grad(ref, [*leaves, lam], grad_outputs=g)
+    for a, b in zip(ga, gb, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-8, atol=1e-9)
+
+
+def test_fused_paths_refuse_double_backward() -> None:
+    gen = torch.Generator().manual_seed(62)
+    obs, incr, w, v, pm = euclid_case(gen, batch=(1,), t=6, k=1)
+    o = obs.clone().requires_grad_()
+    u = euclidean_wls(o, incr, w, v, lam=1.0, incr_scale=1.0, pair_mask=pm)
+    (go,) = torch.autograd.grad(u.pow(2).sum(), o, create_graph=True)
+    with pytest.raises(RuntimeError, match="once_differentiable|double backward|differentiable"):
+        go.sum().backward()

@@ -9,12 +9,18 @@ with a few recording gaps. Side by side in one run, for each T:
   device's default kernel (CPU: one joined LAPACK ``?pttrf/?pttrs`` call), and forward plus
   backward to ``diag``, ``off`` and ``rhs``;
 * the other kernels (``ldl``, ``pcr``) on the same device, forward only;
-* ``euclidean_wls fwd+bwd``: the whole position+jaw reconstruction from predictions;
+* ``euclidean_wls fwd+bwd``: the whole position+jaw reconstruction from predictions (four
+  coordinates with distinct increment scales ``s_k``, so the same 512 systems as above);
+* ``raw solve fwd+bwd (q systems)`` and ``quaternion_wls fwd+bwd``: one shared matrix with four
+  right-hand sides per episode and arm (the orientation systems), raw and through the whole
+  orientation reconstruction;
 * ``dense``: ``torch.linalg.solve`` on the dense matrices (for large T measured on a subset of
   systems and scaled linearly to the full batch, marked ``*``).
 
 With ``--device cuda`` (default when CUDA is available) the kernels run on the GPU and the
-table adds the CPU path's time for comparison. Times are best-of-N wall clock in milliseconds,
+table adds the CPU path's time for comparison. After each T a line gives the ratio of each whole
+WLS forward+backward to the raw ``solve_tridiagonal`` forward+backward on the same systems (the
+target of issue 15: at most 2x). Times are best-of-N wall clock in milliseconds,
 with all methods of one T timed round-robin so that changing machine load affects them alike.
 
 Usage: ``python tools/bench_reconstruct.py [--device cpu|cuda] [--dtype float64|float32]``
@@ -31,7 +37,8 @@ import numpy as np
 import scipy.linalg as sla
 import torch
 
-from openh_kin.reconstruct import Kernel, euclidean_wls, solve_tridiagonal
+from openh_kin import quaternion as quat
+from openh_kin.reconstruct import Kernel, euclidean_wls, quaternion_wls, solve_tridiagonal
 
 ARMS, COORDS = 2, 4
 
@@ -128,12 +135,37 @@ def bench_size(
         methods.append(("CPU path fwd+bwd", cpu_fb))
     obs, incr, w, v, pm = wls_inputs(b, t, dtype, dev)
     leaves = [x.clone().requires_grad_() for x in (obs, incr, w, v)]
+    scale = torch.tensor([0.5, 1.0, 2.0, 1.5], dtype=dtype, device=dev)
+    gu = torch.randn_like(obs)
 
     def wls_fb() -> None:
-        u = euclidean_wls(*leaves, lam=1.0, incr_scale=1.0, pair_mask=pm)
-        torch.autograd.grad(u.sum(), leaves)
+        u = euclidean_wls(*leaves, lam=1.0, incr_scale=scale, pair_mask=pm)
+        torch.autograd.grad(u, leaves, grad_outputs=gu)
 
     methods.append(("euclidean_wls fwd+bwd", wls_fb))
+    # Orientation: B x ARMS systems, one matrix and four right-hand sides each.
+    ident = torch.zeros(4, dtype=dtype, device=dev)
+    ident[3] = 1.0
+    q_leaves = [
+        x.clone().requires_grad_()
+        for x in (quat.normalize(obs), quat.normalize(ident + 0.05 * incr), w, v)
+    ]
+    nq = b * ARMS
+    dq, eq = d[::COORDS][:nq].clone(), e[::COORDS][:nq].clone()
+    rq = torch.randn((nq, t, 4), dtype=dtype, device=dev)
+    dq, eq, rq = (x.requires_grad_() for x in (dq, eq, rq))
+    gq = torch.randn_like(rq)
+
+    def raw_q_fb() -> None:
+        x = solve_tridiagonal(dq, eq, rq)
+        torch.autograd.grad(x, (dq, eq, rq), grad_outputs=gq)
+
+    def q_fb() -> None:
+        u = quaternion_wls(*q_leaves, lam=1.0, s_q=0.3, s_dq=0.05, pair_mask=pm)
+        torch.autograd.grad(u, q_leaves, grad_outputs=gq.view(b, ARMS, t, 4))
+
+    methods.append(("raw solve fwd+bwd (q sys)", raw_q_fb))
+    methods.append(("quaternion_wls fwd+bwd", q_fb))
     rows = timeit_interleaved(methods, repeats, sync)
     itemsize = torch.finfo(dtype).bits // 8
     m = int(min(n, max(1, dense_max // (t * t * itemsize))))
@@ -174,6 +206,13 @@ def main() -> None:
         base, rows = bench_size(t, b, dtype, dev, args.repeats, args.dense_max_bytes)
         for name, ms in rows:
             print(f"{t:>5} {name:<26} {ms:>10.2f} {ms / base:>8.2f} {ms * 1e6 / (n * t):>9.1f}")
+        ms_of = dict(rows)
+        eu = ms_of["euclidean_wls fwd+bwd"] / ms_of["ours fwd+bwd"]
+        qu = ms_of["quaternion_wls fwd+bwd"] / ms_of["raw solve fwd+bwd (q sys)"]
+        print(
+            f"{t:>5} whole WLS / raw solve fwd+bwd, same systems: euclidean {eu:.2f}x, "
+            f"quaternion {qu:.2f}x (target <= 2)"
+        )
         print()
     print("* measured on a subset of systems and scaled linearly to the full batch")
     print("ns/frame: time per frame of one system (constant across T = linear in T)")
