@@ -367,7 +367,7 @@ def test_revision_is_pinned_by_the_manifest(fake, tmp_path):
 
 
 def test_not_enough_disk_space_stops_before_fetching(fake, tmp_path, monkeypatch):
-    monkeypatch.setattr(hub, "_free_bytes", lambda root: 100)
+    monkeypatch.setattr(hub.fetch, "_free_bytes", lambda root: 100)
     with pytest.raises(OutputError, match="bytes free"):
         hub.download(tmp_path / "s", "cao", progress=False)
     assert fake.body_gets() == []
