@@ -15,7 +15,15 @@ from openh_kin.cli._common import Formatter, run_main
 
 __all__ = ["build_parser", "main"]
 
-SUBCOMMANDS: tuple[str, ...] = ("inspect", "synth", "evaluate", "download", "convert", "landmarks")
+SUBCOMMANDS: tuple[str, ...] = (
+    "inspect",
+    "synth",
+    "evaluate",
+    "download",
+    "convert",
+    "landmarks",
+    "features",
+)
 """Modules ``openh_kin.cli.<name>`` that register a subcommand, in ``--help`` order."""
 
 EPILOG = """\
