@@ -1,0 +1,10 @@
+"""Reference models that consume Open-H kinematics (torch).
+
+* :mod:`openh_kin.models.mstcn`: the paper's MS-TCN motion segmenter (model, loss, training,
+  save and load).
+
+Submodules are imported on their own (``from openh_kin.models.mstcn import train_segmenter``);
+importing this package imports none of them, so it stays cheap.
+"""
+
+from __future__ import annotations
