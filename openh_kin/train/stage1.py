@@ -1,0 +1,555 @@
+"""Stage 1: train the visual feature network on recorded states, then write the visual store.
+
+The paper's protocol (Method, "Global and local appearance features"; Data, "Training and
+evaluation splits"): the network (:class:`~openh_kin.models.visual.VisualFeatureNet`) is fitted
+frame by frame on the fold's training groups, the training duration (epochs) is selected on its
+validation groups, and the network is refitted from the same seed on training + validation for
+the selected duration. Then it is frozen and its per-frame outputs (``x^app``, ``q^v``, ``a^v``
+and the centred position estimate) are written for every episode of the cohort to a
+:class:`~openh_kin.io.array_stores.VisualStore` (schema ``openh_kin.stores.visual`` v1).
+
+Targets come from :class:`~openh_kin.dataset.OpenHKinematics` (released pairing or given
+offsets): ``position_norm`` (positions centred within each episode and divided by the training
+standard deviation), ``quat_xyzw`` and ``jaw_norm``, on frames whose state is valid. The loss per
+arm and frame is ``||p - p_hat||^2 + min(||q - q_hat||^2, ||q + q_hat||^2) +
+huber(a - a_hat)`` (normalised squared position, sign-invariant quaternion, jaw Huber, the
+paper's "Training objectives"), averaged over valid arm-frames.
+
+Deterministic on CPU for a seed: the initial weights, the frame order of every epoch and the
+refit all come from ``seed``.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from openh_kin.errors import ArgumentError, FormatError
+from openh_kin.io.array_stores import FeatureStore, VisualStoreWriter, keys_digest
+from openh_kin.models.visual import VisualConfig, VisualFeatureNet
+
+__all__ = [
+    "CHECKPOINT_SCHEMA",
+    "FrameSet",
+    "Stage1Config",
+    "Stage1Result",
+    "fit_visual",
+    "frame_set",
+    "load_checkpoint",
+    "predict_episode",
+    "stage1_loss",
+    "train_stage1",
+    "write_visual_store",
+]
+
+CHECKPOINT_SCHEMA = "openh_kin.checkpoints.visual"
+CHECKPOINT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class Stage1Config:
+    """Optimisation settings of stage 1.
+
+    Attributes:
+        max_epochs: Epochs tried on the training groups (the duration is selected among
+            ``1..max_epochs`` by validation loss).
+        batch_size: Frames per step.
+        lr: AdamW learning rate.
+        weight_decay: AdamW weight decay.
+        jaw_delta: Huber threshold of the jaw loss (standardised units).
+        seed: Seed of the weights and the frame order.
+        network: Sizes of the network.
+    """
+
+    max_epochs: int = 30
+    batch_size: int = 128
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    jaw_delta: float = 1.0
+    seed: int = 0
+    network: VisualConfig = field(default_factory=VisualConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain values (checkpoints)."""
+        d = asdict(self)
+        d["network"] = self.network.to_dict()
+        return d
+
+
+@dataclass
+class FrameSet:
+    """Training frames of several episodes, concatenated (``N`` frames).
+
+    Attributes:
+        features: ``(N, h, w, 128)`` float16 grid.
+        landmarks: ``(N, 2, 6, 2)`` float32 (NaN where unavailable).
+        available: ``(N, 2, 6)`` bool.
+        position: ``(N, 2, 3)`` float32 centred, standardised positions.
+        quat: ``(N, 2, 4)`` float32 recorded quaternions.
+        jaw: ``(N, 2)`` float32 standardised jaw.
+        valid: ``(N, 2)`` bool recorded state valid.
+    """
+
+    features: torch.Tensor
+    landmarks: torch.Tensor
+    available: torch.Tensor
+    position: torch.Tensor
+    quat: torch.Tensor
+    jaw: torch.Tensor
+    valid: torch.Tensor
+
+    def __len__(self) -> int:
+        return int(self.features.shape[0])
+
+
+def frame_set(ds: Any, features: FeatureStore, *, progress: bool = False) -> FrameSet:
+    """The frames of every sample of ``ds`` (an ``OpenHKinematics`` with the landmark store).
+
+    Raises:
+        FormatError: an episode the feature store lacks, or one of another length.
+        ArgumentError: ``ds`` has no landmark store or no statistics.
+    """
+    from tqdm import tqdm
+
+    if ds.stats is None:
+        raise ArgumentError("stage 1 needs normalised targets: build the dataset with normalize")
+    parts: dict[str, list[NDArray[Any]]] = {
+        k: [] for k in ("features", "landmarks", "available", "position", "quat", "jaw", "valid")
+    }
+    for i in tqdm(range(len(ds)), desc="frames", disable=None if progress else True):
+        s = ds[i]
+        if "landmarks" not in s:
+            raise ArgumentError("stage 1 needs the landmark store in the dataset's stores")
+        key = s["key"]
+        if key not in features:
+            raise FormatError(
+                f"{features.path}: no features for episode {key}; run `openh-kin features` on "
+                "the whole cohort"
+            )
+        rows = s["video_frame"].numpy()
+        f = features.episode(key)["features"]
+        if rows.size and rows.max() >= f.shape[0]:
+            raise FormatError(
+                f"{features.path}: episode {key} has {f.shape[0]} frames, the leaf more; the "
+                "store was made from another copy of the leaf (rebuild it with --force)"
+            )
+        parts["features"].append(f[rows])
+        parts["landmarks"].append(np.moveaxis(s["landmarks"].numpy(), 0, 1))
+        parts["available"].append(np.moveaxis(s["landmarks_available"].numpy(), 0, 1))
+        parts["position"].append(np.moveaxis(s["position_norm"].numpy(), 0, 1))
+        parts["quat"].append(np.moveaxis(s["quat_xyzw"].numpy(), 0, 1))
+        parts["jaw"].append(np.moveaxis(s["jaw_norm"].numpy(), 0, 1))
+        parts["valid"].append(np.moveaxis(s["state_valid"].numpy(), 0, 1))
+    cat = {k: np.concatenate(v) for k, v in parts.items()}
+    valid = cat["valid"] & np.isfinite(cat["position"]).all(-1) & np.isfinite(cat["quat"]).all(-1)
+    valid &= np.isfinite(cat["jaw"])
+    return FrameSet(
+        features=torch.from_numpy(cat["features"]),
+        landmarks=torch.from_numpy(cat["landmarks"].astype(np.float32)),
+        available=torch.from_numpy(cat["available"]),
+        position=torch.from_numpy(np.nan_to_num(cat["position"]).astype(np.float32)),
+        quat=torch.from_numpy(np.nan_to_num(cat["quat"]).astype(np.float32)),
+        jaw=torch.from_numpy(np.nan_to_num(cat["jaw"]).astype(np.float32)),
+        valid=torch.from_numpy(valid),
+    )
+
+
+def stage1_loss(
+    out: Any,
+    position: torch.Tensor,
+    quat: torch.Tensor,
+    jaw: torch.Tensor,
+    valid: torch.Tensor,
+    jaw_delta: float = 1.0,
+) -> torch.Tensor:
+    """Mean over valid arm-frames of position MSE + sign-invariant quaternion + jaw Huber.
+
+    ``out`` is a :class:`~openh_kin.models.visual.VisualOutput`; targets ``(*B, 2, ...)``.
+    """
+    lp = (out.position - position).square().sum(-1)
+    lq = torch.minimum(
+        (out.quat_xyzw - quat).square().sum(-1), (out.quat_xyzw + quat).square().sum(-1)
+    )
+    lj = torch.nn.functional.huber_loss(out.jaw, jaw, reduction="none", delta=jaw_delta)
+    w = valid.to(lp.dtype)
+    loss: torch.Tensor = ((lp + lq + lj) * w).sum() / w.sum().clamp_min(1.0)
+    return loss
+
+
+def _batches(n: int, size: int, gen: torch.Generator | None) -> list[torch.Tensor]:
+    order = torch.randperm(n, generator=gen) if gen is not None else torch.arange(n)
+    return list(torch.split(order, size))
+
+
+def _run(net: VisualFeatureNet, fs: FrameSet, idx: torch.Tensor, device: str) -> Any:
+    return net(
+        fs.features[idx].to(device, torch.float32),
+        fs.landmarks[idx].to(device),
+        fs.available[idx].to(device),
+    )
+
+
+def evaluate_loss(
+    net: VisualFeatureNet, fs: FrameSet, cfg: Stage1Config, device: str = "cpu"
+) -> float:
+    """Mean loss of ``net`` over the valid arm-frames of ``fs``."""
+    net.eval()
+    total, weight = 0.0, 0.0
+    with torch.no_grad():
+        for idx in _batches(len(fs), 512, None):
+            out = _run(net, fs, idx, device)
+            v = fs.valid[idx].to(device)
+            loss = stage1_loss(
+                out,
+                fs.position[idx].to(device),
+                fs.quat[idx].to(device),
+                fs.jaw[idx].to(device),
+                v,
+                cfg.jaw_delta,
+            )
+            w = float(v.sum())
+            total += float(loss.detach()) * w
+            weight += w
+    return total / max(weight, 1.0)
+
+
+def fit_visual(
+    train: FrameSet,
+    cfg: Stage1Config,
+    *,
+    epochs: int | None = None,
+    val: FrameSet | None = None,
+    device: str = "cpu",
+    progress: bool = False,
+) -> tuple[VisualFeatureNet, list[float], list[float]]:
+    """Fit a fresh network (seeded by ``cfg.seed``) for ``epochs`` (default ``max_epochs``).
+
+    Returns:
+        ``(network, training loss per epoch, validation loss per epoch or [])``.
+    """
+    from tqdm import tqdm
+
+    n_epochs = int(cfg.max_epochs if epochs is None else epochs)
+    if n_epochs < 1:
+        raise ArgumentError(f"epochs={n_epochs} must be >= 1")
+    if len(train) == 0 or not bool(train.valid.any()):
+        raise ArgumentError("stage 1 has no valid training frames")
+    torch.manual_seed(cfg.seed)
+    net = VisualFeatureNet(cfg.network).to(device)
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    train_curve: list[float] = []
+    val_curve: list[float] = []
+    for _ in tqdm(
+        range(n_epochs), desc="stage 1", unit="epoch", disable=None if progress else True
+    ):
+        net.train()
+        total, weight = 0.0, 0.0
+        for idx in _batches(len(train), cfg.batch_size, gen):
+            v = train.valid[idx].to(device)
+            if not bool(v.any()):
+                continue
+            out = _run(net, train, idx, device)
+            loss = stage1_loss(
+                out,
+                train.position[idx].to(device),
+                train.quat[idx].to(device),
+                train.jaw[idx].to(device),
+                v,
+                cfg.jaw_delta,
+            )
+            opt.zero_grad()
+            loss.backward()  # type: ignore[no-untyped-call]
+            opt.step()
+            w = float(v.sum())
+            total += float(loss.detach()) * w
+            weight += w
+        train_curve.append(total / max(weight, 1.0))
+        if val is not None:
+            val_curve.append(evaluate_loss(net, val, cfg, device))
+    net.eval()
+    return net, train_curve, val_curve
+
+
+def predict_episode(
+    net: VisualFeatureNet,
+    features: NDArray[Any],
+    landmarks: NDArray[Any],
+    available: NDArray[Any],
+    stats: Any,
+    *,
+    device: str = "cpu",
+    batch_size: int = 512,
+) -> dict[str, NDArray[np.float32]]:
+    """The visual store arrays of one episode (every video frame).
+
+    Args:
+        features: ``(T, h, w, 128)`` feature store grid.
+        landmarks: ``(T, 2, 6, 2)`` landmark store coordinates (NaN where unavailable).
+        available: ``(T, 2, 6)``.
+        net: The trained network.
+        stats: The :class:`~openh_kin.dataset.NormStats` the network was trained with.
+        device: Torch device of ``net``.
+        batch_size: Frames per forward pass.
+
+    Returns:
+        ``x_app (T, 2, 128)``, ``quat_xyzw (T, 2, 4)``, ``jaw_rad (T, 2)`` and
+        ``position_centered_m (T, 2, 3)``, float32.
+    """
+    net.eval()
+    outs: dict[str, list[NDArray[Any]]] = {"x_app": [], "quat_xyzw": [], "jaw": [], "pos": []}
+    t = int(features.shape[0])
+    with torch.no_grad():
+        for s in range(0, t, batch_size):
+            o = net(
+                torch.from_numpy(np.asarray(features[s : s + batch_size])).to(
+                    device, torch.float32
+                ),
+                torch.from_numpy(np.asarray(landmarks[s : s + batch_size], np.float32)).to(device),
+                torch.from_numpy(np.asarray(available[s : s + batch_size], bool)).to(device),
+            )
+            outs["x_app"].append(o.x_app.cpu().numpy())
+            outs["quat_xyzw"].append(o.quat_xyzw.cpu().numpy())
+            outs["jaw"].append(o.jaw.cpu().numpy())
+            outs["pos"].append(o.position.cpu().numpy())
+    cat = {k: np.concatenate(v) if v else np.zeros((0,)) for k, v in outs.items()}
+    std = np.asarray(stats.position_std_m, np.float64)
+    return {
+        "x_app": cat["x_app"].astype(np.float32).reshape(t, 2, -1),
+        "quat_xyzw": cat["quat_xyzw"].astype(np.float32).reshape(t, 2, 4),
+        "jaw_rad": np.asarray(stats.denormalize_jaw(cat["jaw"].reshape(t, 2)), np.float32),
+        "position_centered_m": (cat["pos"].reshape(t, 2, 3) * std).astype(np.float32),
+    }
+
+
+@dataclass
+class Stage1Result:
+    """What :func:`train_stage1` did.
+
+    Attributes:
+        checkpoint: The checkpoint file.
+        store: The visual store.
+        selected_epochs: Duration chosen on validation.
+        train_curve: Training loss per epoch of the selection run.
+        val_curve: Validation loss per epoch of the selection run.
+        refit_curve: Training loss per epoch of the train+val refit.
+        network: The refitted, frozen network.
+        stats: Statistics of the refit (train+val).
+    """
+
+    checkpoint: Path
+    store: Path
+    selected_epochs: int
+    train_curve: list[float]
+    val_curve: list[float]
+    refit_curve: list[float]
+    network: VisualFeatureNet
+    stats: Any
+
+
+def _save_checkpoint(path: Path, payload: Mapping[str, Any], force: bool) -> None:
+    from openh_kin.files import atomic_path
+
+    with atomic_path(path, force=force) as tmp:
+        torch.save(dict(payload), tmp)
+
+
+def load_checkpoint(
+    path: str | os.PathLike[str], device: str = "cpu"
+) -> tuple[VisualFeatureNet, dict[str, Any]]:
+    """``(frozen network, checkpoint dict)`` from a stage-1 checkpoint.
+
+    Raises:
+        FormatError: not a stage-1 checkpoint of this version.
+    """
+    ck = torch.load(Path(path), map_location=device, weights_only=False)
+    if not isinstance(ck, dict) or ck.get("schema") != CHECKPOINT_SCHEMA:
+        raise FormatError(f"{path}: not an {CHECKPOINT_SCHEMA} checkpoint")
+    if int(ck.get("schema_version", -1)) != CHECKPOINT_VERSION:
+        raise FormatError(
+            f"{path}: checkpoint version {ck.get('schema_version')}, this openh-kin reads "
+            f"{CHECKPOINT_VERSION}"
+        )
+    net = VisualFeatureNet(VisualConfig(**ck["config"]["network"])).to(device)
+    net.load_state_dict(ck["state_dict"])
+    for p in net.parameters():
+        p.requires_grad_(False)
+    return net.eval(), ck
+
+
+def write_visual_store(
+    net: VisualFeatureNet,
+    stats: Any,
+    features: FeatureStore,
+    landmarks: Any,
+    out: str | os.PathLike[str],
+    *,
+    parameters: Mapping[str, Any],
+    inputs: Mapping[str, Any],
+    keys: Sequence[str] | None = None,
+    device: str = "cpu",
+    force: bool = False,
+    progress: bool = True,
+) -> Path:
+    """Write x^app, q^v, a^v and the centred position of every episode (all video frames).
+
+    ``landmarks`` is a :class:`~openh_kin.io.stores.LandmarkStore`; ``keys`` default to every
+    episode of the feature store.
+    """
+    from tqdm import tqdm
+
+    ks = list(keys) if keys is not None else features.keys()
+    missing = [k for k in ks if k not in landmarks]
+    if missing:
+        raise FormatError(
+            f"{landmarks.path}: no landmarks for {len(missing)} episodes (e.g. {missing[0]}); "
+            "run `openh-kin landmarks` on the whole cohort"
+        )
+    with VisualStoreWriter(out, parameters=parameters, inputs=inputs, force=force) as w:
+        for k in tqdm(ks, desc="visual store", unit="ep", disable=None if progress else True):
+            f = features.episode(k)["features"]
+            lm = landmarks.episode(k)
+            if lm["landmarks"].shape[0] != f.shape[0]:
+                raise FormatError(
+                    f"episode {k}: {f.shape[0]} feature frames but "
+                    f"{lm['landmarks'].shape[0]} landmark frames; the stores come from "
+                    "different copies of the leaf"
+                )
+            w.add_episode(
+                k, predict_episode(net, f, lm["landmarks"], lm["available"], stats, device=device)
+            )
+    return Path(out)
+
+
+def train_stage1(
+    root: str | os.PathLike[str],
+    cohort: str,
+    fold: int,
+    *,
+    features: str | os.PathLike[str],
+    landmarks: str | os.PathLike[str],
+    out_dir: str | os.PathLike[str],
+    config: Stage1Config | None = None,
+    splits: Any = None,
+    offsets: Any = None,
+    retained: Any = None,
+    device: str = "cpu",
+    force: bool = False,
+    progress: bool = True,
+) -> Stage1Result:
+    """Stage 1 of the paper's protocol for one fold; writes ``visual.pt`` and ``visual.h5``.
+
+    1. Fit on the fold's training groups for ``max_epochs``, recording the validation loss
+       after each epoch; the selected duration is the epoch of least validation loss.
+    2. Refit from the same seed on training + validation (statistics of train + val) for that
+       duration.
+    3. Save the checkpoint (config, fold, cohort, splits checksum, statistics, curves, store
+       provenance) to ``out_dir/visual.pt`` and write ``out_dir/visual.h5`` for every episode
+       of the cohort.
+
+    Raises:
+        ArgumentError, FormatError, SplitError, OutputExistsError: see the messages.
+    """
+    from openh_kin.dataset import OpenHKinematics
+    from openh_kin.files import hash_file
+    from openh_kin.io.stores import LandmarkStore
+
+    cfg = config or Stage1Config()
+    out = Path(out_dir)
+    ck_path, store_path = out / "visual.pt", out / "visual.h5"
+    for p in (ck_path, store_path):
+        if p.exists() and not force:
+            from openh_kin.errors import OutputExistsError
+
+            raise OutputExistsError(f"{p} already exists; pass force=True to overwrite it")
+    fstore = FeatureStore(features)
+    lstore = LandmarkStore(landmarks)
+    common: dict[str, Any] = {
+        "splits": splits,
+        "offsets": offsets,
+        "retained": retained,
+        "stores": [lstore],
+        "stats_cache": False,
+        "progress": progress,
+    }
+    train_ds = OpenHKinematics(root, cohort, fold, "train", **common)
+    val_ds = OpenHKinematics(root, cohort, fold, "val", stats=train_ds.stats, **common)
+    train_fs = frame_set(train_ds, fstore, progress=progress)
+    val_fs = frame_set(val_ds, fstore, progress=progress)
+    _, train_curve, val_curve = fit_visual(
+        train_fs, cfg, val=val_fs, device=device, progress=progress
+    )
+    selected = int(np.argmin(val_curve)) + 1
+    del train_fs, val_fs
+    tv_ds = OpenHKinematics(root, cohort, fold, "trainval", **common)
+    tv_fs = frame_set(tv_ds, fstore, progress=progress)
+    net, refit_curve, _ = fit_visual(tv_fs, cfg, epochs=selected, device=device, progress=progress)
+    del tv_fs
+    for param in net.parameters():
+        param.requires_grad_(False)
+    stats = tv_ds.stats
+    assert stats is not None
+    provenance = {
+        "features": {
+            "path": fstore.path.name,
+            "parameters": fstore.parameters,
+            "size": fstore.path.stat().st_size,
+        },
+        "landmarks": {"path": lstore.path.name, "sha256": hash_file(lstore.path)},
+        "splits_checksum": train_ds.splits_checksum,
+    }
+    payload = {
+        "schema": CHECKPOINT_SCHEMA,
+        "schema_version": CHECKPOINT_VERSION,
+        "config": cfg.to_dict(),
+        "cohort": train_ds.cohort.name,
+        "fold": int(fold),
+        "splits_checksum": train_ds.splits_checksum,
+        "stats": stats.to_dict(),
+        "selected_epochs": selected,
+        "train_curve": train_curve,
+        "val_curve": val_curve,
+        "refit_curve": refit_curve,
+        "train_keys": {"n": len(tv_ds.keys), "sha256": keys_digest(tv_ds.keys)},
+        "inputs": provenance,
+        "state_dict": {k: v.detach().cpu() for k, v in net.state_dict().items()},
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    _save_checkpoint(ck_path, payload, force)
+    from openh_kin.files import hash_file as _hash
+
+    write_visual_store(
+        net,
+        stats,
+        fstore,
+        lstore,
+        store_path,
+        parameters={
+            "cohort": train_ds.cohort.name,
+            "fold": int(fold),
+            "selected_epochs": selected,
+            "config": cfg.to_dict(),
+            "splits_checksum": train_ds.splits_checksum,
+        },
+        inputs={**provenance, "checkpoint_sha256": _hash(ck_path)},
+        device=device,
+        force=force,
+        progress=progress,
+    )
+    return Stage1Result(
+        checkpoint=ck_path,
+        store=store_path,
+        selected_epochs=selected,
+        train_curve=train_curve,
+        val_curve=val_curve,
+        refit_curve=refit_curve,
+        network=net,
+        stats=stats,
+    )
