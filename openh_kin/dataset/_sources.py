@@ -28,15 +28,20 @@ from openh_kin.files import dumps_json, hash_bytes, hash_file
 
 __all__ = [
     "LANDMARKS_SCHEMA_ID",
+    "VISUAL_SCHEMA_ID",
     "LandmarkSource",
     "Pairing",
     "StoreSource",
+    "VisualSource",
     "open_source",
     "sync_module",
 ]
 
 LANDMARKS_SCHEMA_ID = "openh_kin.stores.landmarks"
 """Schema id of the perception module's landmark store (contract, docs/dataset.md)."""
+
+VISUAL_SCHEMA_ID = "openh_kin.stores.visual"
+"""Schema id of the stage-1 visual store (``openh_kin.train.stage1``, docs/features.md)."""
 
 
 def sync_module() -> Any:
@@ -364,6 +369,85 @@ class LandmarkSource(StoreSource):
         )
 
 
+class VisualSource(StoreSource):
+    """A stage-1 visual store (``openh_kin.stores.visual``) through ``openh_kin.io.array_stores``.
+
+    Fields:
+
+    * ``x_app`` ``(2, N, 128)`` float32 appearance descriptor ``x^app``;
+    * ``q_v`` ``(2, N, 4)`` float32 visual orientation estimate ``q^v`` (unit, xyzw);
+    * ``a_v`` ``(2, N)`` float32 visual jaw estimate ``a^v`` (radians).
+
+    Raw features ``(2, N, 128)``: ``x^app`` (names ``app.000`` ... ``app.127``, standardised).
+    ``q^v`` and ``a^v`` are fields only (they initialise the temporal network).
+    """
+
+    kind = "visual"
+    schema_id = VISUAL_SCHEMA_ID
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        super().__init__(path)
+        self.feature_names = tuple(f"app.{i:03d}" for i in range(128))
+        self.feature_standardize = np.ones(128, dtype=bool)
+        store = self.handle()
+        try:
+            self._keys = frozenset(store.keys())
+            self._attrs = dict(store.attrs)
+        finally:
+            self.close()
+        self._digest: str | None = None
+
+    def _open(self) -> Any:
+        from openh_kin.io.array_stores import VisualStore
+
+        return VisualStore(self.path)
+
+    def keys(self) -> frozenset[str]:
+        """Complete episodes of the store."""
+        return self._keys
+
+    def digest(self) -> str:
+        """``sha256:`` of the root provenance, the complete keys and the file size."""
+        if self._digest is None:
+            body = {
+                "schema": self.schema_id,
+                "attrs": {k: _jsonable(v) for k, v in sorted(self._attrs.items())},
+                "keys": sorted(self._keys),
+                "size": self.path.stat().st_size,
+            }
+            self._digest = hash_bytes(json.dumps(body, sort_keys=True, default=str).encode())
+        return self._digest
+
+    def fields(self, key: str, rows: NDArray[np.int64], n_frames: int) -> dict[str, NDArray[Any]]:
+        """Fields at ``rows`` (class docstring); store arrays are ``(T, 2, ...)``."""
+        arr = self.handle().episode(key)
+        t = int(np.asarray(arr["x_app"]).shape[0])
+        if t != n_frames:
+            raise FormatError(
+                f"store {self.path}: episode {key} has {t} frames, the leaf {n_frames}; the "
+                "store was made from another copy of the leaf: rebuild it (stage 1)"
+            )
+
+        def take(name: str) -> NDArray[Any]:
+            a = np.asarray(arr[name])[rows]
+            return np.ascontiguousarray(np.moveaxis(a, 1, 0)).astype(np.float32, copy=False)
+
+        return {"x_app": take("x_app"), "q_v": take("quat_xyzw"), "a_v": take("jaw_rad")}
+
+    def missing_fields(self, n: int) -> dict[str, NDArray[Any]]:
+        """NaN fields of ``n`` frames for an episode the store lacks."""
+        nan = np.float32(np.nan)
+        return {
+            "x_app": np.full((2, n, 128), nan, np.float32),
+            "q_v": np.full((2, n, 4), nan, np.float32),
+            "a_v": np.full((2, n), nan, np.float32),
+        }
+
+    def features(self, fields: Mapping[str, NDArray[Any]]) -> NDArray[np.float64]:
+        """``(2, N, 128)``: ``x^app``."""
+        return np.asarray(fields["x_app"], np.float64)
+
+
 def _landmark_names() -> tuple[str, ...]:
     from openh_kin.perception.layout import LANDMARK_NAMES
 
@@ -380,7 +464,10 @@ def _jsonable(v: Any) -> Any:
     return v
 
 
-_KINDS: dict[str, type[StoreSource]] = {LANDMARKS_SCHEMA_ID: LandmarkSource}
+_KINDS: dict[str, type[StoreSource]] = {
+    LANDMARKS_SCHEMA_ID: LandmarkSource,
+    VISUAL_SCHEMA_ID: VisualSource,
+}
 
 
 def open_source(store: Any) -> StoreSource:
