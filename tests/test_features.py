@@ -34,11 +34,11 @@ def synth_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     make_cohort(
         root,
         "main",
-        episodes=4,
+        episodes=3,
         seed=5,
         resolution=(64, 36),
         codec="libx264",
-        episode_frames=(12, 18),
+        episode_frames=(8, 12),
         gap_share=0.0,
     )
     return root
@@ -144,7 +144,7 @@ def test_store_shards_merged_equal_one_run(synth_root: Path, tmp_path: Path) -> 
     assert shards[1].name == "f.shard-001-of-003.h5"
     merged = merge_feature_stores(shards, tmp_path / "merged.h5", progress=False)
     a, b = FeatureStore(one), FeatureStore(merged)
-    assert a.keys() == b.keys() and len(a) == 4
+    assert a.keys() == b.keys() and len(a) == 3
     assert a.parameters == b.parameters and a.attrs["inputs"] == b.attrs["inputs"]
     for k in a:
         fa, fb = a.episode(k)["features"], b.episode(k)["features"]
@@ -201,4 +201,4 @@ def test_cli_features(synth_root: Path, tmp_path: Path) -> None:
             "--quiet",
         ]
     )
-    assert rc == 0 and len(FeatureStore(out)) == 4
+    assert rc == 0 and len(FeatureStore(out)) == 3

@@ -40,7 +40,7 @@ def stores(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path]:
         seed=4,
         resolution=(64, 36),
         codec="libx264",
-        episode_frames=(12, 20),
+        episode_frames=(8, 14),
         gap_share=0.3,
     )
     make_splits(root, "main").save(root / "splits" / "main.json")

@@ -29,7 +29,7 @@ def stage1_inputs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path,
         seed=3,
         resolution=(64, 36),
         codec="libx264",
-        episode_frames=(16, 24),
+        episode_frames=(8, 14),
         gap_share=0.0,
     )
     make_splits(root, "main").save(root / "splits" / "main.json")

@@ -5,11 +5,13 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 from openh_kin.io.array_stores import FeatureStore, VisualStore
 from openh_kin.models.visual import VisualConfig
 from openh_kin.train.stage1 import (
+    FrameSet,
     Stage1Config,
     fit_visual,
     frame_set,
@@ -20,13 +22,24 @@ from openh_kin.train.stage1 import (
 SMALL = Stage1Config(max_epochs=4, batch_size=64, network=VisualConfig(sigma=0.1))
 
 
-def test_fit_is_deterministic(stage1_inputs: tuple[Path, Path, Path]) -> None:
-    from openh_kin.dataset import OpenHKinematics
+def _random_frames(n: int = 96, seed: int = 0) -> FrameSet:
+    g = torch.Generator().manual_seed(seed)
+    q = torch.randn(n, 2, 4, generator=g)
+    av = torch.rand(n, 2, 6, generator=g) > 0.2
+    lm = torch.where(av[..., None], torch.rand(n, 2, 6, 2, generator=g), torch.tensor(float("nan")))
+    return FrameSet(
+        features=torch.randn(n, 3, 4, 128, generator=g).half(),
+        landmarks=lm,
+        available=av,
+        position=torch.randn(n, 2, 3, generator=g),
+        quat=q / q.norm(dim=-1, keepdim=True),
+        jaw=torch.randn(n, 2, generator=g),
+        valid=torch.rand(n, 2, generator=g) > 0.1,
+    )
 
-    root, lm, ft = stage1_inputs
-    ds = OpenHKinematics(root, "main", 1, "train", stores=[lm], progress=False)
-    fs = frame_set(ds, FeatureStore(ft))
-    assert fs.features.shape[1:] == (4, 8, 128) and len(fs) == int(ds.lengths.sum())
+
+def test_fit_is_deterministic() -> None:
+    fs = _random_frames()
     a, ca, _ = fit_visual(fs, SMALL, epochs=2)
     b, cb, _ = fit_visual(fs, SMALL, epochs=2)
     assert ca == cb
@@ -37,6 +50,22 @@ def test_fit_is_deterministic(stage1_inputs: tuple[Path, Path, Path]) -> None:
     assert ca[1] < ca[0]  # it learns
 
 
+def test_frame_set_reads_the_dataset(stage1_inputs: tuple[Path, Path, Path]) -> None:
+    from openh_kin.dataset import OpenHKinematics
+
+    root, lm, ft = stage1_inputs
+    ds = OpenHKinematics(root, "main", 1, "train", stores=[lm], progress=False)
+    fs = frame_set(ds, FeatureStore(ft))
+    assert fs.features.shape[1:] == (4, 8, 128) and len(fs) == int(ds.lengths.sum())
+    s = ds[0]
+    t = s["video_frame"].shape[0]
+    np.testing.assert_array_equal(
+        fs.features[:t].numpy(), FeatureStore(ft).episode(s["key"])["features"][s["video_frame"]]
+    )
+    torch.testing.assert_close(fs.position[:t], s["position_norm"].transpose(0, 1))
+
+
+@pytest.mark.slow
 def test_train_stage1_protocol(stage1_inputs: tuple[Path, Path, Path], tmp_path: Path) -> None:
     root, lm, ft = stage1_inputs
     res = train_stage1(
