@@ -296,12 +296,10 @@ def make_backbone(
         transformers_class("DINOv3ViTModel", "the dinov3 backbone (openh-kin features)")
         wid = weights or f"<{type(model).__name__} object>"
         model = model.to(dtype)
-    size = image_size
-    if size is None and prep.get("size"):
-        s = int(prep["size"])
-        size = (s, s)
+    # the image size is ours (default 224x400 keeps a 16:9 frame's aspect), not the
+    # processor's square crop; only its normalisation constants are used
     bb = DINOv3Backbone(
-        model, size, weights_id=wid, mean=prep.get("image_mean"), std=prep.get("image_std")
+        model, image_size, weights_id=wid, mean=prep.get("image_mean"), std=prep.get("image_std")
     )
     return bb.to(device).freeze()
 
