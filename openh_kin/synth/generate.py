@@ -56,7 +56,7 @@ from openh_kin.synth.quirks import apply_quirks, check_quirks, quirk_names
 from openh_kin.synth.render import ArmPose, Renderer
 
 if TYPE_CHECKING:
-    from openh_kin.io._leaf_writer import EncodedVideo, VideoSpec
+    from openh_kin.io.leaf_videos import EncodedVideo, VideoSpec
 
 __all__ = [
     "GENERATOR_VERSION",
