@@ -22,6 +22,7 @@ SUBCOMMANDS: tuple[str, ...] = (
     "download",
     "convert",
     "landmarks",
+    "demo",
     "features",
 )
 """Modules ``openh_kin.cli.<name>`` that register a subcommand, in ``--help`` order."""
