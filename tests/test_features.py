@@ -202,3 +202,17 @@ def test_cli_features(synth_root: Path, tmp_path: Path) -> None:
         ]
     )
     assert rc == 0 and len(FeatureStore(out)) == 3
+
+
+def test_one_shard_per_rank_under_torchrun(
+    synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("RANK", "1")
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    monkeypatch.setenv("LOCAL_RANK", "1")
+    out = extract_features(
+        synth_root, "main", tmp_path / "r.h5", backbone="pixels", image_size=SIZE, progress=False
+    )
+    assert out.name == "r.shard-001-of-002.h5"
+    st = FeatureStore(out)
+    assert st.parameters["shard"] == [1, 2] and len(st) == 1  # episode 1 of 3 sorted keys

@@ -45,6 +45,8 @@ def main() -> int:
     ap.add_argument("--epochs", type=int, default=15)
     ap.add_argument("--batch-size", type=int, default=128)
     ap.add_argument("--sigma", type=float, default=0.05)
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--weight-decay", type=float, default=1e-4)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", help="write the figures here too")
     args = ap.parse_args()
@@ -98,6 +100,8 @@ def main() -> int:
     times["features_s"] = time.perf_counter() - t0
     cfg = Stage1Config(
         max_epochs=args.epochs,
+        lr=args.lr,
+        weight_decay=args.weight_decay,
         batch_size=args.batch_size,
         seed=args.seed,
         network=VisualConfig(sigma=args.sigma),
@@ -186,7 +190,10 @@ def main() -> int:
         "image_size": args.image_size,
         "patch_size": args.patch_size,
         "grid": [ih // args.patch_size, iw // args.patch_size],
+        "lr": args.lr,
+        "weight_decay": args.weight_decay,
         "selected_epochs": res.selected_epochs,
+        "train_curve": [round(v, 4) for v in res.train_curve],
         "val_curve": [round(v, 4) for v in res.val_curve],
         "times_s": {k: round(v, 1) for k, v in times.items()},
         "methods": {
