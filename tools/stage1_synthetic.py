@@ -85,18 +85,22 @@ def main() -> int:
         make_splits(root, "main").save(root / "splits" / "main.json")
     times["synth_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    lm = run_landmarks(root, "main", work / "landmarks.h5", segmenter="gt", depth="gt")
+    lm = work / "landmarks.h5"
+    if not lm.exists():  # an existing store is reused as it is
+        run_landmarks(root, "main", lm, segmenter="gt", depth="gt")
     times["landmarks_s"] = time.perf_counter() - t0
     ih, iw = (int(v) for v in args.image_size.split("x"))
     t0 = time.perf_counter()
-    ft = extract_features(
-        root,
-        "main",
-        work / "features.h5",
-        backbone="pixels",
-        image_size=(ih, iw),
-        patch_size=args.patch_size,
-    )
+    ft = work / "features.h5"
+    if not ft.exists():
+        extract_features(
+            root,
+            "main",
+            ft,
+            backbone="pixels",
+            image_size=(ih, iw),
+            patch_size=args.patch_size,
+        )
     times["features_s"] = time.perf_counter() - t0
     cfg = Stage1Config(
         max_epochs=args.epochs,
