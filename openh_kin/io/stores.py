@@ -48,7 +48,7 @@ import numpy as np
 
 from openh_kin.errors import ArgumentError, DatasetNotFoundError, FormatError, OutputExistsError
 from openh_kin.files import Schema, current_umask, dumps_json
-from openh_kin.perception.layout import (
+from openh_kin.io.landmark_layout import (
     ARMS,
     DEPTH_DESC_NAMES,
     LANDMARK_NAMES,

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from openh_kin.perception.layout import LANDMARK_NAMES
+from openh_kin.io.landmark_layout import LANDMARK_NAMES
 
 __all__ = ["evaluate_store"]
 

@@ -1,6 +1,6 @@
 """Geometry of one instrument instance: principal axis, entry point, extent and six landmarks.
 
-Conventions (see :mod:`openh_kin.perception.layout`): internally points are in *edge
+Conventions (see :mod:`openh_kin.io.landmark_layout`): internally points are in *edge
 coordinates* ``e = (col + 0.5, row + 0.5)`` for the pixel at ``(row, col)``, so the image
 rectangle is ``[0, W] x [0, H]`` and normalised coordinates are ``u = e / (W, H)`` in ``[0, 1]``.
 Distances are in pixels; descriptors divide them by the diagonal ``sqrt(W^2 + H^2)``.
@@ -40,7 +40,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from openh_kin.errors import ArgumentError
-from openh_kin.perception.layout import LANDMARK_NAMES
+from openh_kin.io.landmark_layout import LANDMARK_NAMES
 
 __all__ = [
     "SIDES",

@@ -110,7 +110,12 @@ class EpisodeAccumulator:
                 self.available[t, a] = ok
                 self.score[t, a] = g.score
             self.mask_desc[t, a] = mask_descriptor(g, n)
-            self.depth_desc[t, a] = depth_descriptor(g, fd, radius_frac=self.depth_radius_frac)
+            self.depth_desc[t, a] = depth_descriptor(
+                g,
+                fd,
+                radius_frac=self.depth_radius_frac,
+                mask=None if idx is None else np.asarray(instances[idx].mask, dtype=bool),
+            )
         self._filled[t] = True
         return out
 
@@ -145,10 +150,12 @@ def cohort_episodes(
 ) -> tuple[list[CohortEpisode], dict[str, str]]:
     """The cohort's readable episodes under ``root`` sorted by key, and per-leaf input hashes.
 
-    Leaves come from the cohort registry (``openh_kin.cohorts``); episodes the leaf reader
-    rejects are left out. The hash of a leaf covers its ``meta/`` files.
+    Leaves come from the cohort registry (``openh_kin.cohorts``, resolved on disk by
+    ``openh_kin.inventory.resolve_leaves``); episodes the leaf reader rejects are left out.
+    The hash of a leaf covers its ``meta/`` files.
     """
-    from openh_kin.cohorts import resolve_cohort, resolve_leaves
+    from openh_kin.cohorts import resolve_cohort
+    from openh_kin.inventory import resolve_leaves
     from openh_kin.io.lerobot import LeafReader
 
     c = resolve_cohort(cohort)
@@ -157,7 +164,7 @@ def cohort_episodes(
     hashes: dict[str, str] = {}
     for spec, path in resolve_leaves(base, c):
         reader = LeafReader(path, root=base, cohort=c.name)
-        cam = spec.camera_key or reader.default_camera()
+        cam = spec.camera_key or c.camera_of(spec.path) or reader.default_camera()
         meta_files = [p for p in sorted((path / "meta").rglob("*")) if p.is_file()]
         hashes[spec.path] = hash_files(meta_files, root=path)
         rejected = reader.rejected
@@ -404,7 +411,7 @@ def run_landmarks(
 
 def _side_check(reader: Any, ep: CohortEpisode, arrays: Mapping[str, np.ndarray]) -> Any:
     """:func:`side_check` of one episode against its recorded positions."""
-    from openh_kin.perception.layout import ARMS
+    from openh_kin.io.landmark_layout import ARMS
     from openh_kin.perception.tracking import side_check
 
     episode = reader.read_episode(ep.episode_index)

@@ -39,8 +39,8 @@ from typing import Any
 import numpy as np
 
 from openh_kin.errors import ArgumentError
+from openh_kin.io.landmark_layout import ARMS
 from openh_kin.perception.geometry import InstanceGeometry
-from openh_kin.perception.layout import ARMS
 
 __all__ = [
     "COHORT_SIDES",
