@@ -50,7 +50,7 @@ ARM_TIME_FIELDS: tuple[str, ...] = ("x", "x_available", "x_app", "q_v", "a_v")
 
 def x_feature_names() -> tuple[str, ...]:
     """The 215 feature names of ``x`` in order (module docstring)."""
-    from openh_kin.perception.layout import DEPTH_DESC_NAMES, MASK_DESC_NAMES
+    from openh_kin.io.landmark_layout import DEPTH_DESC_NAMES, MASK_DESC_NAMES
 
     return (
         tuple(f"app.{i:03d}" for i in range(128))

@@ -276,7 +276,7 @@ class LandmarkSource(StoreSource):
         super().__init__(path)
         lm = _landmark_names()
         self.landmark_names = lm
-        from openh_kin.perception.layout import DEPTH_DESC_NAMES, MASK_DESC_NAMES
+        from openh_kin.io.landmark_layout import DEPTH_DESC_NAMES, MASK_DESC_NAMES
 
         mask = tuple(f"mask.{n}" for n in MASK_DESC_NAMES)
         depth = tuple(f"depth.{n}" for n in DEPTH_DESC_NAMES)
@@ -444,13 +444,13 @@ class VisualSource(StoreSource):
             "a_v": np.full((2, n), nan, np.float32),
         }
 
-    def features(self, fields: Mapping[str, NDArray[Any]]) -> NDArray[np.float64]:
-        """``(2, N, 128)``: ``x^app``."""
-        return np.asarray(fields["x_app"], np.float64)
+    def features(self, fields: Mapping[str, NDArray[Any]]) -> NDArray[np.float32]:
+        """``(2, N, 128)`` float32: ``x^app``."""
+        return np.asarray(fields["x_app"], np.float32)
 
 
 def _landmark_names() -> tuple[str, ...]:
-    from openh_kin.perception.layout import LANDMARK_NAMES
+    from openh_kin.io.landmark_layout import LANDMARK_NAMES
 
     return tuple(LANDMARK_NAMES)
 
