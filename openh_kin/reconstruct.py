@@ -848,7 +848,7 @@ class _QuaternionWLS(torch.autograd.Function):
         if fm is not None:
             om.masked_fill_(~fm, 0.0)
         no = _dot_cm(om, om).sqrt_()
-        zero = no < 1e-12
+        zero = no < quat.ZERO_NORM_TOL
         if bool((zero if fm is None else zero & fm).any()):
             raise ValueError(
                 "quaternion_wls: an observed quaternion on a real frame has zero norm; mark that "

@@ -6,10 +6,13 @@ Conventions (stated once here, tested in ``tests/synth/test_generate.py``):
   recorded at row ``t + k``. Every episode is cut from a longer underlying trajectory sampled at
   the leaf's frame rate (``margin`` samples before and after), so the state shown by a video frame
   is defined even when ``t + k`` falls outside the episode.
-* Recording gaps drop a run of rows *and* the matching video frames: ``frame_index`` and
-  ``timestamp = frame_index / fps`` jump, and row ``i`` still pairs with video frame ``i``, as in
-  the Open-H converters. The ground truth stores, per video frame, the frame index of the state
-  it shows (``frame_index[t] + k``).
+* Recording gaps drop a run of rows *and* the matching video frames, and row ``i`` still pairs
+  with video frame ``i``, as in the Open-H converters. Rows sit on a *recording clock*
+  ``c[t]`` (frame periods since the first row, jumping by ``n + 1`` over a gap of ``n`` dropped
+  frames) and ``timestamp = c / fps``. ``gap_encoding="timestamp"`` (the default, as Open-H's
+  dVRK converter writes) stores ``frame_index = 0..T-1``, so a gap shows only as a timestamp
+  jump; ``gap_encoding="frame_index"`` stores ``frame_index = c`` (both jump). The ground truth
+  stores, per video frame, the recording-clock index of the state it shows (``c[t] + k``).
 * Randomness: every episode draws from generators seeded by
   ``SeedSequence(seed, spawn_key=(crc32(cohort), crc32(leaf path), episode, stream))``, so
   changing ``episodes`` never changes the episodes that both runs write, and ``workers`` never
@@ -38,6 +41,7 @@ from openh_kin.episode import ARMS, ArmStates, Episode, Intervals
 from openh_kin.errors import FormatError, OutputExistsError
 from openh_kin.files import Schema, package_version, validate_model
 from openh_kin.synth.camera import PinholeCamera
+from openh_kin.synth.card import write_dataset_card
 from openh_kin.synth.ground_truth import (
     EpisodeGroundTruth,
     GroundTruthWriter,
@@ -52,6 +56,7 @@ from openh_kin.synth.kinematics import (
     simulate_arm,
 )
 from openh_kin.synth.presets import CohortPreset, LeafPreset, cohort_preset
+from openh_kin.synth.progress import CohortProgress, ProgressArg
 from openh_kin.synth.quirks import apply_quirks, check_quirks, quirk_names
 from openh_kin.synth.render import ArmPose, Renderer
 
@@ -59,6 +64,7 @@ if TYPE_CHECKING:
     from openh_kin.io.leaf_videos import EncodedVideo, VideoSpec
 
 __all__ = [
+    "GAP_ENCODINGS",
     "GENERATOR_VERSION",
     "MANIFEST",
     "MANIFEST_SCHEMA",
@@ -76,7 +82,7 @@ __all__ = [
     "synthesize_episode",
 ]
 
-GENERATOR_VERSION = "1.1"
+GENERATOR_VERSION = "1.2"
 """Bumped whenever the output for a given seed and configuration changes."""
 MANIFEST = Schema("openh_kin.synth.manifest", 1)
 """Schema of the cohort manifest ``<out>/synth/<cohort>.manifest.json``."""
@@ -85,6 +91,10 @@ MANIFEST_SCHEMA_VERSION = MANIFEST.version
 QUIRKS: tuple[str, ...] = quirk_names()
 """Built-in defects of real Open-H leaves (OPENH_FORMAT.md, "Known problems") that can be
 injected (:mod:`openh_kin.synth.quirks` holds the registry)."""
+
+GAP_ENCODINGS: tuple[str, ...] = ("timestamp", "frame_index")
+"""How a recording gap shows in a leaf: only as a ``timestamp`` jump (Open-H's dVRK converter,
+the default) or as a jump of ``frame_index`` and ``timestamp`` (generator 1.1 and earlier)."""
 
 _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 _STREAM_PLAN, _STREAM_SCENE, _STREAM_ARM0 = 0, 1, 2
@@ -106,6 +116,8 @@ class SynthConfig:
         codec: Video encoder (``libsvtav1``: AV1 as lerobot 0.3.3 writes; ``libx264`` works).
         gap_share: Share of episodes with recording gaps, in ``[0, 1]``.
         gap_frames: ``(lo, hi)`` frames dropped per gap.
+        gap_encoding: ``"timestamp"`` (``frame_index`` always ``0..T-1``, a gap is only a
+            timestamp jump, as Open-H's converter writes) or ``"frame_index"`` (both jump).
         offset_range: ``(lo, hi)`` inclusive range of the video-to-kinematics offset ``k``.
         quirks: Defects to inject after writing (:data:`QUIRKS`).
         episode_frames: Override of every leaf's ``(lo, hi)`` episode length (quick runs, tests).
@@ -126,6 +138,7 @@ class SynthConfig:
     quirks: tuple[str, ...] = ()
     episode_frames: tuple[int, int] | None = None
     workers: int = 1
+    gap_encoding: str = "timestamp"
 
     def validate(self) -> None:
         """Raise :class:`ValueError` (``FormatError``) naming the first invalid setting."""
@@ -155,6 +168,10 @@ class SynthConfig:
         g0, g1 = self.gap_frames
         if not 1 <= g0 <= g1:
             raise FormatError(f"gap_frames=({g0}, {g1}) must satisfy 1 <= lo <= hi")
+        if self.gap_encoding not in GAP_ENCODINGS:
+            raise FormatError(
+                f"gap_encoding={self.gap_encoding!r}: expected one of {', '.join(GAP_ENCODINGS)}"
+            )
         check_quirks(self.quirks, self.version)
         if self.episode_frames is not None:
             f0, f1 = self.episode_frames
@@ -176,6 +193,7 @@ class SynthConfig:
             "codec": self.codec,
             "gap_share": self.gap_share,
             "gap_frames": list(self.gap_frames),
+            "gap_encoding": self.gap_encoding,
             "offset_range": list(self.offset_range),
             "quirks": list(self.quirks),
             "episode_frames": list(self.episode_frames) if self.episode_frames else None,
@@ -200,6 +218,7 @@ class EpisodePlan:
         task: Task string.
         source_block: Source block index (episodes sharing scene and setup), or ``None``.
         scene_key: Spawn-key tail of the scene stream (the episode, or its source block).
+        gap_encoding: How gaps show in the written ``frame_index`` (:data:`GAP_ENCODINGS`).
     """
 
     cohort: str
@@ -214,6 +233,7 @@ class EpisodePlan:
     task: str
     source_block: int | None
     scene_key: tuple[int, ...]
+    gap_encoding: str = "timestamp"
 
     @property
     def n_dropped(self) -> int:
@@ -221,22 +241,41 @@ class EpisodePlan:
         return sum(n for _, n in self.gaps)
 
     @property
-    def frame_index(self) -> NDArray[np.int64]:
-        """``(T,)`` frame indices of the written rows (jumping at gaps)."""
-        fi = np.arange(self.n_frames, dtype=np.int64)
+    def clock_index(self) -> NDArray[np.int64]:
+        """``(T,)`` recording-clock index of the written rows (``timestamp = clock / fps``).
+
+        Frame periods since row 0; jumps by ``n + 1`` over a gap of ``n`` dropped frames.
+        """
+        c = np.arange(self.n_frames, dtype=np.int64)
         for after, n in self.gaps:
-            fi[after + 1 :] += n
-        return fi
+            c[after + 1 :] += n
+        return c
+
+    @property
+    def frame_index(self) -> NDArray[np.int64]:
+        """``(T,)`` ``frame_index`` column as written.
+
+        ``0..T-1`` under the ``"timestamp"`` encoding, :attr:`clock_index` under ``"frame_index"``.
+        """
+        if self.gap_encoding == "frame_index":
+            return self.clock_index
+        return np.arange(self.n_frames, dtype=np.int64)
 
     def gap_records(self, fps: float) -> list[dict[str, Any]]:
-        """The gaps as manifest records."""
-        fi = self.frame_index
+        """The gaps as manifest records.
+
+        ``frame_index_*`` hold the written column, ``clock_index_*`` the recording clock (which
+        jumps under both encodings).
+        """
+        fi, c = self.frame_index, self.clock_index
         return [
             {
                 "after_row": after,
                 "dropped_frames": n,
                 "frame_index_before": int(fi[after]),
                 "frame_index_after": int(fi[after + 1]),
+                "clock_index_before": int(c[after]),
+                "clock_index_after": int(c[after + 1]),
                 "timestamp_jump_s": (n + 1) / fps,
             }
             for after, n in self.gaps
@@ -348,6 +387,7 @@ def plan_leaf(
                 task=task,
                 source_block=block,
                 scene_key=scene_key,
+                gap_encoding=config.gap_encoding,
             )
         )
     return plans
@@ -383,8 +423,8 @@ def synthesize_episode(
     lk = plan.leaf_seed_key
     e = plan.episode_index
     m = ctx.margin
-    fi = plan.frame_index
-    n_rows_total = int(fi[-1]) + 1
+    clock = plan.clock_index
+    n_rows_total = int(clock[-1]) + 1
     n_samples = n_rows_total + 2 * m
     scene_rng = _rng(ctx.seed, ck, lk, *plan.scene_key, _STREAM_SCENE)
     # the setup (RCMs, base frames) belongs to the scene: shared by a source block
@@ -415,7 +455,7 @@ def synthesize_episode(
         for a in range(2)
     ]
     plan_rng = _rng(ctx.seed, ck, lk, e, _STREAM_PLAN + 100)
-    u_rows = m + fi
+    u_rows = m + clock
     u_vid = u_rows + plan.offset_frames
     u_act = u_rows + plan.lag_frames
     arms: dict[str, ArmStates] = {}
@@ -434,7 +474,8 @@ def synthesize_episode(
         action[:, 8 * a + 7] = jaw_sp
         pv, qv = _to_base(tr, u_vid, cam_to_base[a])
         video_state[:, a] = np.concatenate([pv, qv, tr.jaw_rad[u_vid][:, None]], axis=1)
-    ts = fi.astype(np.float64) / fps
+    ts = clock.astype(np.float64) / fps
+    fi = plan.frame_index
     key = f"{plan.leaf}/episode_{e:06d}"
     episode = Episode(
         key=key,
@@ -479,7 +520,7 @@ def synthesize_episode(
     gt = EpisodeGroundTruth(
         episode_index=e,
         offset_frames=plan.offset_frames,
-        video_frame_index=(fi + plan.offset_frames).astype(np.int64),
+        video_frame_index=(clock + plan.offset_frames).astype(np.int64),
         landmarks_px=px,
         landmarks_cam_m=lm,
         in_view=inview,
@@ -681,15 +722,19 @@ def make_cohort(
     quirks: Sequence[str] = (),
     episode_frames: tuple[int, int] | None = None,
     workers: int = 1,
+    gap_encoding: str = "timestamp",
     force: bool = False,
     on_episode: Callable[[str], None] | None = None,
+    progress: ProgressArg = None,
 ) -> Manifest:
     """Write a synthetic cohort under ``out`` (an Open-H root) and return its manifest.
 
     Leaves go to their registry paths (``out/Surgical/jhu/lcsr/arcade/cholecystectomy``, ...),
     each with ``synth/ground_truth.h5``; the manifest goes to
     ``out/synth/<cohort>.manifest.json``. Parameters are those of :class:`SynthConfig`;
-    ``on_episode`` is called with each episode key once it is written (progress bars).
+    ``on_episode`` is called with each episode key once it is written. ``progress=True`` shows
+    a bar on stderr when it is a terminal, else a log line at every tenth of the cohort; a
+    callable is called as ``fn(done, total, key)`` (:mod:`openh_kin.synth.progress`).
 
     Raises:
         FormatError: an invalid parameter (the message names it).
@@ -713,6 +758,7 @@ def make_cohort(
         quirks=tuple(dict.fromkeys(quirks)),
         episode_frames=episode_frames,
         workers=workers,
+        gap_encoding=gap_encoding,
     )
     config.validate()
     preset: CohortPreset = cohort_preset(cohort)
@@ -733,6 +779,7 @@ def make_cohort(
     width, height = config.resolution
     margin = max(16, max(abs(v) for v in config.offset_range) + 4)
     leaf_records: list[dict[str, Any]] = []
+    tracker = CohortProgress(progress, sum(counts), f"synth {cohort}")
     for (path, camera_key, lp), n_eps in zip(preset.leaves, counts, strict=True):
         leaf_fps = float(config.fps if config.fps is not None else lp.fps)
         camera = PinholeCamera.from_fov(width, height, lp.hfov_deg)
@@ -794,9 +841,11 @@ def make_cohort(
                     records.append(_episode_record(res, leaf_fps))
                     if on_episode is not None:
                         on_episode(res.episode.key)
+                    tracker(res.episode.key)
             gtw.close()
         except BaseException:
             gtw.abort()
+            tracker.close()
             raise
         gt_file = _gt_path(leaf_dir)
         gt_file.parent.mkdir(parents=True, exist_ok=True)
@@ -817,15 +866,25 @@ def make_cohort(
                 "episodes": records,
             }
         )
+    tracker.close()
     quirk_records = apply_quirks(root, leaf_records, quirks=config.quirks, seed=config.seed)
+    for lr in leaf_records:
+        write_dataset_card(
+            root / lr["path"],
+            lr,
+            config.to_dict(),
+            quirks=[q for q in quirk_records if q["leaf"] == lr["path"]],
+            force=True,
+        )
     payload = {
         "generator": "openh_kin.synth",
         "generator_version": GENERATOR_VERSION,
         "cohort": cohort,
         "seed": config.seed,
         "offset_convention": (
-            "video frame t shows the state recorded at frame index frame_index[t] + "
-            "offset_frames (row t + offset_frames when no recording gap lies between)"
+            "video frame t shows the state recorded offset_frames frame periods later on the "
+            "recording clock, at clock index c[t] + offset_frames with c = round(timestamp * "
+            "fps) (row t + offset_frames when no recording gap lies between)"
         ),
         "leaves": leaf_records,
         "quirks": quirk_records,
