@@ -23,6 +23,7 @@ SUBCOMMANDS: tuple[str, ...] = (
     "convert",
     "landmarks",
     "demo",
+    "features",
 )
 """Modules ``openh_kin.cli.<name>`` that register a subcommand, in ``--help`` order."""
 

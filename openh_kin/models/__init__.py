@@ -2,6 +2,9 @@
 
 * :mod:`openh_kin.models.mstcn`: the paper's MS-TCN motion segmenter (model, loss, training,
   save and load).
+* :mod:`openh_kin.models.reference`: the paper's reconstruction network (encoder, heads,
+  refinement TCNs, displacement branch, differentiable WLS).
+* :mod:`openh_kin.models.losses`: the paper's pointwise training losses.
 
 Submodules are imported on their own (``from openh_kin.models.mstcn import train_segmenter``);
 importing this package imports none of them, so it stays cheap.
