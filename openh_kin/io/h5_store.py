@@ -130,7 +130,26 @@ def _is_complete(g: Any) -> bool:
     return bool(g.attrs.get("complete", False))
 
 
-class ArrayStore:
+class _Closing:
+    """``with`` support: ``__exit__`` calls :meth:`close`."""
+
+    def close(self) -> object:
+        """Release the file (each subclass says what it returns)."""
+        raise NotImplementedError
+
+    def __enter__(self: _S) -> _S:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+
+class ArrayStore(_Closing):
     """Read side of a per-episode array store. Lazy: the file is opened on first use per process.
 
     Opening checks the schema and version and lists the complete episodes, then closes the
@@ -223,17 +242,6 @@ class ArrayStore:
                 self._file.close()
         self._file = None
         self._pid = -1
-
-    def __enter__(self: _S) -> _S:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
     def __del__(self) -> None:
         with contextlib.suppress(Exception):
@@ -331,7 +339,7 @@ class ArrayStore:
         return {k: decode_attr(v) for k, v in self._group(key).attrs.items()}
 
 
-class ArrayStoreWriter:
+class ArrayStoreWriter(_Closing):
     """Write side of a per-episode array store, one episode at a time.
 
     Args:
@@ -563,14 +571,3 @@ class ArrayStoreWriter:
                 self._file.close()
                 self._file = None
         return self.path
-
-    def __enter__(self: _S) -> _S:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()

@@ -163,6 +163,13 @@ class LandmarkStoreWriter(ArrayStoreWriter):
             inputs;
             both ``force`` and ``resume``.
         FormatError: ``resume`` on a file that is not a readable store of this schema.
+
+    :meth:`add_episode` takes the six arrays (``EPISODE_ARRAYS``) with the shapes of
+    :func:`episode_array_shapes` (``T`` from ``landmarks``), cast to the stored dtypes
+    (``n_instances`` clipped to 255); landmarks must be finite and in ``[0, 1]`` exactly where
+    ``available`` is true, NaN elsewhere (else ArgumentError). Its ``attrs`` may hold
+    ``tracking_events`` (any JSON value, stored as JSON text; ``[]`` when absent) and other
+    scalars or JSON values.
     """
 
     reader = LandmarkStore
@@ -244,27 +251,3 @@ class LandmarkStoreWriter(ArrayStoreWriter):
             "shuffle": True,
             "fletcher32": True,
         }
-
-    def add_episode(
-        self,
-        key: str,
-        arrays: Mapping[str, np.ndarray],
-        attrs: Mapping[str, Any] | None = None,
-    ) -> None:
-        """Write one episode's six arrays (``EPISODE_ARRAYS``), then mark it complete and flush.
-
-        Args:
-            key: ``<leaf>/episode_NNNNNN``.
-            arrays: The six arrays with shapes of :func:`episode_array_shapes` (``T`` from
-                ``landmarks``); values are cast to the stored dtypes (``n_instances`` clipped
-                to 255). Landmarks must be finite and in ``[0, 1]`` exactly where
-                ``available`` is true, NaN elsewhere.
-            attrs: Extra group attributes: ``tracking_events`` (any JSON value, stored as JSON
-                text; ``[]`` when absent) and other scalars or JSON values. ``frames`` and
-                ``complete`` are set here.
-
-        Raises:
-            ArgumentError: bad key, an episode already written, missing or mis-shaped arrays,
-                landmarks that disagree with ``available``.
-        """
-        super().add_episode(key, arrays, attrs)
