@@ -10,7 +10,14 @@ import argparse
 import sys
 from typing import Any
 
-from openh_kin.cli._common import Formatter, add_force
+from openh_kin.cli._common import (
+    Formatter,
+    add_cohort_io,
+    add_merge,
+    add_shard,
+    report_merge,
+    require,
+)
 
 __all__ = ["register", "run", "run_merge"]
 
@@ -33,18 +40,6 @@ writes <out stem>.shard-III-of-NNN.h5; `features merge` joins them after checkin
 cover the cohort exactly once. On CUDA the dinov3 backbone runs in bfloat16. See
 docs/features.md.
 """
-
-
-def _shard(text: str) -> tuple[int, int]:
-    from openh_kin.errors import ArgumentError
-    from openh_kin.features import parse_shard
-
-    try:
-        out = parse_shard(text)
-    except ArgumentError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-    assert out is not None
-    return out
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -70,12 +65,7 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
         epilog=EPILOG,
         formatter_class=Formatter,
     )
-    io = p.add_argument_group("input and output")
-    io.add_argument("--root", help="Open-H root (or synthetic leaf set)")
-    io.add_argument("--cohort", help="cohort name (main, cao, hamlyn, ...)")
-    io.add_argument("--out", help="feature store to write (.h5)")
-    io.add_argument("--force", action="store_true", help="start the store over")
-    io.add_argument("--quiet", action="store_true", help="no progress bar or summary line")
+    add_cohort_io(p, "feature store")
     bb = p.add_argument_group("backbone")
     bb.add_argument("--backbone", choices=("dinov3", "pixels"), default="dinov3")
     bb.add_argument("--weights", help="DINOv3 weights: local folder or hub id")
@@ -89,34 +79,18 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     bb.add_argument("--projection-seed", type=int, default=0, help="seed of the projection")
     bb.add_argument("--batch-size", type=int, default=16, help="frames per backbone call")
     bb.add_argument("--device", default="cpu", help="torch device (cuda: bfloat16 backbone)")
-    run_g = p.add_argument_group("distribution")
-    run_g.add_argument(
-        "--shard", type=_shard, help="i/n: episodes i, i+n, ... (default under torchrun: rank)"
-    )
+    add_shard(p)
     p.set_defaults(func=run)
-    sub = p.add_subparsers(title="subcommands", metavar="SUBCOMMAND")
-    m: argparse.ArgumentParser = sub.add_parser(
-        "merge",
-        help="join shard stores, checking that they cover the cohort exactly once",
-        formatter_class=Formatter,
-    )
-    m.add_argument("shards", nargs="+", help="shard stores (.shard-III-of-NNN.h5)")
-    m.add_argument("--out", required=True, help="merged store to write")
-    add_force(m)
-    m.add_argument("--quiet", action="store_true", help="no progress bar or summary line")
-    m.set_defaults(func=run_merge)
+    add_merge(p, run_merge)
     return p
 
 
 def run(args: argparse.Namespace) -> int:
     """Run ``openh-kin features``."""
-    from openh_kin.errors import ArgumentError
     from openh_kin.features import extract_features
     from openh_kin.io.array_stores import FeatureStore
 
-    missing = [f"--{n}" for n in ("root", "cohort", "out") if getattr(args, n) is None]
-    if missing:
-        raise ArgumentError(f"openh-kin features needs {', '.join(missing)}")
+    require(args, "openh-kin features", ("root", "cohort", "out"))
     path = extract_features(
         args.root,
         args.cohort,
@@ -147,6 +121,5 @@ def run_merge(args: argparse.Namespace) -> int:
     from openh_kin.features import merge_feature_stores
 
     path = merge_feature_stores(args.shards, args.out, force=args.force, progress=not args.quiet)
-    if not args.quiet:
-        print(f"{path}: merged {len(args.shards)} shards", file=sys.stderr)
+    report_merge(args, path)
     return 0

@@ -10,7 +10,14 @@ import argparse
 import sys
 from typing import Any
 
-from openh_kin.cli._common import Formatter, add_force
+from openh_kin.cli._common import (
+    Formatter,
+    add_cohort_io,
+    add_merge,
+    add_shard,
+    report_merge,
+    require,
+)
 
 __all__ = ["register", "run", "run_merge"]
 
@@ -33,16 +40,6 @@ With --shard i/n (or under torchrun, one shard per rank) each shard writes
 <out stem>.shard-III-of-NNN.h5; `landmarks merge` joins them after checking that they cover
 the cohort exactly once. See docs/perception.md.
 """
-
-
-def _shard(text: str) -> tuple[int, int]:
-    try:
-        i, n = (int(v) for v in text.split("/"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"shard {text!r} must look like i/n, e.g. 0/4") from None
-    if n < 1 or not 0 <= i < n:
-        raise argparse.ArgumentTypeError(f"shard {text!r}: need 0 <= i < n")
-    return i, n
 
 
 def _sides(text: str) -> dict[str, str]:
@@ -71,12 +68,7 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
         epilog=EPILOG,
         formatter_class=Formatter,
     )
-    io = p.add_argument_group("input and output")
-    io.add_argument("--root", help="Open-H root (or synthetic leaf set)")
-    io.add_argument("--cohort", help="cohort name (main, cao, hamlyn, ...)")
-    io.add_argument("--out", help="landmark store to write (.h5)")
-    io.add_argument("--force", action="store_true", help="start the store over")
-    io.add_argument("--quiet", action="store_true", help="no progress bar or summary line")
+    add_cohort_io(p, "landmark store")
     seg = p.add_argument_group("segmentation and depth")
     seg.add_argument("--segmenter", choices=SEGMENTERS, default="classical")
     seg.add_argument("--masks", help="label maps for --segmenter masks (folder or .h5)")
@@ -96,35 +88,19 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
         action="store_true",
         help="check each episode's assignment against its recorded kinematics",
     )
-    run_g = p.add_argument_group("distribution")
-    run_g.add_argument(
-        "--shard", type=_shard, help="i/n: episodes i, i+n, ... (default under torchrun: rank)"
-    )
+    add_shard(p)
     p.set_defaults(func=run)
-    sub = p.add_subparsers(title="subcommands", metavar="SUBCOMMAND")
-    m: argparse.ArgumentParser = sub.add_parser(
-        "merge",
-        help="join shard stores, checking that they cover the cohort exactly once",
-        formatter_class=Formatter,
-    )
-    m.add_argument("shards", nargs="+", help="shard stores (.shard-III-of-NNN.h5)")
-    m.add_argument("--out", required=True, help="merged store to write")
+    m = add_merge(p, run_merge)
     m.add_argument("--root", help="Open-H root: also check against the cohort on disk")
     m.add_argument("--cohort", help="cohort name (with --root)")
-    add_force(m)
-    m.add_argument("--quiet", action="store_true", help="no progress bar or summary line")
-    m.set_defaults(func=run_merge)
     return p
 
 
 def run(args: argparse.Namespace) -> int:
     """Run ``openh-kin landmarks``."""
-    from openh_kin.errors import ArgumentError
     from openh_kin.perception import run_landmarks
 
-    missing = [f"--{n}" for n in ("root", "cohort", "out") if getattr(args, n) is None]
-    if missing:
-        raise ArgumentError(f"openh-kin landmarks needs {', '.join(missing)}")
+    require(args, "openh-kin landmarks", ("root", "cohort", "out"))
     options: dict[str, Any] = {}
     if args.segmenter == "sam3":
         options["prompt"] = args.prompt
@@ -182,6 +158,5 @@ def run_merge(args: argparse.Namespace) -> int:
         force=args.force,
         progress=not args.quiet,
     )
-    if not args.quiet:
-        print(f"{path}: merged {len(args.shards)} shards", file=sys.stderr)
+    report_merge(args, path)
     return 0
