@@ -11,8 +11,8 @@ from openh_kin.errors import ArgumentError, OpenHError
 
 __all__ = [
     "Formatter",
-    "add_cohort_io",
     "add_force",
+    "add_io",
     "add_merge",
     "add_shard",
     "parse_shard",
@@ -88,7 +88,7 @@ def add_shard(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def add_cohort_io(parser: argparse.ArgumentParser, store: str) -> Any:
+def add_io(parser: argparse.ArgumentParser, store: str) -> Any:
     """Add the ``input and output`` group of a command that writes one store per cohort.
 
     The group holds ``--root``, ``--cohort``, ``--out`` (help names ``store``, e.g.

@@ -10,14 +10,7 @@ import argparse
 import sys
 from typing import Any
 
-from openh_kin.cli._common import (
-    Formatter,
-    add_cohort_io,
-    add_merge,
-    add_shard,
-    report_merge,
-    require,
-)
+from openh_kin.cli._common import Formatter, add_io, add_merge, add_shard, report_merge, require
 
 __all__ = ["register", "run", "run_merge"]
 
@@ -65,7 +58,7 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
         epilog=EPILOG,
         formatter_class=Formatter,
     )
-    add_cohort_io(p, "feature store")
+    add_io(p, "feature store")
     bb = p.add_argument_group("backbone")
     bb.add_argument("--backbone", choices=("dinov3", "pixels"), default="dinov3")
     bb.add_argument("--weights", help="DINOv3 weights: local folder or hub id")

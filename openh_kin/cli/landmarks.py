@@ -10,14 +10,7 @@ import argparse
 import sys
 from typing import Any
 
-from openh_kin.cli._common import (
-    Formatter,
-    add_cohort_io,
-    add_merge,
-    add_shard,
-    report_merge,
-    require,
-)
+from openh_kin.cli._common import Formatter, add_io, add_merge, add_shard, report_merge, require
 
 __all__ = ["register", "run", "run_merge"]
 
@@ -68,7 +61,7 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
         epilog=EPILOG,
         formatter_class=Formatter,
     )
-    add_cohort_io(p, "landmark store")
+    add_io(p, "landmark store")
     seg = p.add_argument_group("segmentation and depth")
     seg.add_argument("--segmenter", choices=SEGMENTERS, default="classical")
     seg.add_argument("--masks", help="label maps for --segmenter masks (folder or .h5)")
