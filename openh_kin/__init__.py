@@ -33,6 +33,7 @@ _LAZY = {
     "get_cohort": "openh_kin.cohorts",
     "load_splits": "openh_kin.splits",
     "make_splits": "openh_kin.splits",
+    "OpenHKinematics": "openh_kin.dataset",
     "Prediction": "openh_kin.predictions",
     "read_predictions": "openh_kin.predictions",
     "write_predictions": "openh_kin.predictions",
