@@ -179,10 +179,13 @@ def _run(
     with tqdm(total=total, disable=not progress, desc=desc, unit="episode") as bar:
         if jobs <= 1:
             _limit_threads()
-            for job in jobs_list:
-                for key, val in fn(job, *extra_args):
-                    results[key] = val
-                bar.update(len(job.indices))
+            try:
+                for job in jobs_list:
+                    for key, val in fn(job, *extra_args):
+                        results[key] = val
+                    bar.update(len(job.indices))
+            finally:  # leave no store open in the caller's process
+                _close_stores()
         else:
             with ProcessPoolExecutor(max_workers=jobs, initializer=_limit_threads) as pool:
                 futures = [(pool.submit(fn, job, *extra_args), job) for job in jobs_list]
