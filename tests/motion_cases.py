@@ -10,9 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from openh_kin.episode import Intervals
 from openh_kin.synth.camera import PinholeCamera
-from openh_kin.synth.kinematics import InstrumentModel, MotionStats, Workspace, simulate_arm
+from openh_kin.synth.kinematics import simulate_trajectory
 from openh_kin.trajectory import Trajectory
 
 CAMERA = PinholeCamera.from_fov(320, 180, 60.0)
@@ -22,27 +21,4 @@ def phase_trajectory(
     g: np.random.Generator, key: str, n: int = 150, fps: float = 30.0, gap_at: int | None = None
 ) -> Trajectory:
     """Both arms of ``n`` frames of synthetic phase motion; a 0.4 s gap before ``gap_at``."""
-    t = np.arange(n) / fps
-    if gap_at is not None:
-        t[gap_at:] += 0.4
-    arms = [
-        simulate_arm(
-            g,
-            n,
-            fps,
-            arm=a,
-            camera=CAMERA,
-            workspace=Workspace(),
-            stats=MotionStats(),
-            instrument=InstrumentModel(),
-        )
-        for a in range(2)
-    ]
-    return Trajectory(
-        key,
-        t,
-        np.stack([a.tip_m for a in arms]),
-        np.stack([a.quat_xyzw for a in arms]),
-        np.stack([a.jaw_rad for a in arms]),
-        Intervals.from_timestamps(t, fps).interval_id,
-    )
+    return simulate_trajectory(g, key, n, fps, gap_at=gap_at, gap_s=0.4, camera=CAMERA)

@@ -21,7 +21,6 @@ import time
 import numpy as np
 import torch
 
-from openh_kin.episode import Intervals
 from openh_kin.metrics import (
     MOTION_CLASSES,
     MotionThresholds,
@@ -31,37 +30,15 @@ from openh_kin.metrics import (
 )
 from openh_kin.models.mstcn import MSTCNConfig, train_segmenter
 from openh_kin.synth.camera import PinholeCamera
-from openh_kin.synth.kinematics import InstrumentModel, MotionStats, Workspace, simulate_arm
+from openh_kin.synth.kinematics import simulate_trajectory
 
 CAMERA = PinholeCamera.from_fov(320, 180, 60.0)
 
 
 def phase_episode(g: np.random.Generator, key: str, n: int = 150, fps: float = 30.0) -> Trajectory:
     """Two arms of synthetic phase kinematics; a 0.5 s recording gap in one episode of ten."""
-    t = np.arange(n) / fps
-    if g.random() < 0.1:
-        t[int(g.integers(30, n - 30)) :] += 0.5
-    arms = [
-        simulate_arm(
-            g,
-            n,
-            fps,
-            arm=a,
-            camera=CAMERA,
-            workspace=Workspace(),
-            stats=MotionStats(),
-            instrument=InstrumentModel(),
-        )
-        for a in range(2)
-    ]
-    return Trajectory(
-        key,
-        t,
-        np.stack([a.tip_m for a in arms]),
-        np.stack([a.quat_xyzw for a in arms]),
-        np.stack([a.jaw_rad for a in arms]),
-        Intervals.from_timestamps(t, fps).interval_id,
-    )
+    gap_at = int(g.integers(30, n - 30)) if g.random() < 0.1 else None
+    return simulate_trajectory(g, key, n, fps, gap_at=gap_at, gap_s=0.5, camera=CAMERA)
 
 
 def reconstruction(

@@ -25,7 +25,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -33,6 +33,9 @@ from numpy.typing import NDArray
 from openh_kin import quaternion as quat
 from openh_kin.episode import MOTION_CLASSES
 from openh_kin.synth.camera import PinholeCamera
+
+if TYPE_CHECKING:
+    from openh_kin.trajectory import Trajectory
 
 __all__ = [
     "CLOSED_MOTION",
@@ -583,3 +586,62 @@ def base_transform(
     out[:3, :3] = rot
     out[:3, 3] = rng.uniform(-max_shift_m, max_shift_m, 3)
     return out
+
+
+def simulate_trajectory(
+    rng: np.random.Generator,
+    key: str,
+    n_frames: int,
+    fps: float = 30.0,
+    *,
+    gap_at: int | None = None,
+    gap_s: float = 0.4,
+    camera: PinholeCamera | None = None,
+) -> Trajectory:
+    """Both arms' synthetic phase kinematics as a :class:`~openh_kin.trajectory.Trajectory`.
+
+    Kinematics only (no rendering): :func:`simulate_arm` for PSM1 then PSM2 with the default
+    workspace, motion statistics and instrument, and a 320x180, 60 degree camera unless one is
+    given. Used by tests and benchmarks that need recorded-like motion without a leaf.
+
+    Args:
+        rng: Random generator (consumed in arm order).
+        key: Episode key of the trajectory.
+        n_frames: Frames ``T``.
+        fps: Frame rate (Hz).
+        gap_at: When given, a recording gap of ``gap_s`` seconds opens before this frame.
+        gap_s: Length of that gap, seconds.
+        camera: Camera the RCMs are placed for.
+
+    Returns:
+        A trajectory with ``(2, T, 3)`` tip positions (m), ``(2, T, 4)`` xyzw quaternions,
+        ``(2, T)`` jaw angles (rad) and gap-aware interval ids.
+    """
+    from openh_kin.episode import Intervals
+    from openh_kin.trajectory import Trajectory as _Trajectory
+
+    cam = camera if camera is not None else PinholeCamera.from_fov(320, 180, 60.0)
+    t = np.arange(n_frames) / fps
+    if gap_at is not None:
+        t[gap_at:] += gap_s
+    arms = [
+        simulate_arm(
+            rng,
+            n_frames,
+            fps,
+            arm=a,
+            camera=cam,
+            workspace=Workspace(),
+            stats=MotionStats(),
+            instrument=InstrumentModel(),
+        )
+        for a in range(2)
+    ]
+    return _Trajectory(
+        key,
+        t,
+        np.stack([a.tip_m for a in arms]),
+        np.stack([a.quat_xyzw for a in arms]),
+        np.stack([a.jaw_rad for a in arms]),
+        Intervals.from_timestamps(t, fps).interval_id,
+    )
