@@ -45,6 +45,7 @@ def synth_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def tiny_dinov3() -> torch.nn.Module:
+    pytest.importorskip("transformers", reason="the dinov3 backbone needs openh-kin[vision]")
     from transformers import DINOv3ViTConfig, DINOv3ViTModel
 
     torch.manual_seed(0)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from openh_kin.models.visual import VisualConfig, VisualFeatureNet, gaussian_pool, grid_centres
@@ -71,6 +72,7 @@ def test_missing_landmark_coordinates_do_not_matter() -> None:
 
 
 def test_gradients_reach_the_convolutions_not_the_frozen_backbone() -> None:
+    pytest.importorskip("transformers", reason="the dinov3 backbone needs openh-kin[vision]")
     from transformers import DINOv3ViTConfig, DINOv3ViTModel
 
     from openh_kin.features import gaussian_projection, make_backbone
