@@ -225,16 +225,39 @@ class StoreSource:
         self._handle = None
         self._pid = -1
 
+    def _snapshot(self) -> None:
+        """Read the complete keys and the root provenance once (the file is closed after)."""
+        store = self.handle()
+        try:
+            self._keys = frozenset(store.keys())
+            self._attrs = dict(store.attrs)
+        finally:
+            self.close()
+        self._digest: str | None = None
+
     def keys(self) -> frozenset[str]:
         """Episode keys the store holds completely."""
-        raise NotImplementedError
+        return self._keys
 
     def __contains__(self, key: object) -> bool:
         return key in self.keys()
 
     def digest(self) -> str:
-        """Hash of what the store holds (cache key of the statistics)."""
-        raise NotImplementedError
+        """``sha256:`` of the root provenance, the complete keys and the file size.
+
+        The store's writer is deterministic for its parameters and inputs (both in the
+        provenance), so this changes whenever the content can; it costs no pass over the file.
+        It keys the cache of the training statistics.
+        """
+        if self._digest is None:
+            body = {
+                "schema": self.schema_id,
+                "attrs": {k: _jsonable(v) for k, v in sorted(self._attrs.items())},
+                "keys": sorted(self._keys),
+                "size": self.path.stat().st_size,
+            }
+            self._digest = hash_bytes(json.dumps(body, sort_keys=True, default=str).encode())
+        return self._digest
 
     def fields(self, key: str, rows: NDArray[np.int64], n_frames: int) -> dict[str, NDArray[Any]]:
         """Sample fields of ``key`` at video-frame ``rows``, each ``(2, N, ...)``.
@@ -286,38 +309,12 @@ class LandmarkSource(StoreSource):
         self.feature_standardize = np.array(
             [True] * len(coords) + [False] * len(avail) + [True] * (len(mask) + len(depth))
         )
-        store = self.handle()
-        try:
-            self._keys = frozenset(store.keys())
-            self._attrs = dict(store.attrs)
-        finally:
-            self.close()
-        self._digest: str | None = None
+        self._snapshot()
 
     def _open(self) -> Any:
         from openh_kin.io.stores import LandmarkStore
 
         return LandmarkStore(self.path)
-
-    def keys(self) -> frozenset[str]:
-        """Complete episodes of the store."""
-        return self._keys
-
-    def digest(self) -> str:
-        """``sha256:`` of the root provenance, the complete keys and the file size.
-
-        The store's writer is deterministic for its parameters and inputs (both in the
-        provenance), so this changes whenever the content can; it costs no pass over the file.
-        """
-        if self._digest is None:
-            body = {
-                "schema": self.schema_id,
-                "attrs": {k: _jsonable(v) for k, v in sorted(self._attrs.items())},
-                "keys": sorted(self._keys),
-                "size": self.path.stat().st_size,
-            }
-            self._digest = hash_bytes(json.dumps(body, sort_keys=True, default=str).encode())
-        return self._digest
 
     def fields(self, key: str, rows: NDArray[np.int64], n_frames: int) -> dict[str, NDArray[Any]]:
         """Fields at ``rows`` (see the class docstring); store arrays are ``(T, 2, ...)``."""
@@ -390,34 +387,12 @@ class VisualSource(StoreSource):
         super().__init__(path)
         self.feature_names = tuple(f"app.{i:03d}" for i in range(128))
         self.feature_standardize = np.ones(128, dtype=bool)
-        store = self.handle()
-        try:
-            self._keys = frozenset(store.keys())
-            self._attrs = dict(store.attrs)
-        finally:
-            self.close()
-        self._digest: str | None = None
+        self._snapshot()
 
     def _open(self) -> Any:
         from openh_kin.io.array_stores import VisualStore
 
         return VisualStore(self.path)
-
-    def keys(self) -> frozenset[str]:
-        """Complete episodes of the store."""
-        return self._keys
-
-    def digest(self) -> str:
-        """``sha256:`` of the root provenance, the complete keys and the file size."""
-        if self._digest is None:
-            body = {
-                "schema": self.schema_id,
-                "attrs": {k: _jsonable(v) for k, v in sorted(self._attrs.items())},
-                "keys": sorted(self._keys),
-                "size": self.path.stat().st_size,
-            }
-            self._digest = hash_bytes(json.dumps(body, sort_keys=True, default=str).encode())
-        return self._digest
 
     def fields(self, key: str, rows: NDArray[np.int64], n_frames: int) -> dict[str, NDArray[Any]]:
         """Fields at ``rows`` (class docstring); store arrays are ``(T, 2, ...)``."""
