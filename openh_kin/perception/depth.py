@@ -28,8 +28,8 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import NDArray
 
-from openh_kin.errors import ArgumentError, DatasetNotFoundError, FormatError
-from openh_kin.perception.segmenters import EpisodeRef
+from openh_kin.errors import ArgumentError
+from openh_kin.perception.segmenters import EpisodeRef, open_sidecar
 
 __all__ = [
     "DEPTH_SOURCES",
@@ -103,23 +103,16 @@ class GroundTruthDepth:
 
     def begin_episode(self, ref: EpisodeRef) -> None:
         """Open the leaf's sidecar."""
-        from openh_kin.synth import GroundTruth
-
-        path = ref.leaf_dir / "synth" / "ground_truth.h5"
-        if self._path != path:
-            self.close()
-            if not path.is_file():
-                raise DatasetNotFoundError(
-                    f"{ref.key}: depth 'gt' needs the synthetic ground truth {path}, which does "
-                    "not exist (use --depth depth-anything or --depth none)"
-                )
-            self._gt = GroundTruth(path)
-            self._path = path
-        n = int(self._gt._group(ref.episode_index)["instrument_depth_m"].shape[0])
-        if n != ref.n_frames:
-            raise FormatError(
-                f"{path}: episode {ref.key} has {n} depth frames but its video has {ref.n_frames}"
-            )
+        self._gt, self._path = open_sidecar(
+            ref,
+            self._gt,
+            self._path,
+            self.close,
+            dataset="instrument_depth_m",
+            noun="depth",
+            what="depth 'gt'",
+            instead="use --depth depth-anything or --depth none",
+        )
         self._ref = ref
 
     def depth_batch(

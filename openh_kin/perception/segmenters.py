@@ -158,6 +158,51 @@ def instances_from_labels(
 # ------------------------------------------------------------------------------- gt
 
 
+def open_sidecar(
+    ref: EpisodeRef,
+    gt: Any,
+    path: Path | None,
+    close: Any,
+    *,
+    dataset: str,
+    noun: str,
+    what: str,
+    instead: str,
+) -> tuple[Any, Path]:
+    """The synthetic ground-truth sidecar of ``ref``'s leaf, (re)opened when the leaf changes.
+
+    Shared by the ``gt`` segmenter and the ``gt`` depth source. ``gt`` and ``path`` are the
+    caller's open sidecar and its path (``None`` at first); ``close`` closes the caller's
+    sidecar before another leaf's is opened. Checks that the sidecar's ``dataset`` has one frame
+    per video frame of the episode (``noun`` names those frames in the message).
+
+    Returns:
+        The open :class:`~openh_kin.synth.GroundTruth` and its path.
+
+    Raises:
+        DatasetNotFoundError: the leaf has no sidecar (not a synthetic leaf).
+        FormatError: the sidecar's frame count differs from the video's.
+    """
+    from openh_kin.synth import GroundTruth
+
+    want = ref.leaf_dir / "synth" / "ground_truth.h5"
+    if path != want:
+        close()
+        if not want.is_file():
+            raise DatasetNotFoundError(
+                f"{ref.key}: {what} needs the synthetic ground truth {want}, which does not "
+                f"exist ({instead})"
+            )
+        gt, path = GroundTruth(want), want
+    n = int(gt._group(ref.episode_index)[dataset].shape[0])
+    if n != ref.n_frames:
+        raise FormatError(
+            f"{want}: episode {ref.key} has {n} {noun} frames but its video has "
+            f"{ref.n_frames}; regenerate the leaf"
+        )
+    return gt, want
+
+
 class GroundTruthSegmenter:
     """Instances from a synthetic leaf's ground-truth sidecar, shuffled and without arms.
 
@@ -188,25 +233,16 @@ class GroundTruthSegmenter:
 
     def begin_episode(self, ref: EpisodeRef) -> None:
         """Open the leaf's sidecar and check the episode's frame count."""
-        from openh_kin.synth import GroundTruth
-
-        path = ref.leaf_dir / "synth" / "ground_truth.h5"
-        if self._path != path:
-            self.close()
-            if not path.is_file():
-                raise DatasetNotFoundError(
-                    f"{ref.key}: segmenter 'gt' needs the synthetic ground truth {path}, which "
-                    "does not exist (only synthetic leaves have it; use --segmenter classical, "
-                    "masks or sam3)"
-                )
-            self._gt = GroundTruth(path)
-            self._path = path
-        n = int(self._gt._group(ref.episode_index)["labels"].shape[0])
-        if n != ref.n_frames:
-            raise FormatError(
-                f"{path}: episode {ref.key} has {n} label frames but its video has "
-                f"{ref.n_frames}; regenerate the leaf"
-            )
+        self._gt, self._path = open_sidecar(
+            ref,
+            self._gt,
+            self._path,
+            self.close,
+            dataset="labels",
+            noun="label",
+            what="segmenter 'gt'",
+            instead="only synthetic leaves have it; use --segmenter classical, masks or sam3",
+        )
         self._ref = ref
         self._cache = None
 
