@@ -54,13 +54,27 @@ def test_gap_free_synthetic_leaves_are_served_by_lerobot(tmp_path: Path, cohort:
             assert item["task"] == rec["task"]
 
 
-def test_synthetic_leaves_with_gaps_are_refused_unless_allowed(tmp_path: Path) -> None:
+@pytest.mark.parametrize(
+    ("gap_encoding", "refusal"),
+    [
+        # frame_index jumps over the dropped run (openh-kin's own encoding)
+        ("frame_index", r"episode 0: 1 recording gap.*--gap-share 0"),
+        # Open-H's converter: frame_index stays 0..T-1, only the timestamp jumps (the default)
+        (
+            "timestamp",
+            r"episode 0: from row \d+ the timestamp is \+[\d.]+ s off row / fps.*--gap-share 0",
+        ),
+    ],
+)
+def test_synthetic_leaves_with_gaps_are_refused_unless_allowed(
+    tmp_path: Path, gap_encoding: str, refusal: str
+) -> None:
     m = make_cohort(
         tmp_path, "main", episodes=3, seed=2, version=READS, resolution=(64, 64),
-        episode_frames=(30, 36), gap_share=1.0,
+        episode_frames=(30, 36), gap_share=1.0, gap_encoding=gap_encoding,
     )  # fmt: skip
     for lf in m.leaves:
-        with pytest.raises(FormatError, match=r"episode 0: 1 recording gap.*--gap-share 0"):
+        with pytest.raises(FormatError, match=refusal):
             load_lerobot_dataset(tmp_path / lf["path"], video_backend="pyav")
     if READS != "v3.0":
         return  # lerobot 0.3.3 refuses timestamp jumps at load even when we allow them
