@@ -61,4 +61,4 @@ def test_every_console_script_answers_help(script: str, capsys: pytest.CaptureFi
 
 
 def test_scripts_are_declared() -> None:
-    assert {"openh-kin", "openh-split"} <= set(SCRIPTS)
+    assert {"openh-kin", "openh-split", "openh-sync"} <= set(SCRIPTS)
