@@ -24,6 +24,7 @@ SUBCOMMANDS: tuple[str, ...] = (
     "landmarks",
     "demo",
     "features",
+    "train",
 )
 """Modules ``openh_kin.cli.<name>`` that register a subcommand, in ``--help`` order."""
 

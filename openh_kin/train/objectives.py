@@ -32,6 +32,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -171,7 +172,7 @@ def prepare_batch(batch: Mapping[str, Any], stats: Any, device: str = "cpu") -> 
 
     pad = f("pad_mask").to(torch.bool)
     valid = f("state_valid").to(torch.bool) & pad[:, None, :]
-    anchor = torch.as_tensor(stats.q_anchor_xyzw, dtype=torch.float32, device=device)
+    anchor = torch.tensor(np.array(stats.q_anchor_xyzw), dtype=torch.float32, device=device)
     qv = f("q_v").to(torch.float32)
     qv_ok = torch.isfinite(qv).all(-1, keepdim=True) & (qv.abs().sum(-1, keepdim=True) > 0)
     qv = torch.where(qv_ok, qv, anchor[None, :, None, :].expand_as(qv))

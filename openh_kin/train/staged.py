@@ -339,7 +339,21 @@ def _loader(ds: Any, batch_size: int, *, shuffle: bool, seed: int, pad: bool = T
 
 
 def _reference_stats(stats: Any) -> ReferenceStats:
-    return ReferenceStats.from_norm_stats(stats)
+    from types import SimpleNamespace
+
+    names = (
+        "q_anchor_xyzw",
+        "s_q2",
+        "s_dq2",
+        "increment_rms_position",
+        "increment_rms_jaw",
+        "position_std_m",
+        "displacement_rms_m",
+    )
+    # copies: the dataset's arrays may be read-only views
+    return ReferenceStats.from_norm_stats(
+        SimpleNamespace(**{n: np.array(getattr(stats, n), dtype=np.float64) for n in names})
+    )
 
 
 # ------------------------------------------------------------------------------ model helpers
