@@ -9,12 +9,11 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
+from train_fixtures import TINY, make_inputs
 
 from openh_kin.cli.main import main
 from openh_kin.errors import ArgumentError, OutputExistsError
 from openh_kin.train.objectives import STAGE_MODULES
-
-from train_fixtures import TINY, make_inputs
 
 
 @pytest.fixture(scope="module")
