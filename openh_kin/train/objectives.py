@@ -271,7 +271,7 @@ def _common_stats(model: nn.Module, stats: Any, like: torch.Tensor) -> dict[str,
     got = _scales_of(model, like)
 
     def t(x: Any) -> torch.Tensor:
-        return torch.as_tensor(x, dtype=like.dtype, device=like.device)
+        return torch.tensor(np.array(x, dtype=np.float64), dtype=like.dtype, device=like.device)
 
     fallback = {
         "increment_rms_position": stats.increment_rms_position,
