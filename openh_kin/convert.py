@@ -349,6 +349,24 @@ class _Job:
     specs: Mapping[str, Any]
     parts: Mapping[str, Path]
     to_version: str
+    image_sources: Mapping[str, _ImageSource] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class _ImageSource:
+    """How to encode one camera's episodes that the source keeps as PNG files (picklable).
+
+    Attributes:
+        codec: Encoder family (``"av1"``, ``"h264"``, ``"mpeg4"``, or the default AV1), the
+            codec of the camera's other videos in the source.
+        reference: One of the camera's other videos (``None`` when none exists); with v3.0
+            output the encoded video must share its codec header (stream copy joins them).
+        header: That reference's codec header (``extradata``).
+    """
+
+    codec: str
+    reference: Path | None
+    header: bytes
 
 
 _READERS: dict[Path, LeafReader] = {}
@@ -385,6 +403,12 @@ def _prepare(job: _Job) -> _Prepared:
     v3_out = job.to_version == "v3.0"
     for key in job.cameras:
         ref = meta.videos.get(key)
+        if ref is not None and ref.images:
+            encoded = _encode_images(reader, job, key, t, out)
+            if encoded is None:
+                return out
+            out.videos[key] = encoded
+            continue
         if ref is None:
             if v3_out:
                 out.reason = (
@@ -450,6 +474,99 @@ def _prepare(job: _Job) -> _Prepared:
     out.episode = ep2
     out.notes.extend(notes)
     return out
+
+
+def _codec_header(path: Path) -> tuple[str, bytes]:
+    """``(codec name, extradata)`` of the first video stream of ``path``."""
+    from openh_kin.io.video.probe import open_input, video_stream
+
+    src = open_input(path)
+    try:
+        ctx = video_stream(src, path).codec_context
+        return str(ctx.codec.canonical_name), bytes(ctx.extradata or b"")
+    finally:
+        src.close()
+
+
+def _image_sources(reader: LeafReader, keys: Sequence[str]) -> dict[str, _ImageSource]:
+    """Per camera with PNG-served episodes, the codec and reference video to encode them with."""
+    from openh_kin.io.video.codecs import DEFAULT_CODEC
+
+    out: dict[str, _ImageSource] = {}
+    for key in keys:
+        refs = [m.videos.get(key) for m in reader.episodes]
+        if not any(r is not None and r.images for r in refs):
+            continue
+        reference = next((r.path for r in refs if r is not None and not r.images), None)
+        codec, header = DEFAULT_CODEC, b""
+        if reference is not None:
+            try:
+                name, header = _codec_header(reference)
+            except (VideoError, DatasetNotFoundError):
+                reference = None
+            else:
+                codec = name if name in ("av1", "h264", "mpeg4") else DEFAULT_CODEC
+        out[key] = _ImageSource(codec=codec, reference=reference, header=header)
+    return out
+
+
+def _encode_images(
+    reader: LeafReader, job: _Job, key: str, t: int, out: _Prepared
+) -> EncodedVideo | None:
+    """Encode an episode's PNG frames (``missing_video_batch``) into the writer's video part.
+
+    Open-H's dVRK converter leaves the last partial batch of 12 episodes without an mp4 (their
+    frames stay as PNG files); lerobot's v3.0 layout needs a video for every episode, so the
+    frames are encoded here, with the codec of the camera's other videos (lossy, once). With
+    v3.0 output the result must share the other videos' codec header, since the camera's
+    videos are joined by stream copy; otherwise the episode is rejected with the reason.
+    Returns ``None`` with ``out.reason`` set when the episode cannot be kept.
+    """
+    from dataclasses import replace
+
+    src = job.image_sources.get(key)
+    codec = src.codec if src is not None else "av1"
+    spec = job.specs[key]
+    part = job.parts[key]
+    reference = src.reference if src is not None and job.to_version == "v3.0" else None
+    want = src.header if src is not None and reference is not None else None
+    try:
+        # One encoder thread first (what a writer's worker processes use: some encoders, such
+        # as mpeg4, write another codec header with more threads), then the encoder's choice.
+        for threads in (1, None):
+            with reader.open_video(job.source_index, key) as vr:
+                folder = vr.path
+                if len(vr) != t or vr.missing:
+                    out.reason = (
+                        f"images of {key} ({folder}) hold {len(vr) - len(vr.missing)} frames "
+                        f"numbered 0..{len(vr) - 1} for {t} rows; one PNG per row is needed"
+                    )
+                    return None
+                encoded: EncodedVideo = replace(spec, codec=codec).encode(
+                    part, iter(vr), n_frames=t, threads=threads, force=True
+                )
+            name, header = _codec_header(part)
+            if want is None or header == want:
+                break
+        else:
+            part.unlink(missing_ok=True)
+            out.reason = (
+                f"the PNG frames of {key} ({folder}) were encoded with {codec} ({name}), "
+                "but the codec header differs from the camera's other videos "
+                f"({reference.name if reference else '?'}); v3.0 joins them by stream copy. "
+                "Convert to v2.1, or re-encode the leaf's videos with one encoder first"
+            )
+            return None
+    except (VideoError, DatasetNotFoundError, FormatError) as exc:
+        part.unlink(missing_ok=True)
+        out.reason = f"images of {key}: {exc}"
+        return None
+    out.notes.append(
+        {"kind": "video_encoded_from_images", "count": 1,
+         "detail": f"{key}: {t} PNG frames of {folder.name} encoded with {encoded.info.codec} "
+                   "(the source has no mp4 for this episode; missing_video_batch)"}
+    )  # fmt: skip
+    return replace(encoded, spec=spec)
 
 
 # --------------------------------------------------------------------------------- a leaf
@@ -548,10 +665,12 @@ def convert_leaf(
     extras, dropped = _extra_features(reader, layout)
     writer = _writer_for(reader, dst, to=to, layout=layout, cameras=keys, force=force)
     rejected: dict[int, str] = {}
+    image_sources: dict[str, _ImageSource] = {}
     episode_map: list[dict[str, Any]] = []
     counts: Counter[str] = Counter()
     try:
         specs = {k: writer.video_spec(k) for k in keys}
+        image_sources = _image_sources(reader, keys)
         job_list = [
             _Job(
                 leaf=src,
@@ -563,6 +682,7 @@ def convert_leaf(
                 specs=specs,
                 parts={k: writer.incoming_path(k, m.episode_index) for k in keys},
                 to_version=to,
+                image_sources=image_sources,
             )
             for m in reader.episodes
         ]
@@ -637,7 +757,12 @@ def convert_leaf(
         ],
         "episodes": episode_map,
     }
-    params = {"to": to, "cameras": list(keys), "video": "stream copy"}
+    video = "stream copy"
+    if image_sources:
+        video += "; episodes kept as PNG encoded with " + ", ".join(
+            f"{k}: {v.codec}" for k, v in sorted(image_sources.items())
+        )
+    params = {"to": to, "cameras": list(keys), "video": video}
     record = CONVERSION_RECORD.write_json(
         dst / RECORD_PATH, payload, parameters=params, inputs={"meta/info.json": info_hash}
     )

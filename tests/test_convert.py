@@ -45,7 +45,8 @@ def quirky(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         src, "main", episodes=7, resolution=(64, 64), episode_frames=(24, 36), quirks=QUIRKS[:5],
         seed=3, gap_share=0.5, gap_frames=(2, 4),
         gap_encoding="frame_index",  # gaps survive float32_epoch only where frame_index jumps
-        # QUIRKS[:5]: convert does not yet read episodes served from PNG (missing_video_batch)
+        # QUIRKS[:5]: missing_video_batch re-encodes PNG frames (lossy), which the bit-identity
+        # checks here cannot take; tests/test_convert.py tests it on its own
     )  # fmt: skip
     v3 = convert(src, base / "v3", to="v3.0")
     v2 = convert(base / "v3", base / "v2", to="v2.1")
@@ -223,3 +224,64 @@ def test_cli_convert(quirky, tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         cli_main(["convert", "--help"])
     assert exc.value.code == 0 and "stream" in capsys.readouterr().out
+
+
+@pytest.fixture(scope="module")
+def png_batch(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """14 cautery episodes, the last partial batch of 12 (episodes 12, 13) kept as PNG only."""
+    base = tmp_path_factory.mktemp("png-batch")
+    make_cohort(
+        base / "src", "cao", episodes=14, resolution=(64, 48), episode_frames=(20, 30),
+        quirks=["missing_video_batch"], gap_share=0.0, seed=4, codec="mpeg4",
+    )  # fmt: skip
+    return {"src": base / "src", "base": base}
+
+
+@pytest.mark.parametrize("to", ["v3.0", "v2.1"])
+def test_png_served_episodes_are_encoded_and_recorded(png_batch, to):
+    """missing_video_batch: no episode is lost; the PNG frames become the episode's video."""
+    out = png_batch["base"] / f"out-{to}"
+    [lc] = convert(png_batch["src"], out, to=to).leaves
+    assert lc.episodes == 14 and lc.rejected == {}
+    assert lc.repair_counts == {"video_encoded_from_images": 2}
+    rec = read_record(lc.target)
+    by_source = {e["source_episode_index"]: e for e in rec["episodes"]}
+    for e in range(14):
+        kinds = [r["kind"] for r in by_source[e]["repairs"]]
+        assert kinds == (["video_encoded_from_images"] if e >= 12 else [])
+    assert "PNG encoded with" in rec["parameters"]["video"]
+    src, dst = LeafReader(lc.source), LeafReader(lc.target)
+    for e in (0, 11, 12, 13):
+        assert src.read_episode(e).n_frames == dst.read_episode(e).n_frames
+        with src.open_video(e, CAM) as a, dst.open_video(e, CAM) as b:
+            assert type(b) is VideoReader and len(a) == len(b)
+            fa, fb = np.stack(list(a)).astype(float), np.stack(list(b)).astype(float)
+        if e < 12:
+            np.testing.assert_array_equal(fa, fb)  # stream copy
+        else:
+            psnr = 10 * np.log10(255.0**2 / np.mean((fa - fb) ** 2))
+            assert 30.0 < psnr < 100.0  # encoded once, lossy
+    assert dst.check_videos() == {}
+
+
+def test_png_episode_with_another_codec_header_is_rejected_with_the_reason(
+    png_batch, monkeypatch
+):
+    """v3.0 joins by stream copy: a re-encoded episode that cannot join is left out, named."""
+    import openh_kin.convert as conv
+
+    real = conv._codec_header
+    calls = {"n": 0}
+
+    def header(path):
+        name, data = real(path)
+        if "out-mismatch" in str(path):  # the episode encoded for the output
+            calls["n"] += 1
+            return name, data + b"-other"
+        return name, data
+
+    monkeypatch.setattr(conv, "_codec_header", header)
+    [lc] = convert(png_batch["src"], png_batch["base"] / "out-mismatch", to="v3.0").leaves
+    assert calls["n"] > 0
+    assert sorted(lc.rejected) == [12, 13] and lc.episodes == 12
+    assert all("codec header differs" in r and "Convert to v2.1" in r for r in lc.rejected.values())

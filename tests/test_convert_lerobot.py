@@ -54,7 +54,8 @@ def converted(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         src, "main", episodes=7, resolution=(64, 64), episode_frames=(24, 36), quirks=QUIRKS[:5],
         seed=3, gap_share=0.5, gap_frames=(2, 4),
         gap_encoding="frame_index",  # gaps survive float32_epoch only where frame_index jumps
-        # QUIRKS[:5]: convert does not yet read episodes served from PNG (missing_video_batch)
+        # QUIRKS[:5]: missing_video_batch re-encodes PNG frames (lossy), which the bit-identity
+        # checks here cannot take; tests/test_convert.py tests it on its own
     )  # fmt: skip
     report = convert(src, base / "v3", to="v3.0")
     return {"src": src, "out": base / "v3", "report": report}
