@@ -264,9 +264,7 @@ def test_png_served_episodes_are_encoded_and_recorded(png_batch, to):
     assert dst.check_videos() == {}
 
 
-def test_png_episode_with_another_codec_header_is_rejected_with_the_reason(
-    png_batch, monkeypatch
-):
+def test_png_episode_with_another_codec_header_is_rejected_with_the_reason(png_batch, monkeypatch):
     """v3.0 joins by stream copy: a re-encoded episode that cannot join is left out, named."""
     import openh_kin.convert as conv
 

@@ -96,3 +96,28 @@ def test_converted_quirky_leaves_load_with_repaired_states_and_identical_frames(
                 np.testing.assert_array_equal(frame, ours[t])
                 row += 1
     assert gaps >= 1
+
+
+def test_png_served_episodes_converted_to_v3_load_in_lerobot(tmp_path: Path) -> None:
+    """missing_video_batch: the episodes encoded from PNG frames load like the others."""
+    make_cohort(
+        tmp_path / "src", "cao", episodes=14, resolution=(64, 48), episode_frames=(16, 20),
+        quirks=["missing_video_batch"], gap_share=0.0, seed=4, codec="mpeg4",
+    )  # fmt: skip
+    [lc] = convert(tmp_path / "src", tmp_path / "v3", to="v3.0").leaves
+    assert lc.episodes == 14 and lc.repair_counts == {"video_encoded_from_images": 2}
+    ds = load_lerobot_dataset(lc.target, video_backend="pyav")
+    ours = LeafReader(lc.target)
+    assert ds.num_episodes == 14
+    row = 0
+    for e in range(14):
+        ep = ours.read_episode(e)
+        state = ep.state8().transpose(1, 0, 2).reshape(ep.n_frames, 16).astype(np.float32)
+        with ours.open_video(e, CAM) as vr:
+            frames = vr.read(list(range(ep.n_frames)))
+        for t in range(ep.n_frames):
+            item = ds[row]
+            np.testing.assert_array_equal(item["observation.state"].numpy(), state[t])
+            frame = np.rint(item[CAM].numpy() * 255.0).astype(np.uint8).transpose(1, 2, 0)
+            np.testing.assert_array_equal(frame, frames[t])
+            row += 1
