@@ -185,3 +185,39 @@ def test_stage_one_through_the_command_and_bad_requests(
     bad = build_parser().parse_args(_train_args(inputs, tmp_path / "m", "--model", "nope"))
     with pytest.raises(ArgumentError, match="unknown model"):
         bad.func(bad)
+
+
+def test_calibrate_jaw_affine_matches_least_squares(inputs: dict[str, Path]) -> None:
+    from types import SimpleNamespace
+
+    from openh_kin.temporal_input import collate_temporal
+    from openh_kin.train.objectives import model_inputs, prepare_batch
+    from openh_kin.train.staged import DataSpec, _dataset, calibrate
+
+    class Affine(torch.nn.Module):
+        def forward(self, x: torch.Tensor, *rest: torch.Tensor) -> SimpleNamespace:
+            jaw_v = rest[-1]
+            b, a, t, _ = x.shape
+            q = torch.zeros(b, a, t, 4)
+            q[..., 3] = 1
+            return SimpleNamespace(position=torch.zeros(b, a, t, 3), quat_xyzw=q, jaw=0.5 * jaw_v)
+
+    spec = DataSpec(
+        root=str(inputs["root"]), cohort="main", fold=1, landmarks=str(inputs["landmarks"])
+    )
+    val = _dataset(spec, "val", visual=str(inputs["visual"]))
+    got = calibrate(Affine(), val, batch_size=3)
+    xs, ys = [], []
+    st = val.stats
+    for i in range(len(val)):
+        b = prepare_batch(collate_temporal([val[i]]), st)
+        out = Affine()(*model_inputs(b))
+        xs.append((out.jaw[b.valid].double() * st.jaw_std_rad + st.jaw_mean_rad).numpy())
+        ys.append((b.jaw[b.valid].double() * st.jaw_std_rad + st.jaw_mean_rad).numpy())
+    slope, icpt = np.polyfit(np.concatenate(xs), np.concatenate(ys), 1)
+    assert got["position_gain"] == [1.0, 1.0, 1.0]  # no heads: no gain to calibrate
+    if slope > 1e-3:
+        np.testing.assert_allclose(got["jaw_affine"], [slope, icpt], rtol=1e-6, atol=1e-9)
+    else:  # a non-positive slope falls back to the mean offset
+        assert got["jaw_affine"][0] == 1.0
+    assert calibrate(Affine(), val, jaw=False)["jaw_affine"] == [1.0, 0.0]
