@@ -43,7 +43,7 @@ import openh_kin.train.objectives as objectives_mod
 from openh_kin.models.reference import ReferenceConfig, ReferenceNetwork, ReferenceStats
 from openh_kin.quaternion import normalize
 from openh_kin.train.objectives import model_inputs, prepare_batch, stage_loss
-from openh_kin.train.staged import _set_trainable, _zero_init
+from openh_kin.train.staged import set_trainable, zero_init
 
 STATS = SimpleNamespace(
     q_anchor_xyzw=np.array([[0.0, 0.0, 0.0, 1.0], [0.0, 0.6, 0.0, 0.8]]),
@@ -200,14 +200,14 @@ def main() -> None:
     nets = {}
     for stage in (2, 3, 4):
         net = ReferenceNetwork(stats, ReferenceConfig()).to(dev)
-        _zero_init(net)
+        zero_init(net)
         nets[stage] = net
     base_net = ReferenceNetwork(stats, ReferenceConfig()).to(dev)
     base = EncoderObservation(base_net).to(dev)
     raw = make_batch(args.episodes, args.frames)
 
     def stepper(model: nn.Module, stage: int, train_stage: int) -> Callable[[], None]:
-        params = _set_trainable(model, train_stage)
+        params = set_trainable(model, train_stage)
         opt = torch.optim.AdamW(params, lr=1e-4)
 
         def step() -> None:

@@ -63,15 +63,19 @@ __all__ = [
     "LOG_NAME",
     "TRAIN_CHECKPOINT",
     "DataSpec",
+    "FitResult",
     "RunResult",
     "StageSchedule",
     "TrainConfig",
     "calibrate",
+    "evaluate_stage",
     "fit_stage",
     "init_distributed",
     "load_run",
     "predict_run",
+    "set_trainable",
     "train_run",
+    "zero_init",
 ]
 
 TRAIN_CHECKPOINT = Schema("openh_kin.checkpoints.train", 1)
@@ -359,7 +363,7 @@ def _reference_stats(stats: Any) -> ReferenceStats:
 # ------------------------------------------------------------------------------ model helpers
 
 
-def _set_trainable(model: nn.Module, stage: int) -> list[nn.Parameter]:
+def set_trainable(model: nn.Module, stage: int) -> list[nn.Parameter]:
     """Freeze everything but ``stage``'s parameters; returns the trainable ones."""
     named = dict(model.named_parameters())
     if not _is_reference(model):
@@ -383,7 +387,7 @@ def _is_reference(model: nn.Module) -> bool:
     return all(hasattr(model, m) for m in STAGE_MODULES[3] + STAGE_MODULES[4])
 
 
-def _zero_init(model: nn.Module) -> None:
+def zero_init(model: nn.Module) -> None:
     """The refinement and displacement corrections start as the identity (``ZERO_INIT``)."""
     for name in ZERO_INIT:
         mod = getattr(model, name, None)
@@ -409,7 +413,7 @@ def _train_mode(model: nn.Module, stage: int) -> None:
 def _build(config: TrainConfig, stats: Any, device: str) -> nn.Module:
     torch.manual_seed(config.seed)
     model = build_model(config.model, _reference_stats(stats), dict(config.config_overrides))
-    _zero_init(model)
+    zero_init(model)
     return model.to(device)
 
 
@@ -536,7 +540,7 @@ def fit_stage(
     n_steps = total if steps is None else int(steps)
     if n_steps < 1:
         raise ArgumentError(f"stage {stage}: steps={n_steps} must be >= 1")
-    params = _set_trainable(model, stage)
+    params = set_trainable(model, stage)
     opt = torch.optim.AdamW(params, lr=schedule.lr, weight_decay=schedule.weight_decay)
     net: nn.Module = model
     if world > 1:

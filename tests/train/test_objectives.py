@@ -23,7 +23,7 @@ from openh_kin.train.objectives import (
     stage_position,
     validation_sums,
 )
-from openh_kin.train.staged import _set_trainable, _zero_init
+from openh_kin.train.staged import set_trainable, zero_init
 
 STATS = SimpleNamespace(
     q_anchor_xyzw=np.array([[0.0, 0.0, 0.0, 1.0], [0.0, 0.0, 0.0, 1.0]]),
@@ -77,7 +77,7 @@ def _pad(batch: dict[str, Any], extra: int) -> dict[str, Any]:
 def _net(seed: int = 0) -> ReferenceNetwork:
     torch.manual_seed(seed)
     net = ReferenceNetwork(ReferenceStats.from_norm_stats(STATS), ReferenceConfig(**TINY))
-    _zero_init(net)
+    zero_init(net)
     return net.eval()
 
 
@@ -117,7 +117,7 @@ def test_zero_init_makes_stage_two_use_the_initial_heads() -> None:
 @pytest.mark.parametrize("stage", [2, 3, 4])
 def test_each_stage_trains_only_its_parameters(stage: int) -> None:
     net = _net()
-    trainable = _set_trainable(net, stage)
+    trainable = set_trainable(net, stage)
     names = {n for n, p in net.named_parameters() if p.requires_grad}
     assert names and all(any(n.startswith(m) for m in STAGE_MODULES[stage]) for n in names)
     assert len(trainable) == len(names)
@@ -166,7 +166,7 @@ class _Plain(nn.Module):
 def test_a_model_without_heads_trains_stage_two_only() -> None:
     model = _Plain()
     b = prepare_batch(_batch(), STATS)
-    params = _set_trainable(model, 2)
+    params = set_trainable(model, 2)
     assert len(params) == 2
     loss, parts = stage_loss(2, model, model(*model_inputs(b)), b, STATS)
     loss.backward()  # type: ignore[no-untyped-call]
@@ -175,7 +175,7 @@ def test_a_model_without_heads_trains_stage_two_only() -> None:
     with pytest.raises(ArgumentError, match="no"):
         stage_loss(3, model, model(*model_inputs(b)), b, STATS)
     with pytest.raises(ArgumentError):
-        _set_trainable(model, 3)
+        set_trainable(model, 3)
 
 
 def test_ramp_scales_only_the_motion_terms() -> None:
