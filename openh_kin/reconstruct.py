@@ -936,6 +936,128 @@ class _QuaternionWLS(torch.autograd.Function):
         return g_wq, g_vq, g_obs, g_incr, None, None, None, None
 
 
+@functools.lru_cache(maxsize=1)
+def _compiled_kernels() -> Any:
+    """The numba passes of :mod:`openh_kin._wls_kernels`, or ``None`` without numba."""
+    try:
+        from openh_kin import _wls_kernels
+    except ImportError:  # pragma: no cover - numba is a dependency
+        return None
+    return _wls_kernels
+
+
+_USE_COMPILED = True
+"""Use the compiled CPU passes when numba is importable (tests switch this off for the oracle)."""
+
+
+def _u8(mask: torch.Tensor | None, shape: tuple[int, int]) -> np.ndarray[Any, Any]:
+    if mask is None:
+        return np.ones(shape, dtype=np.uint8)
+    return mask.contiguous().view(torch.uint8).numpy()
+
+
+class _QuaternionWLSCompiled(torch.autograd.Function):
+    """:class:`_QuaternionWLS` with the weights, on CPU with LAPACK: compiled passes.
+
+    Inputs: raw coefficients ``w (N, T)``, ``v (N, T-1)`` (any value off frames / pairs),
+    per-sequence scales ``a = 4 / s_q²`` and ``b = 4 λ / s_Δq²`` ``(N,)``, ``obs (N, T, 4)``,
+    ``incr (N, T-1, 4)``, masks (``None`` = all true) and the bounds of
+    :func:`normalize_weights` (``None``: no normalisation). Same formulas as
+    :func:`_scaled_weights` followed by :class:`_QuaternionWLS`; the bound and mean of the
+    weights, the change of variables before the solve, ``N(Z ⊗ C)`` after it and the adjoint
+    on both sides of the backward solve are single passes over the data
+    (:mod:`openh_kin._wls_kernels`), so forward+backward costs the factorisation, two
+    four-column ``?pttrs`` solves and six streaming passes.
+    """
+
+    @staticmethod
+    def forward(
+        ctx: Any,
+        w: torch.Tensor,
+        v: torch.Tensor,
+        a: torch.Tensor,
+        b: torch.Tensor,
+        obs: torch.Tensor,
+        incr: torch.Tensor,
+        fm: torch.Tensor | None,
+        pm: torch.Tensor | None,
+        bounds: WeightBounds | None,
+        batch: tuple[int, ...],
+    ) -> torch.Tensor:
+        kern = _compiled_kernels()
+        n, t, _ = obs.shape
+        np_dtype = np.float64 if obs.dtype == torch.float64 else np.float32
+        w_n = w.detach().contiguous().numpy()
+        v_n = v.detach().contiguous().numpy()
+        a_n = a.detach().contiguous().numpy()
+        b_n = b.detach().contiguous().numpy()
+        obs_n = obs.detach().contiguous().numpy()
+        incr_n = incr.detach().contiguous().numpy()
+        fm_n = _u8(fm, (n, t))
+        pm_n = _u8(pm, (n, t - 1))
+        bd = (False, 1.0, 1.0, 0.0, 0.0) if bounds is None else (True, *_bound_values(bounds))
+        wq = np.empty((n, t), dtype=np_dtype)
+        vq = np.empty((n, t - 1), dtype=np_dtype)
+        mean = np.empty(n, dtype=np_dtype)
+        kern.weights_forward(w_n, v_n, a_n, b_n, fm_n, pm_n, *bd, wq, vq, mean)
+        no = np.empty((n, t), dtype=np_dtype)
+        nd = np.empty((n, t - 1), dtype=np_dtype)
+        c = np.empty((n, t, 4), dtype=np_dtype)
+        eps = np.empty((n, t), dtype=np_dtype)
+        rhs = np.empty((4, n, t), dtype=np_dtype)
+        diag = np.empty((n, t), dtype=np_dtype)
+        bad = kern.forward_pre(
+            obs_n, incr_n, wq, vq, fm_n, pm_n, quat.ZERO_NORM_TOL, no, nd, c, eps, rhs, diag
+        )
+        if bad >= 0:
+            raise ValueError(
+                "quaternion_wls: an observed quaternion on a real frame has zero norm "
+                f"(sequence {bad // t}, frame {bad % t}); mark that frame out with frame_mask "
+                "(or give it weight via a valid observation)"
+            )
+        factors = _lapack_factor(torch.from_numpy(diag), torch.from_numpy(-vq), batch)
+        z_t = _lapack_solve(factors, torch.from_numpy(rhs).permute(1, 2, 0))
+        z = z_t.permute(2, 0, 1).numpy()  # component-major view of pttrs' Fortran output
+        qh = np.empty((n, t, 4), dtype=np_dtype)
+        ny = np.empty((n, t), dtype=np_dtype)
+        kern.forward_post(z, c, fm_n, qh, ny)
+        ctx.factors, ctx.bd = factors, bd
+        ctx.arrays = (w_n, v_n, a_n, b_n, wq, vq, mean, obs_n, incr_n, fm_n, pm_n)
+        ctx.arrays2 = (no, nd, c, eps, z, qh, ny)
+        return torch.from_numpy(qh)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        kern = _compiled_kernels()
+        w_n, v_n, a_n, b_n, wq, vq, mean, obs_n, incr_n, fm_n, pm_n = ctx.arrays
+        no, nd, c, eps, z, qh, ny = ctx.arrays2
+        n, t = ny.shape
+        gz = np.empty_like(z)
+        kern.backward_pre(grad.detach().contiguous().numpy(), qh, ny, c, fm_n, gz)
+        lam = _lapack_solve(ctx.factors, torch.from_numpy(gz).permute(1, 2, 0))
+        g_wq = np.empty_like(ny)
+        g_vq = np.empty_like(nd)
+        g_obs = np.empty_like(qh)
+        g_incr = np.empty((n, t - 1, 4), dtype=qh.dtype)
+        kern.backward_post(
+            lam.permute(2, 0, 1).numpy(), gz, z, obs_n, incr_n, no, nd, c, eps, wq, fm_n, pm_n,
+            g_wq, g_vq, g_obs, g_incr,
+        )  # fmt: skip
+        g_w, g_v = np.empty_like(wq), np.empty_like(vq)
+        g_a, g_b = np.empty_like(mean), np.empty_like(mean)
+        kern.weights_backward(
+            g_wq, g_vq, w_n, v_n, a_n, b_n, wq, vq, mean, fm_n, pm_n, *ctx.bd, g_w, g_v, g_a, g_b
+        )
+        need = ctx.needs_input_grad
+        out = [torch.from_numpy(g) for g in (g_w, g_v, g_a, g_b, g_obs, g_incr)]
+        return tuple(g if need[i] else None for i, g in enumerate(out)) + (None,) * 4
+
+
+def _bound_values(bounds: WeightBounds) -> tuple[float, float, float, float]:
+    return (bounds.w_min, bounds.w_max, bounds.v_min, bounds.v_max)
+
+
 def euclidean_wls(
     obs: torch.Tensor,
     incr: torch.Tensor,
@@ -1087,6 +1209,42 @@ def transform_observations(
     return raw * eps[..., None], eps
 
 
+def _scaled_weights(
+    w: torch.Tensor,
+    v: torch.Tensor,
+    fm: torch.Tensor | None,
+    pm: torch.Tensor | None,
+    w_scale: torch.Tensor,
+    v_scale: torch.Tensor,
+    bounds: WeightBounds | None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(w_scale · w_n, v_scale · v_n)`` with :func:`normalize_weights`' ``w_n, v_n``.
+
+    The same bound and mean as :func:`normalize_weights` (``bounds=None``: no normalisation),
+    in the fewest full-size operations: values off ``fm`` / ``pm`` (``None``: all true) are
+    replaced (so NaN there is harmless), ``v`` is zero off pairs, and ``w`` at padded frames is
+    some positive number (those systems decouple; their solution is zero).
+    """
+    if bounds is not None:
+        w = w.clamp(bounds.w_min, bounds.w_max)
+        v = v.clamp(bounds.v_min, bounds.v_max)
+    if fm is not None:
+        w = torch.where(fm, w, torch.ones((), dtype=w.dtype, device=w.device))
+    if pm is not None:
+        v = torch.where(pm, v, torch.zeros((), dtype=v.dtype, device=v.device))
+    if bounds is not None:
+        if fm is None:
+            mean = w.mean(dim=-1, keepdim=True)
+        else:
+            fmf = fm.to(w.dtype)
+            count = fmf.sum(dim=-1, keepdim=True)
+            total = (w * fmf).sum(dim=-1, keepdim=True)
+            mean = torch.where(count > 0, total / count.clamp_min(1), torch.ones_like(total))
+        w_scale = w_scale / mean
+        v_scale = v_scale / mean
+    return w * w_scale, v * v_scale
+
+
 def quaternion_wls(
     obs_q_xyzw: torch.Tensor,
     incr_q_xyzw: torch.Tensor,
@@ -1149,28 +1307,47 @@ def quaternion_wls(
     batch = tuple(obs_q_xyzw.shape[:-2])
     batch_t = (*batch, t)
     pm, fm = _masks(batch_t, device, pair_mask, frame_mask)
-    w = _fill(w.to(dtype).broadcast_to(batch_t), fm, 1.0)
-    v = _fill(v.to(dtype).broadcast_to((*batch, max(t - 1, 0))), pm, 0.0)
-    if normalize:
-        w, v = normalize_weights(w, v, frame_mask=fm, bounds=bounds)
     lam_t = _as_batch_scalar(lam, obs_q_xyzw, "lam")
     sq = _as_tensor(s_q, obs_q_xyzw)
     sdq = _as_tensor(s_dq, obs_q_xyzw)
-    w_q = torch.where(fm, 4.0 * w / (sq * sq), torch.ones_like(w))  # W_tt = 4 w_t / s_q²
-    v_q = torch.where(pm, 4.0 * lam_t * v / (sdq * sdq), torch.zeros_like(v))  # V_ii
     n = math.prod(batch)
     if n == 0 or t == 0:
         return torch.zeros((*batch, t, 4), dtype=dtype, device=device)
-    fm_f = None if bool(fm.all()) else fm.reshape(n, t)
-    pm_f = None if bool(pm.all()) else pm.reshape(n, t - 1)
-    q_hat: torch.Tensor = _QuaternionWLS.apply(  # type: ignore[no-untyped-call]
+    all_f, all_p = bool(fm.all()), bool(pm.all())
+    fm_f = None if all_f else fm.reshape(n, t)
+    pm_f = None if all_p else pm.reshape(n, t - 1)
+    w_b = w.to(dtype).broadcast_to(batch_t)
+    v_b = v.to(dtype).broadcast_to((*batch, t - 1))
+    # W_tt = 4 w_t / s_q², V_ii = 4 λ v_i / s_Δq² (after normalize_weights' bound and mean)
+    a_scale = 4.0 / (sq * sq)
+    b_scale = 4.0 * lam_t / (sdq * sdq)
+    name = select_kernel(device, kernel)
+    if name == "lapack" and device.type == "cpu" and _USE_COMPILED and _compiled_kernels():
+        q_hat: torch.Tensor = _QuaternionWLSCompiled.apply(  # type: ignore[no-untyped-call]
+            w_b.reshape(n, t),
+            v_b.reshape(n, t - 1),
+            a_scale.broadcast_to((*batch, 1)).reshape(n),
+            b_scale.broadcast_to((*batch, 1)).reshape(n),
+            obs_q_xyzw.reshape(n, t, 4),
+            incr_q_xyzw.to(dtype).broadcast_to((*batch, t - 1, 4)).reshape(n, t - 1, 4),
+            fm_f,
+            pm_f,
+            bounds if normalize else None,
+            batch,
+        )
+        return q_hat.reshape(*batch, t, 4)
+    w_q, v_q = _scaled_weights(
+        w_b, v_b, fm if not all_f else None, pm if not all_p else None, a_scale, b_scale,
+        bounds if normalize else None,
+    )  # fmt: skip
+    q_hat = _QuaternionWLS.apply(  # type: ignore[no-untyped-call]
         w_q.reshape(n, t),
         v_q.reshape(n, t - 1),
         obs_q_xyzw.reshape(n, t, 4),
         incr_q_xyzw.to(dtype).broadcast_to((*batch, t - 1, 4)).reshape(n, t - 1, 4),
         fm_f,
         pm_f,
-        select_kernel(device, kernel),
+        name,
         batch,
     )
     return q_hat.reshape(*batch, t, 4)

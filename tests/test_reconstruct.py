@@ -793,3 +793,88 @@ def test_fused_paths_refuse_double_backward() -> None:
     (go,) = torch.autograd.grad(u.pow(2).sum(), o, create_graph=True)
     with pytest.raises(RuntimeError, match="once_differentiable|double backward|differentiable"):
         go.sum().backward()
+
+
+# ------------------------------------------- compiled CPU orientation path vs the torch path
+def _quaternion_both_paths(monkeypatch: pytest.MonkeyPatch, dtype: torch.dtype, **kw):
+    """Values and gradients (obs, incr, w, v, lam, s_q) of quaternion_wls on both CPU paths."""
+    import openh_kin.reconstruct as rec
+
+    assert rec._compiled_kernels() is not None, "numba is a dependency: the compiled path runs"
+    gen = torch.Generator().manual_seed(70)
+    b, a, t = 3, 2, 33
+    obs = torch.randn((b, a, t, 4), generator=gen, dtype=dtype) * 2.0
+    ident = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=dtype)
+    incr = 1.5 * (ident + 0.3 * torch.randn((b, a, t - 1, 4), generator=gen, dtype=dtype))
+    w = torch.rand((b, a, t), generator=gen, dtype=dtype) * 4.0
+    v = torch.rand((b, a, t - 1), generator=gen, dtype=dtype) * 3.0
+    pm = torch.rand((b, a, t - 1), generator=gen) > 0.15
+    fm = torch.ones((b, a, t), dtype=torch.bool)
+    fm[0, :, 25:] = False
+    fm[2, 1, -1] = False
+    w[0, :, 25:] = float("nan")  # padding: replaced, never read
+    v[~pm] = float("nan")  # gap pairs: replaced, never read
+    g = torch.randn((b, a, t, 4), generator=gen, dtype=dtype)
+    res = []
+    for compiled in (True, False):
+        monkeypatch.setattr(rec, "_USE_COMPILED", compiled)
+        leaves = [x.clone().requires_grad_() for x in (obs, incr, w, v)]
+        lam = torch.tensor([[0.7], [1.3], [0.4]], dtype=dtype, requires_grad=True)
+        s_q = torch.tensor(0.4, dtype=dtype, requires_grad=True)
+        out = quaternion_wls(*leaves, lam=lam, s_q=s_q, s_dq=0.1, pair_mask=pm, frame_mask=fm, **kw)
+        grads = torch.autograd.grad(out, [*leaves, lam, s_q], grad_outputs=g)
+        res.append((out, grads))
+    return res, fm
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [
+        {},
+        {"normalize": False},
+        {"bounds": WeightBounds(w_min=0.5, w_max=2.0, v_min=0.2, v_max=1.5)},  # clamps active
+    ],
+)
+def test_compiled_quaternion_matches_torch_path(monkeypatch: pytest.MonkeyPatch, kw) -> None:
+    (a, ga), (b, gb) = _quaternion_both_paths(monkeypatch, F64, **kw)[0]
+    torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+    for x, y in zip(ga, gb, strict=True):
+        assert torch.isfinite(x).all()
+        torch.testing.assert_close(x, y, rtol=1e-10, atol=1e-11)
+
+
+def test_compiled_quaternion_float32_and_padding(monkeypatch: pytest.MonkeyPatch) -> None:
+    ((a, ga), (b, gb)), fm = _quaternion_both_paths(monkeypatch, torch.float32)
+    assert a.dtype == torch.float32
+    assert (a[~fm] == 0).all()
+    torch.testing.assert_close(a.norm(dim=-1)[fm], torch.ones(int(fm.sum())), atol=1e-6, rtol=0)
+    torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+    for x, y in zip(ga, gb, strict=True):
+        torch.testing.assert_close(x, y, rtol=1e-3, atol=1e-3)
+
+
+def test_compiled_quaternion_gradcheck_with_clamps_and_masks() -> None:
+    gen = torch.Generator().manual_seed(71)
+    t = 7
+    obs = torch.randn((2, t, 4), generator=gen, dtype=F64)
+    incr = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=F64) + 0.4 * torch.randn(
+        (2, t - 1, 4), generator=gen, dtype=F64
+    )
+    w = 0.3 + torch.rand((2, t), generator=gen, dtype=F64)
+    v = 0.1 + torch.rand((2, t - 1), generator=gen, dtype=F64)
+    pm = torch.ones((2, t - 1), dtype=torch.bool)
+    pm[0, 3] = False
+    fm = torch.ones((2, t), dtype=torch.bool)
+    fm[1, -2:] = False
+    lam = torch.tensor([0.8, 1.7], dtype=F64)
+    bounds = WeightBounds(w_min=0.35, w_max=1.2)  # some w fall outside (zero gradient there)
+    w = torch.where((w - 0.35).abs() < 1e-3, w + 0.01, w)  # keep finite differences off kinks
+    w = torch.where((w - 1.2).abs() < 1e-3, w + 0.01, w)
+
+    def f(o, d, ww, vv, la):
+        out = quaternion_wls(o, d, ww, vv, lam=la, s_q=0.5, s_dq=0.2, pair_mask=pm,
+                             frame_mask=fm, bounds=bounds)  # fmt: skip
+        return out[fm]
+
+    inputs = [x.clone().requires_grad_() for x in (obs, incr, w, v, lam)]
+    assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-6)

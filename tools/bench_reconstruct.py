@@ -23,7 +23,9 @@ WLS forward+backward to the raw ``solve_tridiagonal`` forward+backward on the sa
 target of issue 15: at most 2x). Times are best-of-N wall clock in milliseconds,
 with all methods of one T timed round-robin so that changing machine load affects them alike.
 
-Usage: ``python tools/bench_reconstruct.py [--device cpu|cuda] [--dtype float64|float32]``
+Usage: ``python tools/bench_reconstruct.py [--device cpu|cuda] [--dtype float64|float32]
+[--episodes B] [--sizes T ...] [--threads N] [--wls-only]``. ``CPU ms`` is the best process CPU
+time of the same calls (all threads), the figure to compare across machine loads.
 """
 
 from __future__ import annotations
@@ -43,12 +45,17 @@ from openh_kin.reconstruct import Kernel, euclidean_wls, quaternion_wls, solve_t
 ARMS, COORDS = 2, 4
 
 
-def run_once(fn: Callable[[], object], sync: bool) -> float:
-    t0 = time.perf_counter()
+def run_once(fn: Callable[[], object], sync: bool) -> tuple[float, float]:
+    """Wall-clock and process CPU seconds of one call."""
+    t0, c0 = time.perf_counter(), time.process_time()
     fn()
     if sync:
         torch.cuda.synchronize()
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, time.process_time() - c0
+
+
+CPU_MS: dict[str, float] = {}
+"""Best process CPU milliseconds per method of the last :func:`timeit_interleaved` call."""
 
 
 def timeit_interleaved(
@@ -62,9 +69,14 @@ def timeit_interleaved(
     for _, fn in methods:
         run_once(fn, sync)  # warm-up
     best = [float("inf")] * len(methods)
+    best_cpu = [float("inf")] * len(methods)
     for _ in range(repeats):
         for i, (_, fn) in enumerate(methods):
-            best[i] = min(best[i], run_once(fn, sync))
+            wall, cpu = run_once(fn, sync)
+            best[i] = min(best[i], wall)
+            best_cpu[i] = min(best_cpu[i], cpu)
+    CPU_MS.clear()
+    CPU_MS.update({name: 1e3 * c for (name, _), c in zip(methods, best_cpu, strict=True)})
     return [(name, 1e3 * b) for (name, _), b in zip(methods, best, strict=True)]
 
 
@@ -96,8 +108,8 @@ def wls_inputs(b: int, t: int, dtype: torch.dtype, device: str) -> list[torch.Te
 
 
 def bench_size(
-    t: int, b: int, dtype: torch.dtype, dev: str, repeats: int, dense_max: float
-) -> tuple[float, list[tuple[str, float]]]:
+    t: int, b: int, dtype: torch.dtype, dev: str, repeats: int, dense_max: float, wls_only: bool
+) -> tuple[float, list[tuple[str, float]], dict[str, float]]:
     sync = dev.startswith("cuda")
     n = b * ARMS * COORDS
     diag, off, rhs = systems(b, t, dtype)
@@ -121,9 +133,9 @@ def bench_size(
         ("ours fwd+bwd", fwd_bwd),
     ]
     kernels: tuple[Kernel, ...] = ("ldl", "pcr") if sync else ("lapack", "ldl", "pcr")
-    for k in kernels:
+    for k in () if wls_only else kernels:
         methods.append((f"kernel={k} fwd", functools.partial(solve_tridiagonal, d, e, r, kernel=k)))
-    if sync:
+    if sync and not wls_only:
         dc, ec, rc = (x.clone().requires_grad_() for x in (diag, off, rhs))
         gc = g.cpu()
 
@@ -167,6 +179,9 @@ def bench_size(
     methods.append(("raw solve fwd+bwd (q sys)", raw_q_fb))
     methods.append(("quaternion_wls fwd+bwd", q_fb))
     rows = timeit_interleaved(methods, repeats, sync)
+    cpu_ms = dict(CPU_MS)
+    if wls_only:
+        return rows[0][1], rows, cpu_ms
     itemsize = torch.finfo(dtype).bits // 8
     m = int(min(n, max(1, dense_max // (t * t * itemsize))))
     a = torch.diag_embed(d[:m]) + torch.diag_embed(e[:m], 1) + torch.diag_embed(e[:m], -1)
@@ -174,7 +189,7 @@ def bench_size(
     dense_rep = 1 if t >= 1024 else 3
     dense = timeit_interleaved([("dense", lambda: torch.linalg.solve(a, rm))], dense_rep, sync)
     rows.append((f"dense torch.linalg.solve{'*' if m < n else ''}", dense[0][1] * n / m))
-    return rows[0][1], rows
+    return rows[0][1], rows, cpu_ms
 
 
 def main() -> None:
@@ -185,6 +200,11 @@ def main() -> None:
     ap.add_argument("--sizes", type=int, nargs="+", default=[128, 512, 2048])
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--dense-max-bytes", type=float, default=2e9)
+    ap.add_argument(
+        "--wls-only",
+        action="store_true",
+        help="time only the scipy loop, the raw solves and the two whole WLS (no other kernels)",
+    )
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     args = ap.parse_args()
     if args.threads > 0:
@@ -199,23 +219,29 @@ def main() -> None:
         f"torch={torch.__version__} threads={torch.get_num_threads()}"
         + (f" gpu={torch.cuda.get_device_name()}" if sync else "")
     )
-    header = f"{'T':>5} {'method':<26} {'ms':>10} {'x scipy':>8} {'ns/frame':>9}"
+    header = f"{'T':>5} {'method':<26} {'ms':>10} {'x scipy':>8} {'ns/frame':>9} {'CPU ms':>9}"
     print(header)
     print("-" * len(header))
     for t in args.sizes:
-        base, rows = bench_size(t, b, dtype, dev, args.repeats, args.dense_max_bytes)
-        for name, ms in rows:
-            print(f"{t:>5} {name:<26} {ms:>10.2f} {ms / base:>8.2f} {ms * 1e6 / (n * t):>9.1f}")
-        ms_of = dict(rows)
-        eu = ms_of["euclidean_wls fwd+bwd"] / ms_of["ours fwd+bwd"]
-        qu = ms_of["quaternion_wls fwd+bwd"] / ms_of["raw solve fwd+bwd (q sys)"]
-        print(
-            f"{t:>5} whole WLS / raw solve fwd+bwd, same systems: euclidean {eu:.2f}x, "
-            f"quaternion {qu:.2f}x (target <= 2)"
+        base, rows, cpu_ms = bench_size(
+            t, b, dtype, dev, args.repeats, args.dense_max_bytes, args.wls_only
         )
+        for name, ms in rows:
+            cpu = f"{cpu_ms[name]:>9.2f}" if name in cpu_ms else f"{'-':>9}"
+            print(
+                f"{t:>5} {name:<26} {ms:>10.2f} {ms / base:>8.2f} {ms * 1e6 / (n * t):>9.1f} {cpu}"
+            )
+        for label, of in (("wall", dict(rows)), ("CPU", cpu_ms)):
+            eu = of["euclidean_wls fwd+bwd"] / of["ours fwd+bwd"]
+            qu = of["quaternion_wls fwd+bwd"] / of["raw solve fwd+bwd (q sys)"]
+            print(
+                f"{t:>5} whole WLS / raw solve fwd+bwd, same systems ({label} time): "
+                f"euclidean {eu:.2f}x, quaternion {qu:.2f}x (target <= 2)"
+            )
         print()
     print("* measured on a subset of systems and scaled linearly to the full batch")
     print("ns/frame: time per frame of one system (constant across T = linear in T)")
+    print("CPU ms: best process CPU time (all threads; independent of other processes' load)")
 
 
 if __name__ == "__main__":

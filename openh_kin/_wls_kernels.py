@@ -1,0 +1,391 @@
+"""Compiled CPU passes of :func:`openh_kin.reconstruct.quaternion_wls` (numba).
+
+Private to :mod:`openh_kin.reconstruct`, imported lazily on the first CPU orientation
+reconstruction (importing numba costs about half a second). Each function is one pass over
+``N`` sequences of ``T`` frames and replaces the dozens of full-size tensor operations of the
+torch path (``_QuaternionWLS``): the change of variables of ``eq:quaternion`` before the
+solve, ``N(Z* ⊗ C)`` after it, and the two passes of the adjoint around the second solve.
+The tridiagonal factorisation and solves stay with LAPACK (``?pttrf/?pttrs``), exactly as
+for the raw :func:`openh_kin.reconstruct.solve_tridiagonal`.
+
+Layouts: quaternions are scalar-last ``xyzw``, element-major ``(N, T, 4)`` (the caller's
+layout: one quaternion per 32 or 16 bytes, few memory streams per pass), except the right-hand
+sides and solutions of the solves, named ``*_cm``: component-major ``(4, N, T)``, the layout the
+joined LAPACK call reads and writes without a copy. Masks are ``uint8``. Only the cumulative
+rotations ``C``, the solution ``Z`` and per-frame scalars are kept for the backward pass; the
+normalised inputs and transformed observations are recomputed there (cheaper than storing).
+The formulas are those of ``_QuaternionWLS`` (``docs/reconstruction.md``), which is the oracle
+of the tests.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any, TypeVar, cast
+
+import numba
+import numpy as np
+
+_F = TypeVar("_F", bound=Callable[..., Any])
+
+
+def _jit(func: _F) -> _F:
+    """``numba.njit`` with an on-disk cache.
+
+    fastmath ``contract`` (fused multiply-adds) and ``arcp`` (``x / y`` may become
+    ``x * (1 / y)``) only: no assumption about NaN or infinity (the solver checks the pivots).
+    """
+    return cast(_F, numba.njit(cache=True, nogil=True, fastmath={"contract", "arcp"})(func))
+
+
+@_jit
+def _qmul(
+    x1: float, y1: float, z1: float, w1: float, x2: float, y2: float, z2: float, w2: float
+) -> tuple[float, float, float, float]:
+    """Hamilton product ``p ⊗ q`` (xyzw)."""
+    return (
+        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+    )
+
+
+@_jit
+def forward_pre(
+    obs: np.ndarray[Any, Any],
+    incr: np.ndarray[Any, Any],
+    wq: np.ndarray[Any, Any],
+    vq: np.ndarray[Any, Any],
+    fm: np.ndarray[Any, Any],
+    pm: np.ndarray[Any, Any],
+    zero_tol: float,
+    no: np.ndarray[Any, Any],
+    nd: np.ndarray[Any, Any],
+    c: np.ndarray[Any, Any],
+    eps: np.ndarray[Any, Any],
+    rhs_cm: np.ndarray[Any, Any],
+    diag: np.ndarray[Any, Any],
+) -> int:
+    """Normalisation, cumulative rotations (reset at every interval start), ``õ = ε o ⊗ C⁻¹``.
+
+    Writes ``C`` into ``c``, the right-hand side ``wq·õ`` into ``rhs_cm``, the norms ``no, nd``
+    (clamped below at 1e-12; ``nd = 1`` off pairs), the signs ``eps`` and the matrix diagonal
+    ``diag = wq + vq_{t-1} + vq_t``. Returns the flat index ``n·T + t`` of the first real frame
+    whose observation has norm below ``zero_tol``, or ``-1``.
+    """
+    n_seq, t_len = wq.shape
+    bad = -1
+    for n in range(n_seq):
+        cx, cy, cz, cw = 0.0, 0.0, 0.0, 1.0
+        rx, ry, rz, rw = 0.0, 0.0, 0.0, 1.0
+        for t in range(t_len):
+            start = t == 0
+            if t > 0:
+                p = t - 1
+                if pm[n, p]:
+                    dx, dy, dz, dw = incr[n, p, 0], incr[n, p, 1], incr[n, p, 2], incr[n, p, 3]
+                    nrm = max(math.sqrt(dx * dx + dy * dy + dz * dz + dw * dw), 1e-12)
+                    dx, dy, dz, dw = dx / nrm, dy / nrm, dz / nrm, dw / nrm
+                    cx, cy, cz, cw = _qmul(cx, cy, cz, cw, dx, dy, dz, dw)
+                else:
+                    nrm = 1.0
+                    cx, cy, cz, cw = 0.0, 0.0, 0.0, 1.0
+                    start = True
+                nd[n, p] = nrm
+            c[n, t, 0], c[n, t, 1], c[n, t, 2], c[n, t, 3] = cx, cy, cz, cw
+            w_t = wq[n, t]
+            d_t = w_t
+            if t > 0:
+                d_t += vq[n, t - 1]
+            if t < t_len - 1:
+                d_t += vq[n, t]
+            diag[n, t] = d_t
+            if fm[n, t]:
+                ox, oy, oz, ow = obs[n, t, 0], obs[n, t, 1], obs[n, t, 2], obs[n, t, 3]
+                nrm = math.sqrt(ox * ox + oy * oy + oz * oz + ow * ow)
+                if nrm < zero_tol and bad < 0:
+                    bad = n * t_len + t
+                nrm = max(nrm, 1e-12)
+                ox, oy, oz, ow = ox / nrm, oy / nrm, oz / nrm, ow / nrm
+            else:
+                nrm = 1e-12
+                ox, oy, oz, ow = 0.0, 0.0, 0.0, 0.0
+            no[n, t] = nrm
+            ax, ay, az, aw = _qmul(ox, oy, oz, ow, -cx, -cy, -cz, cw)  # o ⊗ C⁻¹
+            if start:
+                rx, ry, rz, rw = ax, ay, az, aw
+            e = -1.0 if ax * rx + ay * ry + az * rz + aw * rw < 0.0 else 1.0
+            eps[n, t] = e
+            s = e * w_t
+            rhs_cm[0, n, t], rhs_cm[1, n, t] = s * ax, s * ay
+            rhs_cm[2, n, t], rhs_cm[3, n, t] = s * az, s * aw
+    return bad
+
+
+@_jit
+def forward_post(
+    z_cm: np.ndarray[Any, Any],
+    c: np.ndarray[Any, Any],
+    fm: np.ndarray[Any, Any],
+    qh: np.ndarray[Any, Any],
+    ny: np.ndarray[Any, Any],
+) -> None:
+    """``q̂ = N(Z ⊗ C)`` into ``qh`` (zeros at padding), the norms ``|Z ⊗ C|`` into ``ny``."""
+    n_seq, t_len = ny.shape
+    for n in range(n_seq):
+        for t in range(t_len):
+            yx, yy, yz, yw = _qmul(
+                z_cm[0, n, t], z_cm[1, n, t], z_cm[2, n, t], z_cm[3, n, t],
+                c[n, t, 0], c[n, t, 1], c[n, t, 2], c[n, t, 3],
+            )  # fmt: skip
+            nrm = max(math.sqrt(yx * yx + yy * yy + yz * yz + yw * yw), 1e-12)
+            ny[n, t] = nrm
+            if not fm[n, t]:
+                nrm = math.inf
+            qh[n, t, 0], qh[n, t, 1], qh[n, t, 2], qh[n, t, 3] = (
+                yx / nrm, yy / nrm, yz / nrm, yw / nrm
+            )  # fmt: skip
+
+
+@_jit
+def backward_pre(
+    grad: np.ndarray[Any, Any],
+    qh: np.ndarray[Any, Any],
+    ny: np.ndarray[Any, Any],
+    c: np.ndarray[Any, Any],
+    fm: np.ndarray[Any, Any],
+    gz_cm: np.ndarray[Any, Any],
+) -> None:
+    """``∂Z = ((∂q̂ - q̂ <q̂, ∂q̂>) / |y|) ⊗ C⁻¹`` (zero at padding) into ``gz_cm``."""
+    n_seq, t_len = ny.shape
+    for n in range(n_seq):
+        for t in range(t_len):
+            if fm[n, t]:
+                gx, gy, gzz, gw = grad[n, t, 0], grad[n, t, 1], grad[n, t, 2], grad[n, t, 3]
+                qx, qy, qz, qw = qh[n, t, 0], qh[n, t, 1], qh[n, t, 2], qh[n, t, 3]
+                dot = qx * gx + qy * gy + qz * gzz + qw * gw
+                inv = 1.0 / ny[n, t]
+                gx, gy = (gx - qx * dot) * inv, (gy - qy * dot) * inv
+                gzz, gw = (gzz - qz * dot) * inv, (gw - qw * dot) * inv
+                ax, ay, az, aw = _qmul(
+                    gx, gy, gzz, gw, -c[n, t, 0], -c[n, t, 1], -c[n, t, 2], c[n, t, 3]
+                )
+            else:
+                ax, ay, az, aw = 0.0, 0.0, 0.0, 0.0
+            gz_cm[0, n, t], gz_cm[1, n, t], gz_cm[2, n, t], gz_cm[3, n, t] = ax, ay, az, aw
+
+
+@_jit
+def backward_post(
+    lam_cm: np.ndarray[Any, Any],
+    gz_cm: np.ndarray[Any, Any],
+    z_cm: np.ndarray[Any, Any],
+    obs: np.ndarray[Any, Any],
+    incr: np.ndarray[Any, Any],
+    no: np.ndarray[Any, Any],
+    nd: np.ndarray[Any, Any],
+    c: np.ndarray[Any, Any],
+    eps: np.ndarray[Any, Any],
+    wq: np.ndarray[Any, Any],
+    fm: np.ndarray[Any, Any],
+    pm: np.ndarray[Any, Any],
+    g_wq: np.ndarray[Any, Any],
+    g_vq: np.ndarray[Any, Any],
+    g_obs: np.ndarray[Any, Any],
+    g_incr: np.ndarray[Any, Any],
+) -> None:
+    """All input gradients from ``λ = A⁻¹ ∂Z``, in one reverse pass per sequence.
+
+    ``∂wq = <λ, õ - Z>``; ``∂vq_t = -<Δλ_t, ΔZ_t>``; ``∂raw = ε wq λ``; ``∂o`` through
+    ``raw = o ⊗ C⁻¹`` and the normalisation; ``∂d_t = C_t⁻¹ ⊗ R_{t+1} ⊗ C_{t+1}`` projected
+    through the normalisation of ``d_t``, with ``R_t = Σ_{s>=t in t's interval} (Z_s* ⊗ ∂Z_s +
+    ∂raw_s* ⊗ raw_s)`` a running sum restarted at every gap (zero off pairs and at padding).
+    """
+    n_seq, t_len = wq.shape
+    for n in range(n_seq):
+        sx, sy, sz, sw = 0.0, 0.0, 0.0, 0.0
+        for t in range(t_len - 1, -1, -1):
+            lx, ly, lz, lw = lam_cm[0, n, t], lam_cm[1, n, t], lam_cm[2, n, t], lam_cm[3, n, t]
+            zx, zy, zz, zw = z_cm[0, n, t], z_cm[1, n, t], z_cm[2, n, t], z_cm[3, n, t]
+            cx, cy, cz, cw = c[n, t, 0], c[n, t, 1], c[n, t, 2], c[n, t, 3]
+            e = eps[n, t]
+            if fm[n, t]:
+                inv = 1.0 / no[n, t]
+                ox, oy, oz, ow = (
+                    obs[n, t, 0] * inv,
+                    obs[n, t, 1] * inv,
+                    obs[n, t, 2] * inv,
+                    obs[n, t, 3] * inv,
+                )
+            else:
+                inv = 0.0
+                ox, oy, oz, ow = 0.0, 0.0, 0.0, 0.0
+            ax, ay, az, aw = _qmul(ox, oy, oz, ow, -cx, -cy, -cz, cw)  # raw = o ⊗ C⁻¹
+            g_wq[n, t] = (
+                lx * (e * ax - zx) + ly * (e * ay - zy) + lz * (e * az - zz) + lw * (e * aw - zw)
+            )
+            if t < t_len - 1:
+                g_vq[n, t] = -(
+                    (lam_cm[0, n, t + 1] - lx) * (z_cm[0, n, t + 1] - zx)
+                    + (lam_cm[1, n, t + 1] - ly) * (z_cm[1, n, t + 1] - zy)
+                    + (lam_cm[2, n, t + 1] - lz) * (z_cm[2, n, t + 1] - zz)
+                    + (lam_cm[3, n, t + 1] - lw) * (z_cm[3, n, t + 1] - zw)
+                )
+            s = wq[n, t] * e
+            rx, ry, rz, rw = lx * s, ly * s, lz * s, lw * s  # ∂raw
+            bx, by, bz, bw = _qmul(rx, ry, rz, rw, cx, cy, cz, cw)  # ∂on = ∂raw ⊗ C
+            dot = ox * bx + oy * by + oz * bz + ow * bw
+            g_obs[n, t, 0], g_obs[n, t, 1] = (bx - ox * dot) * inv, (by - oy * dot) * inv
+            g_obs[n, t, 2], g_obs[n, t, 3] = (bz - oz * dot) * inv, (bw - ow * dot) * inv
+            if t_len < 2:
+                continue
+            # H_t = Z* ⊗ ∂Z + ∂raw* ⊗ raw
+            hx, hy, hz, hw = _qmul(
+                -zx, -zy, -zz, zw, gz_cm[0, n, t], gz_cm[1, n, t], gz_cm[2, n, t], gz_cm[3, n, t]
+            )
+            bx, by, bz, bw = _qmul(-rx, -ry, -rz, rw, ax, ay, az, aw)
+            if t == t_len - 1 or not pm[n, t]:
+                sx, sy, sz, sw = hx + bx, hy + by, hz + bz, hw + bw
+            else:
+                sx, sy, sz, sw = sx + hx + bx, sy + hy + by, sz + hz + bz, sw + hw + bw
+            if t == 0:
+                continue
+            p = t - 1
+            if not pm[n, p]:
+                g_incr[n, p, 0], g_incr[n, p, 1], g_incr[n, p, 2], g_incr[n, p, 3] = 0, 0, 0, 0
+                continue
+            ax, ay, az, aw = _qmul(sx, sy, sz, sw, cx, cy, cz, cw)  # R_t ⊗ C_t
+            ax, ay, az, aw = _qmul(
+                -c[n, p, 0], -c[n, p, 1], -c[n, p, 2], c[n, p, 3], ax, ay, az, aw
+            )  # C_{t-1}⁻¹ ⊗ R_t ⊗ C_t
+            inv = 1.0 / nd[n, p]
+            ex, ey, ez, ew = (
+                incr[n, p, 0] * inv,
+                incr[n, p, 1] * inv,
+                incr[n, p, 2] * inv,
+                incr[n, p, 3] * inv,
+            )
+            dot = ex * ax + ey * ay + ez * az + ew * aw
+            g_incr[n, p, 0], g_incr[n, p, 1] = (ax - ex * dot) * inv, (ay - ey * dot) * inv
+            g_incr[n, p, 2], g_incr[n, p, 3] = (az - ez * dot) * inv, (aw - ew * dot) * inv
+
+
+@_jit
+def weights_forward(
+    w: np.ndarray[Any, Any],
+    v: np.ndarray[Any, Any],
+    a: np.ndarray[Any, Any],
+    b: np.ndarray[Any, Any],
+    fm: np.ndarray[Any, Any],
+    pm: np.ndarray[Any, Any],
+    normalize: bool,
+    w_min: float,
+    w_max: float,
+    v_min: float,
+    v_max: float,
+    wq: np.ndarray[Any, Any],
+    vq: np.ndarray[Any, Any],
+    mean: np.ndarray[Any, Any],
+) -> None:
+    """``wq = a w_n``, ``vq = b v_n`` with ``normalize_weights``' bound and real-frame mean.
+
+    ``normalize=False``: no bound and ``mean = 1``. Off ``fm`` the value of ``w`` is ignored
+    (``w_n = 1``), off ``pm`` that of ``v`` (``vq = 0``), so NaN there is harmless.
+    """
+    n_seq, t_len = w.shape
+    for n in range(n_seq):
+        total = 0.0
+        count = 0
+        for t in range(t_len):
+            if fm[n, t]:
+                x = w[n, t]
+                if normalize:
+                    x = min(max(x, w_min), w_max)
+                total += x
+                count += 1
+        m = total / count if (normalize and count > 0) else 1.0
+        mean[n] = m
+        sa = a[n] / m
+        sb = b[n] / m
+        for t in range(t_len):
+            if fm[n, t]:
+                x = w[n, t]
+                if normalize:
+                    x = min(max(x, w_min), w_max)
+                wq[n, t] = sa * x
+            else:
+                wq[n, t] = sa
+        for t in range(t_len - 1):
+            if pm[n, t]:
+                x = v[n, t]
+                if normalize:
+                    x = min(max(x, v_min), v_max)
+                vq[n, t] = sb * x
+            else:
+                vq[n, t] = 0.0
+
+
+@_jit
+def weights_backward(
+    g_wq: np.ndarray[Any, Any],
+    g_vq: np.ndarray[Any, Any],
+    w: np.ndarray[Any, Any],
+    v: np.ndarray[Any, Any],
+    a: np.ndarray[Any, Any],
+    b: np.ndarray[Any, Any],
+    wq: np.ndarray[Any, Any],
+    vq: np.ndarray[Any, Any],
+    mean: np.ndarray[Any, Any],
+    fm: np.ndarray[Any, Any],
+    pm: np.ndarray[Any, Any],
+    normalize: bool,
+    w_min: float,
+    w_max: float,
+    v_min: float,
+    v_max: float,
+    g_w: np.ndarray[Any, Any],
+    g_v: np.ndarray[Any, Any],
+    g_a: np.ndarray[Any, Any],
+    g_b: np.ndarray[Any, Any],
+) -> None:
+    """Adjoint of :func:`weights_forward` (``clamp`` passes gradient inside its closed bounds).
+
+    With ``wq = a x / m``, ``vq = b y / m`` and ``m`` the mean of the bounded real ``x``:
+    ``∂x = a/m ∂wq + ∂m / count``, ``∂y = b/m ∂vq``, ``∂m = -Σ(∂wq wq + ∂vq vq) / m``,
+    ``∂a = Σ ∂wq wq / a``, ``∂b = Σ ∂vq vq / b`` (sums over real frames and pairs).
+    """
+    n_seq, t_len = w.shape
+    for n in range(n_seq):
+        m = mean[n]
+        sa = a[n] / m
+        sb = b[n] / m
+        acc_w = 0.0
+        acc_v = 0.0
+        count = 0
+        for t in range(t_len):
+            if fm[n, t]:
+                acc_w += g_wq[n, t] * wq[n, t]
+                count += 1
+        for t in range(t_len - 1):
+            if pm[n, t]:
+                acc_v += g_vq[n, t] * vq[n, t]
+        g_a[n] = acc_w / a[n] if a[n] != 0.0 else 0.0
+        g_b[n] = acc_v / b[n] if b[n] != 0.0 else 0.0
+        g_m = -(acc_w + acc_v) / m if (normalize and count > 0) else 0.0
+        share = g_m / count if count > 0 else 0.0
+        for t in range(t_len):
+            if fm[n, t]:
+                x = w[n, t]
+                inside = (not normalize) or (w_min <= x <= w_max)
+                g_w[n, t] = sa * g_wq[n, t] + share if inside else 0.0
+            else:
+                g_w[n, t] = 0.0
+        for t in range(t_len - 1):
+            if pm[n, t]:
+                y = v[n, t]
+                inside = (not normalize) or (v_min <= y <= v_max)
+                g_v[n, t] = sb * g_vq[n, t] if inside else 0.0
+            else:
+                g_v[n, t] = 0.0
