@@ -54,6 +54,7 @@ from openh_kin.errors import ArgumentError
 from openh_kin.reconstruct import WeightBounds, euclidean_wls, quaternion_wls
 
 __all__ = [
+    "FlatInputs",
     "GapConv",
     "ReferenceConfig",
     "ReferenceNetwork",
@@ -61,6 +62,7 @@ __all__ = [
     "ReferenceStats",
     "TemporalBlock",
     "TemporalConvNet",
+    "flat_inputs",
     "interval_ids",
     "sinusoidal_encoding",
 ]
@@ -98,6 +100,17 @@ class ReferenceConfig:
         lambda_p_init: Initial learned ``λ_p`` (> 0; 1).
         lambda_a: Fixed ``λ_a`` (1).
         lambda_q: Fixed ``λ_q`` (1).
+        uniform_weights: Ablation "Uniform weights" (paper Table 3): every observation and
+            motion coefficient of the WLS is 1 (``λ_g`` unchanged); the weight heads are unused.
+        position_refinement: False for the removal "No position refinement": the position
+            refinement heads and the displacement branch are skipped (``o^p = o^{p,0}``,
+            ``d^p = d^{p,0}``, base weight logits) and ``λ_p`` is the coefficient learned
+            before refinement (buffer ``lambda_p_before_refinement``, see
+            :meth:`ReferenceNetwork.snapshot_lambda_p`).
+        jaw_refinement: False for the removal "No jaw refinement" (``o^a = o^{a,0}``,
+            ``d^a = d^{a,0}``, base weight logits).
+        reconstruction: False for "Without reconstruction": the outputs are the observation
+            heads ``o^p``, ``o^q``, ``o^a`` themselves, not the WLS minimisers.
     """
 
     in_features: int = 215
@@ -121,9 +134,18 @@ class ReferenceConfig:
     lambda_p_init: float = 1.0
     lambda_a: float = 1.0
     lambda_q: float = 1.0
+    uniform_weights: bool = False
+    position_refinement: bool = True
+    jaw_refinement: bool = True
+    reconstruction: bool = True
 
     def __post_init__(self) -> None:
-        positive = [f.name for f in fields(self) if isinstance(getattr(self, f.name), int)]
+        positive = [
+            f.name
+            for f in fields(self)
+            if isinstance(getattr(self, f.name), int)
+            and not isinstance(getattr(self, f.name), bool)
+        ]
         bad = [n for n in positive if getattr(self, n) <= 0]
         if bad:
             raise ArgumentError(f"ReferenceConfig: {', '.join(bad)} must be > 0, got {self}")
@@ -359,6 +381,89 @@ def _pairs(z: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
     return torch.cat([a, b, b - a, theta], dim=-1)
 
 
+@dataclass
+class FlatInputs:
+    """The network inputs flattened to ``N = B·A`` per-arm sequences (:func:`flat_inputs`).
+
+    ``x`` ``(N, T, F)`` (zeros at padding), ``fm`` ``(N, T)`` real frames, ``pm`` ``(N, T-1)``
+    motion pairs (both frames real), ``tau`` ``(N, T)`` seconds, ``ids`` ``(N, T)``
+    :func:`interval_ids`, ``q_tilde`` ``(N, T, 4)`` unit visual quaternions sign-aligned to
+    ``q_anchor`` (the anchor at padding), ``jaw_v`` ``(N, T)`` (zeros at padding).
+    """
+
+    b: int
+    a: int
+    t: int
+    n: int
+    x: torch.Tensor
+    fm: torch.Tensor
+    pm: torch.Tensor
+    tau: torch.Tensor
+    ids: torch.Tensor
+    q_tilde: torch.Tensor
+    jaw_v: torch.Tensor
+
+
+def flat_inputs(
+    x: torch.Tensor,
+    timestamp_s: torch.Tensor,
+    pair_mask: torch.Tensor,
+    pad_mask: torch.Tensor,
+    quat_v: torch.Tensor,
+    jaw_v: torch.Tensor,
+    *,
+    arms: int,
+    in_features: int,
+    q_anchor: torch.Tensor,
+) -> FlatInputs:
+    """Check the shapes of :meth:`ReferenceNetwork.forward`'s inputs and flatten them per arm.
+
+    Shared by every model of :mod:`openh_kin.models.registry` (one input contract).
+    ``q_anchor`` ``(A, 4)``. Raises :class:`ArgumentError` when shapes do not fit or ``T < 2``.
+    """
+    if x.ndim == 3:
+        b, t, af = x.shape
+        if af != arms * in_features:
+            raise ArgumentError(
+                f"x has {af} features per frame; expected A·F = {arms}·{in_features}"
+            )
+        x = x.view(b, t, arms, in_features).permute(0, 2, 1, 3)
+    if x.ndim != 4 or x.shape[1] != arms or x.shape[-1] != in_features:
+        raise ArgumentError(f"x has shape {tuple(x.shape)}; expected (B, {arms}, T, {in_features})")
+    b, a, t, f = x.shape
+    expect = {
+        "timestamp_s": (timestamp_s, (b, t)),
+        "pair_mask": (pair_mask, (b, max(t - 1, 0))),
+        "pad_mask": (pad_mask, (b, t)),
+        "quat_v": (quat_v, (b, a, t, 4)),
+        "jaw_v": (jaw_v, (b, a, t)),
+    }
+    for name, (val, shape) in expect.items():
+        if tuple(val.shape) != shape:
+            raise ArgumentError(
+                f"{name} has shape {tuple(val.shape)}, expected {shape} for x {tuple(x.shape)}"
+            )
+    if t < 2:
+        raise ArgumentError(f"sequences need at least 2 frames, got T={t}")
+    dtype = x.dtype
+    n = b * a
+
+    def per_arm(v: torch.Tensor) -> torch.Tensor:
+        return v[:, None].expand(b, a, *v.shape[1:]).reshape(n, *v.shape[1:])
+
+    fm = per_arm(pad_mask.to(torch.bool))
+    pm = per_arm(pair_mask.to(torch.bool)) & fm[:, :-1] & fm[:, 1:]
+    tau = per_arm(timestamp_s.to(dtype))
+    xf = torch.where(fm[..., None], x.reshape(n, t, f), torch.zeros((), dtype=dtype))
+    ids = interval_ids(pm, fm)
+    anchor = q_anchor.to(x)[None].expand(b, a, 4).reshape(n, 1, 4)
+    qv = torch.where(fm[..., None], quat_v.reshape(n, t, 4).to(dtype), anchor)
+    qv = quat.normalize(qv)
+    q_tilde = qv * torch.where((qv * anchor).sum(-1, keepdim=True) < 0, -1.0, 1.0)
+    av = torch.where(fm, jaw_v.reshape(n, t).to(dtype), torch.zeros((), dtype=dtype))
+    return FlatInputs(b, a, t, n, xf, fm, pm, tau, ids, q_tilde, av)
+
+
 # ---------------------------------------------------------------------------------- network
 
 
@@ -371,6 +476,9 @@ class ReferenceNetwork(nn.Module):
         bounds: Clamp bounds applied in the WLS normalisation (the network's own weights are
             already within ``[e^-b, e^b]``, inside the default bounds).
     """
+
+    stat_q_anchor: torch.Tensor
+    lambda_p_before_refinement: torch.Tensor
 
     def __init__(
         self,
@@ -417,6 +525,17 @@ class ReferenceNetwork(nn.Module):
         self.disp_motion = _mlp(3 * cd + n_theta, cfg.displacement_motion_hidden, 3 + 1)
         # λ_p = exp(log_lambda_p) (learned, kept positive).
         self.log_lambda_p = nn.Parameter(torch.tensor(math.log(cfg.lambda_p_init)))
+        # λ_p as learned before the refinement stages; used when position_refinement=False.
+        self.register_buffer("lambda_p_before_refinement", torch.tensor(cfg.lambda_p_init))
+
+    def snapshot_lambda_p(self) -> None:
+        """Store the current ``λ_p`` as the coefficient "learned before refinement".
+
+        The trainer calls this at the end of stage 2; the removal ``position_refinement=False``
+        (paper: "restores the position coefficient learned before refinement") uses it.
+        """
+        with torch.no_grad():
+            self.lambda_p_before_refinement.copy_(torch.exp(self.log_lambda_p))
 
     # ------------------------------------------------------------------------------ helpers
     def stats(self) -> ReferenceStats:
@@ -479,49 +598,13 @@ class ReferenceNetwork(nn.Module):
             ArgumentError: Shapes do not fit.
         """
         cfg = self.config
-        if x.ndim == 3:
-            b, t, af = x.shape
-            if af != self.arms * cfg.in_features:
-                raise ArgumentError(
-                    f"x has {af} features per frame; expected A·F = {self.arms}·{cfg.in_features}"
-                )
-            x = x.view(b, t, self.arms, cfg.in_features).permute(0, 2, 1, 3)
-        if x.ndim != 4 or x.shape[1] != self.arms or x.shape[-1] != cfg.in_features:
-            raise ArgumentError(
-                f"x has shape {tuple(x.shape)}; expected (B, {self.arms}, T, {cfg.in_features})"
-            )
-        b, a, t, f = x.shape
-        expect = {
-            "timestamp_s": (timestamp_s, (b, t)),
-            "pair_mask": (pair_mask, (b, max(t - 1, 0))),
-            "pad_mask": (pad_mask, (b, t)),
-            "quat_v": (quat_v, (b, a, t, 4)),
-            "jaw_v": (jaw_v, (b, a, t)),
-        }
-        for name, (val, shape) in expect.items():
-            if tuple(val.shape) != shape:
-                raise ArgumentError(
-                    f"{name} has shape {tuple(val.shape)}, expected {shape} for x {tuple(x.shape)}"
-                )
-        if t < 2:
-            raise ArgumentError(f"sequences need at least 2 frames, got T={t}")
-        dtype = x.dtype
-        st = self.stats().to(x)
-        n = b * a
-
-        def per_arm(v: torch.Tensor) -> torch.Tensor:
-            return v[:, None].expand(b, a, *v.shape[1:]).reshape(n, *v.shape[1:])
-
-        fm = per_arm(pad_mask.to(torch.bool))
-        pm = per_arm(pair_mask.to(torch.bool)) & fm[:, :-1] & fm[:, 1:]
-        tau = per_arm(timestamp_s.to(dtype))
-        xf = torch.where(fm[..., None], x.reshape(n, t, f), torch.zeros((), dtype=dtype))
-        ids = interval_ids(pm, fm)
-        anchor = st.q_anchor[None].expand(b, a, 4).reshape(n, 1, 4)
-        qv = torch.where(fm[..., None], quat_v.reshape(n, t, 4).to(dtype), anchor)
-        qv = quat.normalize(qv)
-        q_tilde = qv * torch.where((qv * anchor).sum(-1, keepdim=True) < 0, -1.0, 1.0)
-        av = torch.where(fm, jaw_v.reshape(n, t).to(dtype), torch.zeros((), dtype=dtype))
+        fi = flat_inputs(
+            x, timestamp_s, pair_mask, pad_mask, quat_v, jaw_v,
+            arms=self.arms, in_features=cfg.in_features, q_anchor=self.stat_q_anchor,
+        )  # fmt: skip
+        b, a, n, dtype = fi.b, fi.a, fi.n, fi.x.dtype
+        fm, pm, tau, xf, ids, q_tilde, av = fi.fm, fi.pm, fi.tau, fi.x, fi.ids, fi.q_tilde, fi.jaw_v
+        st = self.stats().to(xf)
 
         e, h = self.encode(xf, tau, q_tilde, av, fm)
         dtau = torch.where(pm, tau[:, 1:] - tau[:, :-1], torch.zeros_like(tau[:, 1:]))
@@ -540,29 +623,41 @@ class ReferenceNetwork(nn.Module):
 
         # Position and jaw refinement (eq:position_refinement).
         s_dp, s_da = st.increment_rms_position, st.increment_rms_jaw
-        zp = self.position_tcn(torch.cat([e, h], -1), ids)
-        rp = self.position_obs(zp)
+        s_p, g_p = st.position_std_m, st.position_gain
+        if cfg.position_refinement:
+            zp = self.position_tcn(torch.cat([e, h], -1), ids)
+            rp = self.position_obs(zp)
+            rpm = self.position_motion(_pairs(zp, theta))
+        else:  # removal: no correction, the base weight logits
+            rp = torch.zeros((*h.shape[:-1], 4), dtype=dtype, device=h.device)
+            rpm = torch.zeros((*theta.shape[:-1], 4), dtype=dtype, device=h.device)
         o_p_bar = o_p0 + rp[..., :3]
-        rpm = self.position_motion(_pairs(zp, theta))
         d_p_bar = d_p0 + s_dp * rpm[..., :3]
-        za = self.jaw_tcn(torch.cat([e, h, av[..., None], o_a0[..., None]], -1), ids)
-        ra = self.jaw_obs(za)
+        if cfg.jaw_refinement:
+            za = self.jaw_tcn(torch.cat([e, h, av[..., None], o_a0[..., None]], -1), ids)
+            ra = self.jaw_obs(za)
+            ram = self.jaw_motion(_pairs(za, theta))
+        else:
+            ra = torch.zeros((*h.shape[:-1], 2), dtype=dtype, device=h.device)
+            ram = torch.zeros((*theta.shape[:-1], 2), dtype=dtype, device=h.device)
         o_a = o_a0 + ra[..., 0]
-        ram = self.jaw_motion(_pairs(za, theta))
         d_a = d_a0 + s_da * ram[..., 0]
 
         # Displacement magnitude and direction (eq:magnitude).
-        zd = self.disp_tcn(xf, ids)
-        o_p = o_p_bar + self.disp_obs(zd)
-        dm = self.disp_motion(_pairs(zd, theta))
-        s_p, g_p = st.position_std_m, st.position_gain
-        d_tilde = s_p * g_p * d_p_bar  # metres
-        direction = d_tilde + dm[..., :3]
-        direction = direction / torch.linalg.vector_norm(direction, dim=-1, keepdim=True).clamp_min(
-            1e-9
-        )
-        mag = nn.functional.softplus(dm[..., 3]) * st.displacement_rms_m
-        d_p = mag[..., None] * direction / s_p
+        if cfg.position_refinement:
+            zd = self.disp_tcn(xf, ids)
+            o_p = o_p_bar + self.disp_obs(zd)
+            dm = self.disp_motion(_pairs(zd, theta))
+            d_tilde = s_p * g_p * d_p_bar  # metres
+            direction = d_tilde + dm[..., :3]
+            direction = direction / torch.linalg.vector_norm(
+                direction, dim=-1, keepdim=True
+            ).clamp_min(1e-9)
+            mag = nn.functional.softplus(dm[..., 3]) * st.displacement_rms_m
+            d_p = mag[..., None] * direction / s_p
+        else:  # removal: the unrefined increments (their length in metres as the magnitude)
+            o_p, d_p = o_p_bar, d_p_bar
+            mag = torch.linalg.vector_norm(s_p * d_p_bar, dim=-1)
 
         # Bounded weights: base logits plus the refinement heads' corrections.
         w_p = self._bounded(w_logit[..., 0] + rp[..., 3])
@@ -571,7 +666,13 @@ class ReferenceNetwork(nn.Module):
         v_p = self._bounded(v_logit[..., 0] + rpm[..., 3])
         v_q = self._bounded(v_logit[..., 1])
         v_a = self._bounded(v_logit[..., 2] + ram[..., 1])
-        lam_p = torch.exp(self.log_lambda_p).to(dtype)
+        if cfg.uniform_weights:  # ablation: every coefficient 1
+            w_p, w_q, w_a = (torch.ones_like(w) for w in (w_p, w_q, w_a))
+            v_p, v_q, v_a = (torch.ones_like(v) for v in (v_p, v_q, v_a))
+        if cfg.position_refinement:
+            lam_p = torch.exp(self.log_lambda_p).to(dtype)
+        else:
+            lam_p = self.lambda_p_before_refinement.to(dtype)
 
         # Weighted least squares (eq:euclidean, eq:quaternion).
         u_p = euclidean_wls(
@@ -588,6 +689,11 @@ class ReferenceNetwork(nn.Module):
             o_q, d_q, w_q, v_q, lam=cfg.lambda_q, s_q=sq, s_dq=sdq, pair_mask=pm, frame_mask=fm,
             bounds=self.bounds,
         )  # fmt: skip
+
+        if not cfg.reconstruction:  # ablation: the observations are the output
+            u_p = torch.where(fm[..., None], o_p, torch.zeros((), dtype=dtype))
+            u_a = torch.where(fm, o_a, torch.zeros((), dtype=dtype))
+            u_q = torch.where(fm[..., None], o_q, torch.zeros((), dtype=dtype))
 
         def out(v: torch.Tensor) -> torch.Tensor:
             return v.reshape(b, a, *v.shape[1:])
