@@ -389,3 +389,100 @@ def weights_backward(
                 g_v[n, t] = sb * g_vq[n, t] if inside else 0.0
             else:
                 g_v[n, t] = 0.0
+
+
+@_jit
+def euclidean_forward(
+    obs: np.ndarray[Any, Any],
+    incr: np.ndarray[Any, Any],
+    wq: np.ndarray[Any, Any],
+    vq: np.ndarray[Any, Any],
+    inv_s2: np.ndarray[Any, Any],
+    fm: np.ndarray[Any, Any],
+    pm: np.ndarray[Any, Any],
+    diag: np.ndarray[Any, Any],
+    off: np.ndarray[Any, Any],
+    rhs: np.ndarray[Any, Any],
+) -> None:
+    """``eq:normal`` for every coordinate ``k`` with ``V = vq / s_k²``.
+
+    ``diag = w + V_{t-1} + V_t``, ``off = -V_t``, ``rhs = w o + V_{t-1} d_{t-1} - V_t d_t``;
+    ``obs (N, T, K)``, ``incr (N, T-1, K)`` (zero off ``fm`` / ``pm``; ``vq`` is already zero
+    off pairs); outputs component-major ``(K, N, T)`` / ``(K, N, T-1)``.
+    """
+    n_seq, t_len = wq.shape
+    k_dim = inv_s2.shape[0]
+    for k in range(k_dim):
+        s = inv_s2[k]
+        for n in range(n_seq):
+            prev_v = 0.0
+            prev_vd = 0.0
+            for t in range(t_len):
+                w_t = wq[n, t]
+                r = w_t * obs[n, t, k] if fm[n, t] else 0.0
+                d_t = w_t + prev_v
+                if t < t_len - 1:
+                    v_t = vq[n, t] * s
+                    vd = v_t * incr[n, t, k] if pm[n, t] else 0.0
+                    d_t += v_t
+                    off[k, n, t] = -v_t
+                    r -= vd
+                else:
+                    v_t = 0.0
+                    vd = 0.0
+                diag[k, n, t] = d_t
+                rhs[k, n, t] = r + prev_vd
+                prev_v = v_t
+                prev_vd = vd
+
+
+@_jit
+def euclidean_backward(
+    lam: np.ndarray[Any, Any],
+    x: np.ndarray[Any, Any],
+    obs: np.ndarray[Any, Any],
+    incr: np.ndarray[Any, Any],
+    wq: np.ndarray[Any, Any],
+    vq: np.ndarray[Any, Any],
+    inv_s2: np.ndarray[Any, Any],
+    fm: np.ndarray[Any, Any],
+    pm: np.ndarray[Any, Any],
+    g_wq: np.ndarray[Any, Any],
+    g_vq: np.ndarray[Any, Any],
+    g_s: np.ndarray[Any, Any],
+    g_obs: np.ndarray[Any, Any],
+    g_incr: np.ndarray[Any, Any],
+) -> None:
+    """Adjoint of :func:`euclidean_forward` and the solve, from ``λ = A⁻¹ ∂U`` ``(K, N, T)``.
+
+    ``∂o = w λ``, ``∂d = V Δλ``, ``∂w = Σ_k λ (o - U)``, ``∂V = Δλ (d - ΔU)`` then
+    ``∂vq = Σ_k ∂V / s_k²`` and ``∂(1/s_k²) = Σ ∂V vq`` (zeros off frames and pairs).
+    """
+    n_seq, t_len = wq.shape
+    k_dim = inv_s2.shape[0]
+    for k in range(k_dim):
+        g_s[k] = 0.0
+    for n in range(n_seq):
+        for t in range(t_len):
+            acc = 0.0
+            for k in range(k_dim):
+                if fm[n, t]:
+                    g_obs[n, t, k] = wq[n, t] * lam[k, n, t]
+                    acc += lam[k, n, t] * (obs[n, t, k] - x[k, n, t])
+                else:
+                    g_obs[n, t, k] = 0.0
+            g_wq[n, t] = acc
+            if t < t_len - 1:
+                acc = 0.0
+                for k in range(k_dim):
+                    s = inv_s2[k]
+                    dl = lam[k, n, t + 1] - lam[k, n, t]
+                    if pm[n, t]:
+                        g_incr[n, t, k] = vq[n, t] * s * dl
+                        gv = dl * (incr[n, t, k] - (x[k, n, t + 1] - x[k, n, t]))
+                    else:
+                        g_incr[n, t, k] = 0.0
+                        gv = -dl * (x[k, n, t + 1] - x[k, n, t])
+                    acc += gv * s
+                    g_s[k] += gv * vq[n, t]
+                g_vq[n, t] = acc

@@ -956,6 +956,88 @@ def _u8(mask: torch.Tensor | None, shape: tuple[int, int]) -> np.ndarray[Any, An
     return mask.contiguous().view(torch.uint8).numpy()
 
 
+class _EuclideanWLSCompiled(torch.autograd.Function):
+    """:class:`_EuclideanWLS` with the weights, on CPU with LAPACK: compiled passes.
+
+    Inputs: raw ``w (N, T)``, ``v (N, T-1)`` (any value off frames / pairs), ``lam (N,)``,
+    ``inv_s2 (K,)`` (``1 / s_k²``), ``obs (N, T, K)``, ``incr (N, T-1, K)``, masks (``None`` =
+    all true) and the bounds of :func:`normalize_weights` (``None``: no normalisation). One
+    pass bounds and normalises the weights, one assembles ``eq:normal`` for all ``K``
+    coordinates, LAPACK factors and solves the ``K N`` systems; backward is one solve and
+    one pass for every gradient, then the adjoint of the weights.
+    """
+
+    @staticmethod
+    def forward(
+        ctx: Any,
+        w: torch.Tensor,
+        v: torch.Tensor,
+        lam: torch.Tensor,
+        inv_s2: torch.Tensor,
+        obs: torch.Tensor,
+        incr: torch.Tensor,
+        fm: torch.Tensor | None,
+        pm: torch.Tensor | None,
+        bounds: WeightBounds | None,
+        batch: tuple[int, ...],
+    ) -> torch.Tensor:
+        kern = _compiled_kernels()
+        n, t, k = obs.shape
+        np_dtype = np.float64 if obs.dtype == torch.float64 else np.float32
+        w_n = w.detach().contiguous().numpy()
+        v_n = v.detach().contiguous().numpy()
+        lam_n = lam.detach().contiguous().numpy()
+        s_n = inv_s2.detach().contiguous().numpy()
+        obs_n = obs.detach().contiguous().numpy()
+        incr_n = incr.detach().contiguous().numpy()
+        fm_n = _u8(fm, (n, t))
+        pm_n = _u8(pm, (n, t - 1))
+        bd = (False, 1.0, 1.0, 0.0, 0.0) if bounds is None else (True, *_bound_values(bounds))
+        ones = np.ones(n, dtype=np_dtype)
+        wq = np.empty((n, t), dtype=np_dtype)
+        vq = np.empty((n, t - 1), dtype=np_dtype)
+        mean = np.empty(n, dtype=np_dtype)
+        kern.weights_forward(w_n, v_n, ones, lam_n, fm_n, pm_n, *bd, wq, vq, mean)
+        diag = np.empty((k, n, t), dtype=np_dtype)
+        off = np.empty((k, n, t - 1), dtype=np_dtype)
+        rhs = np.empty((k, n, t), dtype=np_dtype)
+        kern.euclidean_forward(obs_n, incr_n, wq, vq, s_n, fm_n, pm_n, diag, off, rhs)
+        factors = _lapack_factor(
+            torch.from_numpy(diag.reshape(k * n, t)),
+            torch.from_numpy(off.reshape(k * n, t - 1)),
+            (k, *batch),
+        )
+        x = _lapack_solve(factors, torch.from_numpy(rhs.reshape(k * n, t, 1))).numpy()
+        x = x.reshape(k, n, t)
+        ctx.factors, ctx.bd = factors, bd
+        ctx.arrays = (w_n, v_n, ones, lam_n, s_n, obs_n, incr_n, fm_n, pm_n, wq, vq, mean, x)
+        return torch.from_numpy(x).permute(1, 2, 0)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        kern = _compiled_kernels()
+        w_n, v_n, ones, lam_n, s_n, obs_n, incr_n, fm_n, pm_n, wq, vq, mean, x = ctx.arrays
+        k, n, t = x.shape
+        g = grad.detach().permute(2, 0, 1).contiguous().reshape(k * n, t, 1)
+        lam = _lapack_solve(ctx.factors, g).numpy().reshape(k, n, t)
+        g_wq, g_vq = np.empty_like(wq), np.empty_like(vq)
+        g_s = np.empty_like(s_n)
+        g_obs, g_incr = np.empty_like(obs_n), np.empty_like(incr_n)
+        kern.euclidean_backward(
+            lam, x, obs_n, incr_n, wq, vq, s_n, fm_n, pm_n, g_wq, g_vq, g_s, g_obs, g_incr
+        )
+        g_w, g_v = np.empty_like(wq), np.empty_like(vq)
+        g_a, g_lam = np.empty_like(mean), np.empty_like(mean)
+        kern.weights_backward(
+            g_wq, g_vq, w_n, v_n, ones, lam_n, wq, vq, mean, fm_n, pm_n, *ctx.bd,
+            g_w, g_v, g_a, g_lam,
+        )  # fmt: skip
+        need = ctx.needs_input_grad
+        out = [torch.from_numpy(a) for a in (g_w, g_v, g_lam, g_s, g_obs, g_incr)]
+        return tuple(a if need[i] else None for i, a in enumerate(out)) + (None,) * 4
+
+
 class _QuaternionWLSCompiled(torch.autograd.Function):
     """:class:`_QuaternionWLS` with the weights, on CPU with LAPACK: compiled passes.
 
@@ -1109,22 +1191,38 @@ def euclidean_wls(
     if obs.dtype not in _DTYPES:
         raise ValueError(f"euclidean_wls: dtype {obs.dtype} is not supported; use float32/64")
     pm, fm = _masks(batch_t, obs.device, pair_mask, frame_mask)
+    lam_t = _as_batch_scalar(lam, obs, "lam")  # (..., 1)
+    s = _incr_scale(incr_scale, obs, k)
+    n = math.prod(batch)
+    if n == 0 or t == 0 or k == 0:
+        return torch.zeros((*batch, t, k), dtype=obs.dtype, device=obs.device)
+    name = select_kernel(obs.device, kernel)
+    if name == "lapack" and obs.device.type == "cpu" and _USE_COMPILED and _compiled_kernels():
+        all_f, all_p = bool(fm.all()), bool(pm.all())
+        u: torch.Tensor = _EuclideanWLSCompiled.apply(  # type: ignore[no-untyped-call]
+            w.to(obs.dtype).broadcast_to(batch_t).reshape(n, t),
+            v.to(obs.dtype).broadcast_to((*batch, t - 1)).reshape(n, t - 1),
+            lam_t.broadcast_to((*batch, 1)).reshape(n),
+            1.0 / (s * s),
+            obs.reshape(n, t, k),
+            incr.to(obs.dtype).broadcast_to((*batch, t - 1, k)).reshape(n, t - 1, k),
+            None if all_f else fm.reshape(n, t),
+            None if all_p else pm.reshape(n, t - 1),
+            bounds if normalize else None,
+            batch,
+        )
+        return u.reshape(*batch, t, k)
     # Padding and gap pairs are replaced (not multiplied), so that any value there, even NaN,
     # reaches neither the solution nor the gradients (obs / incr are masked inside the solve).
     w = _fill(w.to(obs.dtype).broadcast_to(batch_t), fm, 1.0)
     v = _fill(v.to(obs.dtype).broadcast_to((*batch, max(t - 1, 0))), pm, 0.0)
     if normalize:
         w, v = normalize_weights(w, v, frame_mask=fm, bounds=bounds)
-    lam_t = _as_batch_scalar(lam, obs, "lam")  # (..., 1)
-    s = _incr_scale(incr_scale, obs, k)
     v_eff = torch.where(pm, lam_t * v, torch.zeros_like(v))  # (..., T-1)
-    n = math.prod(batch)
-    if n == 0 or t == 0 or k == 0:
-        return torch.zeros((*batch, t, k), dtype=obs.dtype, device=obs.device)
     masked = pair_mask is not None or frame_mask is not None
     fm_f = fm.reshape(n, t) if frame_mask is not None else None
     pm_f = pm.reshape(n, t - 1) if masked else None
-    u: torch.Tensor = _EuclideanWLS.apply(  # type: ignore[no-untyped-call]
+    u = _EuclideanWLS.apply(  # type: ignore[no-untyped-call]
         w.reshape(n, t),
         v_eff.reshape(n, t - 1),
         1.0 / (s * s),
@@ -1132,7 +1230,7 @@ def euclidean_wls(
         incr.to(obs.dtype).broadcast_to((*batch, t - 1, k)).reshape(n, t - 1, k),
         fm_f,
         pm_f,
-        select_kernel(obs.device, kernel),
+        name,
         batch,
     )
     return u.reshape(*batch, t, k)

@@ -878,3 +878,44 @@ def test_compiled_quaternion_gradcheck_with_clamps_and_masks() -> None:
 
     inputs = [x.clone().requires_grad_() for x in (obs, incr, w, v, lam)]
     assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [
+        {},
+        {"normalize": False},
+        {"bounds": WeightBounds(w_min=0.5, w_max=2.0, v_min=0.2, v_max=1.5)},
+    ],
+)
+@pytest.mark.parametrize("k", [1, 3])
+def test_compiled_euclidean_matches_torch_path(monkeypatch: pytest.MonkeyPatch, kw, k) -> None:
+    import openh_kin.reconstruct as rec
+
+    gen = torch.Generator().manual_seed(72)
+    b, a, t = 3, 2, 29
+    obs = torch.randn((b, a, t, k), generator=gen, dtype=F64)
+    incr = torch.randn((b, a, t - 1, k), generator=gen, dtype=F64)
+    w = torch.rand((b, a, t), generator=gen, dtype=F64) * 4.0
+    v = torch.rand((b, a, t - 1), generator=gen, dtype=F64) * 3.0
+    pm = torch.rand((b, a, t - 1), generator=gen) > 0.15
+    fm = torch.ones((b, a, t), dtype=torch.bool)
+    fm[1, :, 20:] = False
+    w[1, :, 20:] = float("nan")
+    v[~pm] = float("nan")
+    obs[1, :, 22:] = float("nan")
+    g = torch.randn((b, a, t, k), generator=gen, dtype=F64)
+    res = []
+    for compiled in (True, False):
+        monkeypatch.setattr(rec, "_USE_COMPILED", compiled)
+        leaves = [x.clone().requires_grad_() for x in (obs, incr, w, v)]
+        lam = torch.tensor([[0.7], [1.3], [0.4]], dtype=F64, requires_grad=True)
+        s = torch.linspace(0.5, 2.0, k, dtype=F64).requires_grad_()
+        out = euclidean_wls(*leaves, lam=lam, incr_scale=s, pair_mask=pm, frame_mask=fm, **kw)
+        res.append((out, torch.autograd.grad(out, [*leaves, lam, s], grad_outputs=g)))
+    (ua, ga), (ub, gb) = res
+    assert torch.isfinite(ua).all() and (ua[~fm] == 0).all()
+    torch.testing.assert_close(ua, ub, rtol=1e-12, atol=1e-12)
+    for x, y in zip(ga, gb, strict=True):
+        assert torch.isfinite(x).all()
+        torch.testing.assert_close(x, y, rtol=1e-10, atol=1e-11)

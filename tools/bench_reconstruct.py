@@ -32,15 +32,26 @@ from __future__ import annotations
 
 import argparse
 import functools
+import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import scipy.linalg as sla
 import torch
 
-from openh_kin import quaternion as quat
-from openh_kin.reconstruct import Kernel, euclidean_wls, quaternion_wls, solve_tridiagonal
+# Measure this checkout's package, not whichever openh_kin the environment has installed.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import openh_kin.reconstruct as rec  # noqa: E402
+from openh_kin import quaternion as quat  # noqa: E402
+from openh_kin.reconstruct import (  # noqa: E402
+    Kernel,
+    euclidean_wls,
+    quaternion_wls,
+    solve_tridiagonal,
+)
 
 ARMS, COORDS = 2, 4
 
@@ -218,6 +229,7 @@ def main() -> None:
         f"device={dev} dtype={args.dtype} systems={b}x{ARMS}x{COORDS}={n} "
         f"torch={torch.__version__} threads={torch.get_num_threads()}"
         + (f" gpu={torch.cuda.get_device_name()}" if sync else "")
+        + f" compiled_cpu_wls={rec._compiled_kernels() is not None and not sync}"
     )
     header = f"{'T':>5} {'method':<26} {'ms':>10} {'x scipy':>8} {'ns/frame':>9} {'CPU ms':>9}"
     print(header)
