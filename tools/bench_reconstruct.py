@@ -44,9 +44,9 @@ import torch
 # Measure this checkout's package, not whichever openh_kin the environment has installed.
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import openh_kin.reconstruct as rec  # noqa: E402
-from openh_kin import quaternion as quat  # noqa: E402
-from openh_kin.reconstruct import (  # noqa: E402
+import openh_kin.reconstruct as rec
+from openh_kin import quaternion as quat
+from openh_kin.reconstruct import (
     Kernel,
     euclidean_wls,
     quaternion_wls,
