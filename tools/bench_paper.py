@@ -42,7 +42,7 @@ import resource
 import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -326,6 +326,7 @@ def train_model(
     cfg: BenchConfig, data: Mapping[str, Any], fold: int, visual: Path, model: str
 ) -> tuple[Path, ModelTiming]:
     """Stages 2-4 of ``model`` and its test predictions; ``(predictions file, timing)``."""
+    from openh_kin.models.registry import MODEL_SPECS
     from openh_kin.train.staged import DataSpec, StageSchedule, TrainConfig, predict_run, train_run
 
     base = Path(cfg.work) / f"fold{fold}"
@@ -351,12 +352,18 @@ def train_model(
         batch_size=cfg.batch_size,
         seed=cfg.seed,
     )
+    removal = MODEL_SPECS[model].inference_removal
+    if removal:  # the paper's component removal: the proposed checkpoint, not refitted
+        run_dir = base / "runs" / "proposed"
+        tc = replace(
+            tc, model="proposed", config_overrides=dict(cfg.model_overrides.get("proposed", {}))
+        )
     with _Clock() as ct:
         # resumes from the run's checkpoints when their configuration matches (else refuses)
-        rr = train_run(spec, run_dir, tc, force=cfg.force, progress=cfg.progress)
-    reused = bool(rr.checkpoints) and set(rr.checkpoints) <= set(rr.resumed)
+        rr = train_run(spec, run_dir, tc, force=cfg.force and not removal, progress=cfg.progress)
+    reused = removal or (bool(rr.checkpoints) and set(rr.checkpoints) <= set(rr.resumed))
     with _Clock() as cp:
-        predict_run(run_dir, pred, split="test", force=True, progress=cfg.progress)
+        predict_run(run_dir, pred, split="test", force=True, progress=cfg.progress, model=model)
     return pred, ModelTiming(model, fold, ct.wall, ct.cpu, cp.wall, cp.cpu, reused)
 
 
@@ -485,6 +492,8 @@ def run_bench(cfg: BenchConfig, *, echo: Callable[[str], None] | None = None) ->
     bad = [m for m in models if m not in MODEL_NAMES]
     if bad:
         raise ArgumentError(f"models {bad} are not in the registry; choose among {MODEL_NAMES}")
+    if "proposed" in models:  # the inference-time removals reuse its checkpoint
+        models = ("proposed", *(m for m in models if m != "proposed"))
     out = Path(cfg.out) if cfg.out else Path(cfg.work) / "results"
     res = BenchResult(out=out)
     data = prepare_data(cfg, say)

@@ -53,6 +53,7 @@ validation-calibrated affine map and the projection onto the training jaw range.
 PREDICT_EPILOG = """\
 examples:
   openh-kin predict --run runs/main-fold1 --split test --out preds/ours-fold1.h5
+  openh-kin predict --run runs/main-fold1 --model no_reconstruction --out preds/no-rec.h5
   openh-kin evaluate --pred preds/ours-fold1.h5 --root synth --splits synth/splits/main.json \\
       --fold 1 --out results/fold1
 """
@@ -127,6 +128,12 @@ def add_predict_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, type=Path, help="predictions file (.h5)")
     p.add_argument("--root", help="Open-H root, if it moved since training")
     p.add_argument("--device", default="cpu", help="torch device")
+    p.add_argument(
+        "--model",
+        default=None,
+        help="predict as another registry entry with the run's weights (component removal at "
+        "inference, e.g. no_reconstruction on a proposed run)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     add_force(p)
 
@@ -207,6 +214,7 @@ def run_predict(args: argparse.Namespace) -> int:
         device=args.device,
         force=args.force,
         progress=not args.no_progress,
+        model=args.model,
     )
     print(path)
     return 0

@@ -61,6 +61,7 @@ from openh_kin.train.objectives import (
 
 __all__ = [
     "LOG_NAME",
+    "RTS_GRIDS",
     "TRAIN_CHECKPOINT",
     "DataSpec",
     "FitResult",
@@ -73,6 +74,7 @@ __all__ = [
     "init_distributed",
     "load_run",
     "predict_run",
+    "select_rts",
     "set_trainable",
     "train_run",
     "zero_init",
@@ -861,6 +863,9 @@ def train_run(
             )
             _apply_gain(sel, calibration["position_gain"])
             _apply_gain(ref, calibration["position_gain"])
+            if stage == 2 and getattr(sel, "postprocess", "none") == "rts":
+                # only stage 2 trains a model without heads, so its calibration is final
+                calibration["rts"] = select_rts(sel, val_ds, calibration, device=device)
         if rank == 0:
             log(
                 {
@@ -928,6 +933,156 @@ def load_run(
     return model, ck
 
 
+RTS_GRIDS: dict[str, tuple[tuple[float, ...], tuple[float, ...]]] = {
+    "position": (
+        tuple(float(v) for v in np.logspace(-6, 1, 8)),
+        tuple(float(v) for v in np.logspace(-10, -4, 7)),
+    ),
+    "quaternion": (
+        tuple(float(v) for v in np.logspace(-5, 2, 8)),
+        tuple(float(v) for v in np.logspace(-8, -1, 8)),
+    ),
+    "jaw": (
+        tuple(float(v) for v in np.logspace(-4, 3, 8)),
+        tuple(float(v) for v in np.logspace(-7, -1, 7)),
+    ),
+}
+"""``(process noise grid, measurement noise grid)`` of the validation RTS selection, in
+metres, quaternion components and radians (per second cubed and squared)."""
+
+
+def _episode_states(
+    model: nn.Module,
+    sample: Mapping[str, Any],
+    stats: Any,
+    calibration: Mapping[str, Any],
+    position_source: str,
+    device: str,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One episode's prediction in physical units.
+
+    Returns ``p (2, T, 3)`` metres (centred), ``q (2, T, 4)`` unit xyzw and ``jaw (2, T)``
+    radians after the affine calibration and the projection onto the training jaw range.
+    """
+    from openh_kin.temporal_input import collate_temporal
+
+    b = prepare_batch(collate_temporal([sample]), stats, device)
+    o = model(*model_inputs(b))
+    if isinstance(o, ReferenceOutput) and position_source == "refined":
+        pos = stage_position(model, o, b)
+    else:
+        pos = o.position
+    p = pos[0].double().cpu().numpy() * np.asarray(stats.position_std_m)
+    q = o.quat_xyzw[0].double().cpu().numpy()
+    alpha, beta = (float(v) for v in calibration["jaw_affine"])
+    lo, hi = float(stats.jaw_range_rad[0]), float(stats.jaw_range_rad[1])
+    jaw = o.jaw[0].double().cpu().numpy() * float(stats.jaw_std_rad)
+    jaw = np.clip(alpha * (jaw + float(stats.jaw_mean_rad)) + beta, lo, hi)
+    return p, q, jaw
+
+
+def _apply_rts(
+    rts: Mapping[str, Sequence[float]],
+    p: np.ndarray,
+    q: np.ndarray,
+    jaw: np.ndarray,
+    timestamp_s: np.ndarray,
+    pair_mask: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Constant-velocity RTS with the selected ``(q, r)`` of each state, never across a gap."""
+    from openh_kin.smoothing import cv_rts_smooth, cv_rts_smooth_quaternion
+
+    pm = pair_mask
+    qp, rp = rts["position"]
+    qq, rq = rts["quaternion"]
+    qa, ra = rts["jaw"]
+    return (
+        cv_rts_smooth(p, timestamp_s, process_noise=qp, measurement_noise=rp, intervals=pm),
+        cv_rts_smooth_quaternion(
+            q, timestamp_s, process_noise=qq, measurement_noise=rq, intervals=pm
+        ),
+        cv_rts_smooth(
+            jaw[..., None], timestamp_s, process_noise=qa, measurement_noise=ra, intervals=pm
+        )[..., 0],
+    )
+
+
+def select_rts(
+    model: nn.Module,
+    ds: Any,
+    calibration: Mapping[str, Any],
+    *,
+    position_source: str = "model",
+    device: str = "cpu",
+) -> dict[str, list[float]]:
+    """Validation-selected RTS (``openh_kin.smoothing.select_rts_params``) for ``model``.
+
+    The model's validation predictions (physical units, as :func:`predict_run` writes them)
+    against the recorded states on valid frames: position by the translation-calibrated mean
+    absolute error (the prediction's centring removed per arm), orientation by the mean
+    geodesic angle, jaw by the mean absolute error; grids :data:`RTS_GRIDS`.
+
+    Returns:
+        ``{"position": [q, r], "quaternion": [q, r], "jaw": [q, r]}``.
+    """
+    from openh_kin.quaternion import geodesic_angle
+    from openh_kin.smoothing import select_rts_params
+
+    model.eval()
+    preds: dict[str, list[np.ndarray]] = {"position": [], "quaternion": [], "jaw": []}
+    refs: dict[str, list[np.ndarray]] = {"position": [], "quaternion": [], "jaw": []}
+    ts, pms, valid = [], [], []
+    with torch.no_grad():
+        for i in range(len(ds)):
+            s = ds[i]
+            p, q, jaw = _episode_states(model, s, ds.stats, calibration, position_source, device)
+            # the jaw as (2, T, 1): one coordinate per arm (the smoother reads (..., T, K))
+            for k, v in (("position", p), ("quaternion", q), ("jaw", jaw[..., None])):
+                preds[k].append(v)
+            v = s["state_valid"].numpy().astype(bool)
+            refs["position"].append(np.nan_to_num(s["position_m"].double().numpy()))
+            qr = s["quat_xyzw"].double().numpy().copy()
+            qr[~v] = (0.0, 0.0, 0.0, 1.0)
+            refs["quaternion"].append(qr)
+            refs["jaw"].append(np.nan_to_num(s["jaw_rad"].double().numpy())[..., None])
+            ts.append(s["timestamp_s"].double().numpy())
+            pms.append(s["pair_mask"].numpy().astype(bool))
+            valid.append(v)
+
+    def pos_score(sm: np.ndarray, ref: np.ndarray, e: int) -> float:
+        m = valid[e]
+        errs = []
+        for a in range(sm.shape[0]):
+            if m[a].any():
+                r = sm[a][m[a]] - ref[a][m[a]]
+                errs.append(np.abs(r - r.mean(axis=0)).mean())
+        return float(np.mean(errs)) if errs else 0.0
+
+    def quat_score(sm: np.ndarray, ref: np.ndarray, e: int) -> float:
+        m = valid[e]
+        return float(geodesic_angle(sm[m], ref[m]).mean()) if m.any() else 0.0
+
+    def jaw_score(sm: np.ndarray, ref: np.ndarray, e: int) -> float:
+        m = valid[e]
+        return float(np.abs(sm[m] - ref[m]).mean()) if m.any() else 0.0
+
+    out: dict[str, list[float]] = {}
+    for k, fn in (("position", pos_score), ("quaternion", quat_score), ("jaw", jaw_score)):
+        qg, rg = RTS_GRIDS[k]
+        sel = select_rts_params(
+            preds[k],
+            refs[k],
+            ts,
+            pms,
+            process_noise_grid=qg,
+            measurement_noise_grid=rg,
+            quaternion=k == "quaternion",
+            score=fn,
+        )
+        out[k] = [sel.process_noise, sel.measurement_noise]
+    return out
+
+
 def predict_run(
     run_dir: str | os.PathLike[str],
     out: str | os.PathLike[str],
@@ -937,12 +1092,26 @@ def predict_run(
     device: str = "cpu",
     force: bool = False,
     progress: bool = True,
+    model: str | None = None,
 ) -> Path:
     """Write the predictions file of ``split`` (``openh_kin.predictions``) from a trained run.
 
     Whole episodes, physical units: positions in metres (centred; the metrics remove the
     translation), unit quaternions, jaw in radians after the affine calibration and the
-    projection onto the training jaw range.
+    projection onto the training jaw range; models whose ``postprocess`` is ``"rts"`` then get
+    the validation-selected RTS of the run (``calibration["rts"]``, :func:`select_rts`).
+
+    Args:
+        run_dir: The run folder (``openh-kin train --out``).
+        out: The predictions file to write.
+        split: ``"test"``, ``"val"``, ``"train"`` or ``"trainval"`` of the run's fold.
+        root: Another Open-H root than the run's.
+        device: Torch device.
+        force: Overwrite ``out``.
+        progress: Progress bar.
+        model: Another registry entry to build with the run's refit weights, e.g.
+            ``"no_reconstruction"`` on a ``"proposed"`` run: the paper's component removal at
+            inference "without refitting" (the parameters must match).
 
     Raises:
         OutputExistsError: ``out`` exists and ``force`` is false.
@@ -952,44 +1121,50 @@ def predict_run(
 
     from openh_kin.files import check_output
     from openh_kin.predictions import Prediction, write_predictions
-    from openh_kin.temporal_input import collate_temporal
 
     check_output(out, force)
-    model, ck = load_run(run_dir, device)
+    net, ck = load_run(run_dir, device)
+    name = str(ck["model"])
+    if model is not None and model != name:
+        alt = build_model(model, _reference_stats(ck["norm_stats"]), dict(ck["config_overrides"]))
+        alt.load_state_dict(ck["state_refit"])
+        net = alt.to(device).eval()
+        name = model
     data = dict(ck["data"])
     if root is not None:
         data["root"] = root
     spec = DataSpec(**data)
     stats = ck["norm_stats"]
     ds = _dataset(spec, split, visual=str(data["visual"]), stats=stats)
-    alpha, beta = (float(v) for v in ck["calibration"]["jaw_affine"])
-    lo, hi = float(stats.jaw_range_rad[0]), float(stats.jaw_range_rad[1])
+    rts = ck["calibration"].get("rts") if getattr(net, "postprocess", "none") == "rts" else None
+    if getattr(net, "postprocess", "none") == "rts" and rts is None:
+        raise FormatError(
+            f"{ck['path']}: model {name!r} needs the validation-selected RTS parameters, which "
+            "this checkpoint lacks; retrain it with this version (`openh-kin train --force`)"
+        )
     preds = []
     with torch.no_grad():
         for i in tqdm(
             range(len(ds)), desc="predict", unit="ep", disable=None if progress else True
         ):
             s = ds[i]
-            b = prepare_batch(collate_temporal([s]), stats, device)
-            o = model(*model_inputs(b))
-            if isinstance(o, ReferenceOutput) and ck["position_source"] == "refined":
-                pos = stage_position(model, o, b)
-            else:
-                pos = o.position
-            p = pos[0].double().cpu().numpy() * np.asarray(stats.position_std_m)
-            q = o.quat_xyzw[0].double().cpu().numpy()
-            jaw = o.jaw[0].double().cpu().numpy() * float(stats.jaw_std_rad)
-            jaw = np.clip(alpha * (jaw + float(stats.jaw_mean_rad)) + beta, lo, hi)
-            preds.append(Prediction(str(s["key"]), s["timestamp_s"].numpy(), p, q, jaw))
+            p, q, jaw = _episode_states(
+                net, s, stats, ck["calibration"], ck["position_source"], device
+            )
+            ts = s["timestamp_s"].numpy()
+            if rts is not None:
+                p, q, jaw = _apply_rts(rts, p, q, jaw, ts, s["pair_mask"].numpy().astype(bool))
+            preds.append(Prediction(str(s["key"]), ts, p, q, jaw))
     return write_predictions(
         out,
         preds,
-        method=str(ck["model"]),
+        method=name,
         parameters={
             "run": str(Path(run_dir)),
             "stage": int(ck["stage"]),
             "split": split,
             "calibration": ck["calibration"],
+            "trained_model": str(ck["model"]),
         },
         inputs={
             "checkpoint": {"path": ck["path"], "sha256": hash_file(ck["path"])},

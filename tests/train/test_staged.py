@@ -221,3 +221,101 @@ def test_calibrate_jaw_affine_matches_least_squares(inputs: dict[str, Path]) -> 
     else:  # a non-positive slope falls back to the mean offset
         assert got["jaw_affine"][0] == 1.0
     assert calibrate(Affine(), val, jaw=False)["jaw_affine"] == [1.0, 0.0]
+
+
+def test_inference_removal_predicts_with_the_proposed_weights(run: Path, tmp_path: Path) -> None:
+    from openh_kin.predictions import read_predictions
+
+    base, rem = tmp_path / "proposed.h5", tmp_path / "norec.h5"
+    assert main(["predict", "--run", str(run), "--out", str(base), "--no-progress"]) == 0
+    args = ["predict", "--run", str(run), "--out", str(rem), "--no-progress"]
+    assert main([*args, "--model", "no_reconstruction"]) == 0
+    m0, p0 = read_predictions(base)
+    m1, p1 = read_predictions(rem)
+    assert (m0, m1) == ("proposed", "no_reconstruction") and set(p0) == set(p1)
+    # the same weights: orientation does not go through the position reconstruction, position
+    # does (the WLS is bypassed), so positions differ and stay finite
+    assert any(not np.allclose(p0[k].position_m, p1[k].position_m) for k in p0)
+    assert all(np.isfinite(p1[k].position_m).all() for k in p1)
+
+
+def test_rts_model_smooths_with_validation_selected_parameters(
+    inputs: dict[str, Path], tmp_path: Path
+) -> None:
+    from openh_kin.predictions import read_predictions
+    from openh_kin.smoothing import cv_rts_smooth, cv_rts_smooth_quaternion
+    from openh_kin.train.staged import (
+        RTS_GRIDS,
+        DataSpec,
+        StageSchedule,
+        TrainConfig,
+        predict_run,
+        train_run,
+    )
+
+    spec = DataSpec(
+        root=str(inputs["root"]),
+        cohort="main",
+        fold=1,
+        landmarks=str(inputs["landmarks"]),
+        visual=str(inputs["visual"]),
+    )
+    sched = StageSchedule(max_steps=3, eval_every=1)
+    cfg = TrainConfig(
+        model="direct_rts",
+        config_overrides={"d_model": 16, "head_hidden": 16, "time_frequencies": 2},
+        stages=(2, 3, 4),
+        schedules={2: sched, 3: sched, 4: sched},
+    )
+    res = train_run(spec, tmp_path / "run", cfg, progress=False)
+    assert set(res.checkpoints) == {2}  # a baseline has no stage 3 / 4
+    rts = _ck(res.checkpoints[2])["calibration"]["rts"]
+    for k, (q, r) in rts.items():
+        assert q in RTS_GRIDS[k][0] and r in RTS_GRIDS[k][1]
+    smooth, raw = tmp_path / "rts.h5", tmp_path / "raw.h5"
+    predict_run(tmp_path / "run", smooth, progress=False)
+    predict_run(tmp_path / "run", raw, progress=False, model="direct")  # same weights, no RTS
+    (m_s, ps), (m_r, pr) = read_predictions(smooth), read_predictions(raw)
+    assert (m_s, m_r) == ("direct_rts", "direct")
+    from openh_kin.dataset import OpenHKinematics
+
+    ds = OpenHKinematics(inputs["root"], "main", 1, "test", stats_cache=False, progress=False)
+    pm = {str(ds[i]["key"]): ds[i]["pair_mask"].numpy().astype(bool) for i in range(len(ds))}
+    for key, p in ps.items():
+        q = pr[key]
+        kw = {"intervals": pm[key]}
+        ts = q.timestamp_s
+        np.testing.assert_allclose(
+            p.position_m,
+            cv_rts_smooth(
+                q.position_m,
+                ts,
+                process_noise=rts["position"][0],
+                measurement_noise=rts["position"][1],
+                **kw,
+            ),
+            atol=1e-9,
+        )
+        np.testing.assert_allclose(
+            p.quat_xyzw,
+            cv_rts_smooth_quaternion(
+                q.quat_xyzw,
+                ts,
+                process_noise=rts["quaternion"][0],
+                measurement_noise=rts["quaternion"][1],
+                **kw,
+            ),
+            atol=1e-6,
+        )
+        for a in range(2):
+            np.testing.assert_allclose(
+                p.jaw_rad[a],
+                cv_rts_smooth(
+                    q.jaw_rad[a],
+                    ts,
+                    process_noise=rts["jaw"][0],
+                    measurement_noise=rts["jaw"][1],
+                    **kw,
+                ),
+                atol=1e-9,
+            )
