@@ -113,7 +113,7 @@ def test_tiny_end_to_end(tmp_path: Path) -> None:
             "--models",
             *models,
             "--overrides",
-            json.dumps({"proposed": TINY}),
+            json.dumps({"proposed": TINY, "direct_rts": {"d_model": 16, "head_hidden": 16}}),
             "--quiet",
         ]
     )
