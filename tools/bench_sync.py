@@ -186,7 +186,9 @@ def cmd_review(a: argparse.Namespace) -> None:
         k: v
         for k, v in (
             ("window_s", a.window_s),
-            ("min_motion", a.min_motion),
+            ("motion_window_s", a.motion_window_s),
+            ("min_motion_significance", a.min_motion_significance),
+            ("noise_floor", a.noise_floor),
             ("min_interval_s", a.min_interval_s),
         )
         if v is not None
@@ -243,7 +245,13 @@ def main() -> None:
         p.add_argument("--cohort", default="main")
     sub.choices["speed"].add_argument("--make", action="store_true")
     sub.choices["speed"].add_argument("--naive", type=int, default=20)
-    for opt in ("--window-s", "--min-motion", "--min-interval-s"):
+    for opt in (
+        "--window-s",
+        "--motion-window-s",
+        "--min-motion-significance",
+        "--noise-floor",
+        "--min-interval-s",
+    ):
         sub.choices["review"].add_argument(opt, type=float)
     sub.choices["accuracy"].add_argument("--make", type=int, default=0, metavar="EPISODES")
     sub.choices["accuracy"].add_argument("--fractional", action="store_true")

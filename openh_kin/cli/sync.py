@@ -118,11 +118,43 @@ def build_parser() -> argparse.ArgumentParser:
     rev.add_argument("--out", required=True, help="retained-interval manifest to write (JSON)")
     rev.add_argument("--jobs", type=int, default=1, help="worker processes")
     th = rev.add_argument_group("thresholds")
-    th.add_argument("--window-s", type=float, default=1.0, help="coverage/motion window, s")
-    th.add_argument("--min-coverage", type=float, default=0.5, help="least landmark share")
-    th.add_argument("--min-motion", type=float, default=0.006, help="least landmark motion")
-    th.add_argument("--max-residual", type=float, default=0.03, help="largest held-out error")
-    th.add_argument("--min-interval-s", type=float, default=0.3, help="shortest interval, s")
+    from openh_kin.sync.review import ReviewParams
+
+    d = ReviewParams()
+    th.add_argument("--window-s", type=float, default=d.window_s, help="coverage window, s")
+    th.add_argument(
+        "--min-coverage", type=float, default=d.min_coverage, help="least landmark share"
+    )
+    th.add_argument(
+        "--motion-window-s", type=float, default=d.motion_window_s, help="motion-test window, s"
+    )
+    th.add_argument(
+        "--min-motion-significance",
+        type=float,
+        default=d.min_motion_significance,
+        help="least matched-filter motion statistic (noise units)",
+    )
+    th.add_argument(
+        "--predicted-motion-s",
+        type=float,
+        default=d.predicted_motion_s,
+        help="span of the predicted-motion check, s",
+    )
+    th.add_argument(
+        "--min-predicted-motion",
+        type=float,
+        default=d.min_predicted_motion,
+        help="least predicted landmark displacement (noise units)",
+    )
+    th.add_argument(
+        "--noise-floor", type=float, default=d.noise_floor, help="least detection noise assumed"
+    )
+    th.add_argument(
+        "--max-residual", type=float, default=d.max_residual, help="largest held-out error"
+    )
+    th.add_argument(
+        "--min-interval-s", type=float, default=d.min_interval_s, help="shortest interval, s"
+    )
     add_force(rev)
     rev.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     rev.set_defaults(func=_cmd_review)
@@ -208,7 +240,11 @@ def _cmd_review(args: argparse.Namespace) -> int:
         jobs=args.jobs,
         window_s=args.window_s,
         min_coverage=args.min_coverage,
-        min_motion=args.min_motion,
+        motion_window_s=args.motion_window_s,
+        min_motion_significance=args.min_motion_significance,
+        predicted_motion_s=args.predicted_motion_s,
+        min_predicted_motion=args.min_predicted_motion,
+        noise_floor=args.noise_floor,
         max_residual=args.max_residual,
         min_interval_s=args.min_interval_s,
     )

@@ -9,12 +9,23 @@ kinematic features by ridge regression, scored by blocked K-fold CV in time with
 each outer fold chosen by an inner blocked CV (:mod:`openh_kin.sync.ridge`); the curve is the
 held-out mean squared error over both arms.
 
+**Score.** Each coordinate's curve is its held-out mean squared error; the clip's curve is
+their weighted geometric mean, each coordinate weighted by the split-half reliability of its own
+curve (:func:`reliability_weights`: the correlation of the curves from alternate CV blocks), so
+coordinates whose curve shape does not repeat across the clip (noise, detector failure modes)
+weigh little. Before scoring, detections that no candidate pairing explains
+(:func:`detection_outliers`: an in-sample residual beyond ``outlier_z`` robust deviations at
+every candidate) are dropped; the test favours no candidate.
+
 **Search.** A coarse curve spans ``-max_offset_s .. +max_offset_s``; its argmin ``k1`` is refined
 on a second curve over ``k1 - refine_frames .. k1 + refine_frames``, whose common frame set is
-larger (fewer frames lose a partner at the ends and next to gaps), and the offset is the argmin of
-the refined curve, moved to sub-frame by the vertex of the parabola through it and its two
-neighbours. Inner CV chooses the penalties at the working offset (first 0, then the coarse
-argmin) so that all candidates of a curve are compared at equal penalties.
+larger (fewer frames lose a partner at the ends and next to gaps); a refined argmin more than
+``max_refine_shift`` frames from ``k1`` is ``unstable_minimum``. The sub-frame offset is the
+vertex of the parabola through the argmin and its neighbours on a narrow curve
+(``k +- local_frames``, scoring nearly every frame), then ``subframe_steps`` Gauss-Newton steps
+(:func:`subframe_step`) on the interpolated pairing; the integer offset is its rounding. Inner CV
+chooses the penalties at the working offset (first 0, then the coarse argmin) so that all
+candidates of a curve are compared at equal penalties.
 
 **Features** (:data:`ARM_FEATURE_SETS`; default ``"axis"``): per arm the tool-tip position, the
 tool axis (third rotation-matrix column) and the jaw angle, standardised over the episode's valid
@@ -42,7 +53,8 @@ behind the default.
 * ``boundary_minimum``: the argmin is within ``boundary_margin`` frames of the search edge;
 * ``ambiguous_minimum``: another minimum of the coarse curve, separated from the best by a rise
   of at least ``ambiguity`` of the curve depth, is within ``ambiguity`` of the depth of the best;
-* ``unstable_minimum``: the refined argmin lies on the edge of its window;
+* ``unstable_minimum``: the refined argmin lies on the edge of its window, or more than
+  ``max_refine_shift`` frames from the coarse one;
 * otherwise ``estimated`` with reason ``confident``.
 
 When gaps or a short clip leave fewer than ``min_frames`` pairable frames over the whole range,
@@ -65,7 +77,14 @@ from openh_kin.episode import ARMS, Episode
 from openh_kin.errors import ArgumentError, SyncError
 from openh_kin.sync.align import clock_lookup, recording_clock
 from openh_kin.sync.records import OffsetRecord
-from openh_kin.sync.ridge import cv_curve, cv_curve_naive, heldout_predictions, merge_masks
+from openh_kin.sync.ridge import (
+    cv_curve,
+    cv_curve_naive,
+    heldout_predictions,
+    insample_predictions,
+    mask_groups,
+    merge_masks,
+)
 
 __all__ = [
     "ARM_FEATURE_SETS",
@@ -77,6 +96,7 @@ __all__ = [
     "landmark_targets",
     "predictions_at",
     "subframe_vertex",
+    "targets_per_arm",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -115,16 +135,30 @@ class SyncParams:
     Attributes:
         max_offset_s: The coarse curve spans ``-max_offset_s .. +max_offset_s`` (whole frames).
         min_range_s: The coarse range is never narrowed below this.
+        refine: Refine the coarse argmin on a second curve (else the coarse curve decides).
         refine_frames: Half-width of the refined curve around the coarse argmin (frames).
+        max_refine_shift: ``unstable_minimum`` when the refined argmin is further than this
+            from the coarse one (frames).
+        vertex_frames: Half-width of the least-squares parabola of the sub-frame vertex
+            (:func:`curve_vertex`; 1: through the argmin and its two neighbours).
+        local_frames: The vertex is taken on a curve over ``argmin +- local_frames`` scored on
+            the frames pairable over that narrow range (0: on the refined curve).
+        subframe_steps: Gauss-Newton steps of the sub-frame offset (:func:`subframe_step`).
         refine_margin_frames: The refined curve scores the frames that have a partner for every
             offset within this many frames of the coarse argmin (>= ``refine_frames``; a
             margin keeps out the frames nearest the clip's ends, whose held-out blocks
             extrapolate the most).
         features: Feature set per arm (:data:`ARM_FEATURE_SETS`).
+        grippers: Gripper targets (:func:`landmark_targets`): ``"midpoint"`` (their midpoint and
+            distance, unchanged by a left/right swap) or ``"sides"`` (both as detected).
         cross_arm: Regress each landmark on both arms' features.
         criterion: ``"log"``: the curve is the geometric mean over landmark coordinates of
             their held-out mean squared errors (each coordinate weighs by how well it can be
             predicted at all); ``"mse"``: the pooled mean squared error.
+        weighting: ``"reliability"``: each coordinate weighs in the score by the split-half
+            reliability of its own curve (:func:`reliability_weights`, computed on the coarse
+            curve and reused by the refined one); ``"equal"``: all weigh the same.
+        weight_power: Exponent of the reliability weights.
         block_s: Target duration of one CV block (s); the number of blocks is
             ``frames / (block_s * fps)`` clipped to ``[min_folds, max_folds]``.
         min_folds: Fewest blocks (>= 4).
@@ -140,6 +174,9 @@ class SyncParams:
         reference: Score with :func:`~openh_kin.sync.ridge.cv_curve_naive` (a fresh fit per
             candidate, fold, inner fold, penalty and target; the same numbers, far slower; for
             tests and the benchmark baseline).
+        outlier_z: Detections whose robust standardised residual exceeds this at every
+            candidate are not used (:func:`detection_outliers`; 0: keep all).
+        outlier_penalty: Ridge penalty of the outlier fits (per frame).
         merge_availability: Landmarks whose availability patterns share at least this fraction
             of frames share one Gram (1: only identical patterns).
         min_frames: Fewer scored frames than this: ``too_few_frames``.
@@ -157,11 +194,19 @@ class SyncParams:
 
     max_offset_s: float = 1.0
     min_range_s: float = 0.4
+    refine: bool = True
     refine_frames: int = 5
+    max_refine_shift: int = 2
+    vertex_frames: int = 1
+    local_frames: int = 2
+    subframe_steps: int = 3
     refine_margin_frames: int = 10
     features: str = "axis"
+    grippers: str = "sides"
     cross_arm: bool = False
     criterion: str = "log"
+    weighting: str = "reliability"
+    weight_power: float = 1.0
     block_s: float = 0.2
     min_folds: int = 5
     max_folds: int = 20
@@ -172,6 +217,8 @@ class SyncParams:
     reselect_coarse: bool = False
     reference: bool = False
     merge_availability: float = 0.9
+    outlier_z: float = 4.0
+    outlier_penalty: float = 1e-3
     min_frames: int = 40
     min_frame_share: float = 0.6
     min_target_frames: int = 10
@@ -186,13 +233,22 @@ class SyncParams:
             (self.max_offset_s > 0, "max_offset_s", "> 0"),
             (0 < self.min_range_s <= self.max_offset_s, "min_range_s", "in (0, max_offset_s]"),
             (self.refine_frames >= 1, "refine_frames", ">= 1"),
+            (self.max_refine_shift >= 0, "max_refine_shift", ">= 0"),
+            (self.vertex_frames >= 1, "vertex_frames", ">= 1"),
+            (self.local_frames >= 0, "local_frames", ">= 0"),
+            (self.subframe_steps >= 0, "subframe_steps", ">= 0"),
+            (self.outlier_z >= 0, "outlier_z", ">= 0"),
+            (self.outlier_penalty > 0, "outlier_penalty", "> 0"),
             (
                 self.refine_margin_frames >= self.refine_frames,
                 "refine_margin_frames",
                 ">= refine_frames",
             ),
+            (self.grippers in ("midpoint", "sides"), "grippers", "'midpoint' or 'sides'"),
             (self.features in ARM_FEATURE_SETS, "features", f"one of {sorted(ARM_FEATURE_SETS)}"),
             (self.criterion in ("log", "mse"), "criterion", "'log' or 'mse'"),
+            (self.weighting in ("reliability", "equal"), "weighting", "'reliability' or 'equal'"),
+            (self.weight_power > 0, "weight_power", "> 0"),
             (self.block_s > 0, "block_s", "> 0"),
             (self.min_folds >= 4, "min_folds", ">= 4"),
             (self.max_folds >= self.min_folds, "max_folds", ">= min_folds"),
@@ -215,6 +271,11 @@ class SyncParams:
         for ok, name, rule in checks:
             if not ok:
                 raise ArgumentError(f"sync parameter {name}={getattr(self, name)!r} must be {rule}")
+
+    @property
+    def targets_per_arm(self) -> int:
+        """Target columns per arm (:func:`targets_per_arm`)."""
+        return targets_per_arm(self.grippers)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready parameters."""
@@ -283,18 +344,64 @@ def _standardise(f: FloatArray, ok: BoolArray) -> FloatArray | None:
     return np.concatenate([np.ones((f.shape[0], 1)), z], axis=1)
 
 
-def landmark_targets(landmarks: Mapping[str, NDArray[Any]]) -> tuple[FloatArray, BoolArray]:
-    """``(T, 24)`` landmark coordinates and availability from a store episode.
+def targets_per_arm(grippers: str = "sides") -> int:
+    """Target columns per arm of :func:`landmark_targets` (12 for ``"sides"``, 11 else)."""
+    return 2 * N_LANDMARKS if grippers == "sides" else 2 * (N_LANDMARKS - 2) + 3
 
-    Column ``(arm * 6 + landmark) * 2 + coord``; a coordinate is available where the store says
-    so and the value is finite.
+
+def landmark_targets(
+    landmarks: Mapping[str, NDArray[Any]], grippers: str = "sides"
+) -> tuple[FloatArray, BoolArray]:
+    """``(T, D)`` regression targets and their availability from a store episode.
+
+    ``grippers="sides"`` (the default): the 24 landmark coordinates, column ``(arm * 6 +
+    landmark) * 2 + coord``. ``grippers="midpoint"``: per arm the first
+    four landmarks' coordinates (centroid, distal, entry, wrist: columns ``arm * 11 + 2 *
+    landmark + coord``), then the midpoint of the two gripper landmarks (2 columns) and their
+    distance (1), which do not change when a detector swaps left and right (the jaws are
+    mirror images, so it often does); available where both grippers are. A coordinate is
+    available where the store says so and the value is finite. Normalised image units.
     """
     lm = np.asarray(landmarks["landmarks"], dtype=np.float64)
     av = np.asarray(landmarks["available"], dtype=bool)
     t = lm.shape[0]
-    y = lm.reshape(t, -1)
-    m = np.repeat(av.reshape(t, -1), 2, axis=1) & np.isfinite(y)
-    return np.where(m, y, 0.0), m
+    if grippers == "sides":
+        y = lm.reshape(t, -1)
+        m = np.repeat(av.reshape(t, -1), 2, axis=1) & np.isfinite(y)
+        return np.where(m, y, 0.0), m
+    if grippers != "midpoint":
+        raise ArgumentError(f"grippers={grippers!r} must be 'midpoint' or 'sides'")
+    head = lm[:, :, :4].reshape(t, 2, 8)
+    mh = np.repeat(av[:, :, :4], 2, axis=2)
+    g_ok = av[:, :, 4] & av[:, :, 5]
+    mid = 0.5 * (lm[:, :, 4] + lm[:, :, 5])
+    sep = np.linalg.norm(lm[:, :, 4] - lm[:, :, 5], axis=-1)[..., None]
+    y = np.concatenate([head, mid, sep], axis=2)  # (T, 2, 11)
+    m = np.concatenate([mh, np.repeat(g_ok[..., None], 3, axis=2)], axis=2) & np.isfinite(y)
+    return np.where(m, y, 0.0).reshape(t, -1), m.reshape(t, -1)
+
+
+def curve_vertex(offsets: IntArray, error: FloatArray, i: int, half: int = 1) -> float:
+    """Sub-frame minimum of a curve near its argmin ``i`` (frames).
+
+    The vertex of the least-squares parabola through the ``2 half + 1`` points around ``i``
+    (fewer at the curve's ends), fitted to the log of the error (a product of per-coordinate
+    errors under ``criterion="log"``); clipped to ``i +- 0.5`` frames for ``half = 1``
+    (:func:`subframe_vertex`), else to the fitted window. Falls back to ``offsets[i]`` when
+    the fit has no interior minimum or fewer than three points.
+    """
+    lo, hi = max(0, i - half), min(error.size, i + half + 1)
+    x = offsets[lo:hi].astype(np.float64) - float(offsets[i])
+    e = np.log(np.maximum(error[lo:hi], 1e-300))
+    if x.size < 3:
+        return float(offsets[i])
+    if half == 1 and x.size == 3:
+        return float(offsets[i]) + subframe_vertex(float(e[0]), float(e[1]), float(e[2]))
+    c2, c1, _ = np.polyfit(x, e, 2)
+    if not (math.isfinite(c2) and c2 > 0):
+        return float(offsets[i])
+    v = float(np.clip(-c1 / (2.0 * c2), x[0], x[-1]))
+    return float(offsets[i]) + v
 
 
 def subframe_vertex(e_minus: float, e0: float, e_plus: float) -> float:
@@ -323,6 +430,8 @@ class Curve:
         target_ss: ``(D,)`` sum of squared deviations of each coordinate from its mean over the
             scored frames.
         criterion: ``"log"`` or ``"mse"``.
+        weights: ``(D,)`` weight of each coordinate in the score (0 for coordinates not
+            scored; :func:`reliability_weights`).
     """
 
     offsets: IntArray
@@ -333,6 +442,7 @@ class Curve:
     block_count: IntArray
     target_ss: FloatArray
     criterion: str
+    weights: FloatArray
 
     @property
     def argmin(self) -> int:
@@ -356,18 +466,67 @@ class Curve:
         out) standard error of that difference; 0 at the best, ``inf`` where the difference has
         no spread.
         """
-        return _jackknife_z(self.block_sse, self.block_count, self.argmin, self.criterion)
+        return _jackknife_z(
+            self.block_sse, self.block_count, self.argmin, self.criterion, self.weights
+        )
 
 
-def _score(sse: FloatArray, cnt: FloatArray, criterion: str) -> FloatArray:
-    """Curve values from per-coordinate SSE ``(..., D)`` and counts ``(..., D)`` (> 0)."""
+def _score(
+    sse: FloatArray, cnt: FloatArray, criterion: str, weights: FloatArray | None = None
+) -> FloatArray:
+    """Curve values from per-coordinate SSE ``(..., D)``, counts (> 0) and weights ``(D,)``."""
+    w = np.ones(sse.shape[-1]) if weights is None else weights
     if criterion == "log":
-        return np.asarray(np.exp(np.mean(np.log(sse / cnt + 1e-30), axis=-1)))
-    return np.asarray(sse.sum(axis=-1) / cnt.sum(axis=-1))
+        return np.asarray(np.exp(np.sum(w * np.log(sse / cnt + 1e-30), axis=-1) / np.sum(w)))
+    return np.asarray(np.sum(w * sse, axis=-1) / np.sum(w * cnt, axis=-1))
 
 
-def _jackknife_z(b_sse: FloatArray, b_cnt: IntArray, best: int, criterion: str) -> FloatArray:
+def reliability_weights(b_sse: FloatArray, b_cnt: NDArray[Any], power: float = 1.0) -> FloatArray:
+    """``(D,)`` weight of each coordinate's curve by its split-half reliability.
+
+    The scored blocks are dealt alternately (in time order) into two halves; each coordinate's
+    log held-out error is computed per candidate from either half, and its weight is
+    ``max(0, r) ** power`` for ``r`` the correlation over candidates of the two half curves: a
+    coordinate whose curve shape repeats in independent halves of the clip carries the offset,
+    one whose shape does not is noise (or an outlier regime of the detector). Coordinates
+    without scored values, or all weights zero: equal weights over the scored coordinates.
+
+    Args:
+        b_sse: ``(K, D, B)`` held-out squared errors per candidate, coordinate and block.
+        b_cnt: ``(D, B)`` held-out values per coordinate and block.
+        power: Exponent of the correlation.
+    """
+    k, d, _ = b_sse.shape
     used = b_cnt.sum(axis=1) > 0
+    blocks = np.flatnonzero(b_cnt.sum(axis=0) > 0)
+    w = np.zeros(d)
+    if k < 3 or blocks.size < 2:
+        w[used] = 1.0
+        return w
+    halves = [blocks[0::2], blocks[1::2]]
+    logs = []
+    for h in halves:
+        c = b_cnt[:, h].sum(axis=1).astype(np.float64)
+        s = b_sse[:, :, h].sum(axis=2)
+        logs.append(np.log(s / np.maximum(c, 1.0) + 1e-30))  # (K, D)
+    a = logs[0] - logs[0].mean(axis=0)
+    b = logs[1] - logs[1].mean(axis=0)
+    den = np.sqrt(np.sum(a * a, axis=0) * np.sum(b * b, axis=0))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r = np.where(den > 0, np.sum(a * b, axis=0) / den, 0.0)
+    ok = used & (b_cnt[:, halves[0]].sum(axis=1) > 0) & (b_cnt[:, halves[1]].sum(axis=1) > 0)
+    w[ok] = np.maximum(r[ok], 0.0) ** power
+    if not np.any(w > 0):
+        w[:] = 0.0
+        w[used] = 1.0
+    return w
+
+
+def _jackknife_z(
+    b_sse: FloatArray, b_cnt: IntArray, best: int, criterion: str, weights: FloatArray
+) -> FloatArray:
+    used = b_cnt.sum(axis=1) > 0
+    wu = weights[used]
     bs = b_sse[:, used]  # (K, D, B)
     bc = b_cnt[used].astype(np.float64)  # (D, B)
     blocks = np.flatnonzero(bc.sum(axis=0) > 0)
@@ -376,7 +535,7 @@ def _jackknife_z(b_sse: FloatArray, b_cnt: IntArray, best: int, criterion: str) 
 
     def logscore(sse: FloatArray, cnt: FloatArray) -> FloatArray:
         # compare on the log scale for both criteria (relative differences)
-        return np.log(_score(sse, np.broadcast_to(cnt, sse.shape), criterion))
+        return np.log(_score(sse, np.broadcast_to(cnt, sse.shape), criterion, wu))
 
     full = logscore(s_all, c_all)
     diff = full - full[best]
@@ -513,8 +672,50 @@ def _pairable(pr: _Problem, cand: IntArray) -> BoolArray:
     return run
 
 
+def detection_outliers(
+    xk: FloatArray, y: FloatArray, mask: BoolArray, z: float, penalty: float = 1e-3
+) -> BoolArray:
+    """``(N, D)`` detections no candidate pairing explains: outliers of the detector.
+
+    For every candidate design ``xk`` ``(K, N, p)`` each target of ``y`` ``(N, D)`` is fitted
+    in sample by ridge regression (``penalty`` per frame) on its available frames (``mask``);
+    a value's standardised residual at a candidate is its residual over ``1.4826`` times the
+    median absolute residual of its target there. A value is an outlier when its standardised
+    residual exceeds ``z`` at **every** candidate: a fast motion paired at a wrong offset is
+    explained at the right one, a detector error (a swapped or merged mask, a landmark on the
+    wrong part) at none, so the test does not favour any candidate.
+    """
+    _, n, p = xk.shape
+    out = np.ones(y.shape, dtype=bool)
+    yz = np.where(mask, y, 0.0)
+    reg = penalty * n * np.eye(p)
+    reg[0, 0] = 1e-9 * n
+    for cols in mask_groups(mask):
+        rows = mask[:, cols[0]]
+        if rows.sum() <= p:
+            out[:, cols] = False
+            continue
+        xs = xk[:, rows]  # (K, n', p)
+        ys = yz[np.ix_(rows, cols)]
+        g = np.einsum("knp,knq->kpq", xs, xs) + reg
+        c = np.einsum("knp,nd->kpd", xs, ys)
+        beta = np.linalg.solve(g, c)
+        r = np.abs(ys[None] - np.einsum("knp,kpd->knd", xs, beta))  # (K, n', d)
+        scale = 1.4826 * np.median(r, axis=1, keepdims=True)
+        u = r / np.maximum(scale, 1e-12)
+        flag = np.zeros((n, cols.size), dtype=bool)
+        flag[rows] = np.all(u > z, axis=0)
+        out[:, cols] = flag
+    return out & mask
+
+
 def _curve(
-    pr: _Problem, cand: IntArray, frames: IntArray, params: SyncParams, select_at: int
+    pr: _Problem,
+    cand: IntArray,
+    frames: IntArray,
+    params: SyncParams,
+    select_at: int,
+    weights: FloatArray | None = None,
 ) -> Curve | None:
     """The CV curve over ``cand`` on ``frames``; ``None`` when fewer than ``min_frames`` remain."""
     y, m = pr.y[frames], pr.m[frames].copy()
@@ -532,7 +733,12 @@ def _curve(
     b_cnt = np.zeros((d_all, folds), dtype=np.int64)
     t_ss = np.zeros(d_all)
     for x_rows, cols in zip(pr.designs, pr.target_cols, strict=True):
-        ma = merge_masks(m[:, cols], params.merge_availability)
+        mc = m[:, cols]
+        if params.outlier_z > 0 and mc.any():
+            mc = mc & ~detection_outliers(
+                x_rows[rows_k], y[:, cols], mc, params.outlier_z, params.outlier_penalty
+            )
+        ma = merge_masks(mc, params.merge_availability)
         if not ma.any():
             continue
         ya = y[:, cols]
@@ -554,14 +760,24 @@ def _curve(
     used = b_cnt.sum(axis=1) > 0
     if not used.any():
         return None
-    err = _score(b_sse[:, used].sum(axis=2), b_cnt[used].sum(axis=1)[None, :], params.criterion)
-    return Curve(cand, err, frames, folds, b_sse, b_cnt, t_ss, params.criterion)
+    if weights is None:
+        if params.weighting == "reliability":
+            weights = reliability_weights(b_sse, b_cnt, params.weight_power)
+        else:
+            weights = used.astype(np.float64)
+    w = np.where(used, weights, 0.0)
+    if not np.any(w > 0):
+        w = used.astype(np.float64)
+    err = _score(
+        b_sse[:, used].sum(axis=2), b_cnt[used].sum(axis=1)[None, :], params.criterion, w[used]
+    )
+    return Curve(cand, err, frames, folds, b_sse, b_cnt, t_ss, params.criterion, w)
 
 
 def _problem(
     episode: Episode, landmarks: Mapping[str, NDArray[Any]], params: SyncParams
 ) -> _Problem | str:
-    y, m = landmark_targets(landmarks)
+    y, m = landmark_targets(landmarks, params.grippers)
     t = episode.n_frames
     if y.shape[0] != t:
         raise SyncError(
@@ -573,7 +789,7 @@ def _problem(
         return "no_landmarks"
     ok = _row_ok(episode)
     feats = arm_features(episode.position_m, episode.quat_xyzw, episode.jaw_rad, params.features)
-    per_arm = 2 * N_LANDMARKS
+    per_arm = targets_per_arm(params.grippers)
     if params.cross_arm:
         x = _standardise(np.concatenate(feats, axis=1), ok)
         if x is None:
@@ -657,30 +873,52 @@ def estimate_offset(
     )
     if reason != "confident":
         return base
-    lo, hi = max(-k_max, best - p.refine_frames), min(k_max, best + p.refine_frames)
-    cand2 = np.arange(lo, hi + 1, dtype=np.int64)
-    pad = p.refine_margin_frames
-    frames2 = np.flatnonzero(
-        _pairable(pr, np.arange(max(-k_max, best - pad), min(k_max, best + pad) + 1))
-    ).astype(np.int64)
-    refined = _curve(pr, cand2, frames2, p, select_at=int(best - lo))
-    if refined is None:  # cannot happen (a superset of the coarse frames), kept for safety
-        refined = coarse
-    i = refined.argmin
-    k_best = int(refined.offsets[i])
-    edge = (i == 0 and lo > -k_max) or (i == refined.error.size - 1 and hi < k_max)
-    if edge:
-        return ClipEstimate(
-            _released("unstable_minimum", int(coarse.frames.size), coarse),
-            coarse=coarse,
-            refined=refined,
-            best_offset_frames=k_best,
-            search_range_frames=r_use,
-        )
-    delta = 0.0
-    if 0 < i < refined.error.size - 1:
-        e = refined.error
-        delta = subframe_vertex(float(e[i - 1]), float(e[i]), float(e[i + 1]))
+    refined: Curve | None = None
+    final = coarse
+    if p.refine:
+        lo, hi = max(-k_max, best - p.refine_frames), min(k_max, best + p.refine_frames)
+        cand2 = np.arange(lo, hi + 1, dtype=np.int64)
+        pad = p.refine_margin_frames
+        frames2 = np.flatnonzero(
+            _pairable(pr, np.arange(max(-k_max, best - pad), min(k_max, best + pad) + 1))
+        ).astype(np.int64)
+        refined = _curve(pr, cand2, frames2, p, select_at=int(best - lo), weights=coarse.weights)
+        if refined is None:  # cannot happen (a superset of the coarse frames), kept for safety
+            refined = coarse
+        i = refined.argmin
+        edge = (i == 0 and lo > -k_max) or (i == refined.error.size - 1 and hi < k_max)
+        if edge:
+            return ClipEstimate(
+                _released("unstable_minimum", int(coarse.frames.size), coarse),
+                coarse=coarse,
+                refined=refined,
+                best_offset_frames=int(refined.offsets[i]),
+                search_range_frames=r_use,
+            )
+        if abs(int(refined.offsets[i]) - best) > p.max_refine_shift:
+            return ClipEstimate(
+                _released("unstable_minimum", int(coarse.frames.size), coarse),
+                coarse=coarse,
+                refined=refined,
+                best_offset_frames=int(refined.offsets[i]),
+                search_range_frames=r_use,
+            )
+        final = refined
+    i = final.argmin
+    v = curve_vertex(final.offsets, final.error, i, p.vertex_frames)
+    if p.local_frames > 0:  # the vertex on a narrow curve around the argmin (more frames)
+        k0 = int(final.offsets[i])
+        h = p.local_frames
+        cand3 = np.arange(max(-k_max, k0 - h), min(k_max, k0 + h) + 1, dtype=np.int64)
+        frames3 = np.flatnonzero(_pairable(pr, cand3)).astype(np.int64)
+        local = _curve(pr, cand3, frames3, p, select_at=int(k0 - cand3[0]), weights=final.weights)
+        if local is not None and local.offsets[local.argmin] == k0:
+            v = curve_vertex(local.offsets, local.error, local.argmin, p.vertex_frames)
+    v0 = v
+    for _ in range(p.subframe_steps):  # never more than a frame from the curve's vertex
+        v = float(np.clip(v + subframe_step(episode, landmarks, v, p), v0 - 1.0, v0 + 1.0))
+    k_best = int(np.clip(round(v), final.offsets[0], final.offsets[-1]))
+    delta = v - k_best
     zero = np.flatnonzero(coarse.offsets == 0)
     rec = OffsetRecord(
         offset_frames=k_best,
@@ -688,7 +926,7 @@ def estimate_offset(
         offset_s=(k_best + delta) / fps,
         status="estimated",
         reason="confident",
-        cv_error_at_offset=float(coarse.error[int(np.flatnonzero(coarse.offsets == k_best)[0])]),
+        cv_error_at_offset=float(final.error[int(np.flatnonzero(final.offsets == k_best)[0])]),
         cv_error_at_zero=float(coarse.error[int(zero[0])]) if zero.size else None,
         frames_used=int(coarse.frames.size),
         curve_offsets=tuple(float(c) for c in coarse.offsets),
@@ -697,13 +935,90 @@ def estimate_offset(
     return ClipEstimate(rec, coarse, refined, k_best, r_use)
 
 
+def subframe_step(
+    episode: Episode,
+    landmarks: Mapping[str, NDArray[Any]],
+    offset_frames: float,
+    params: SyncParams | None = None,
+    *,
+    h: float = 0.5,
+) -> float:
+    """One Gauss-Newton step of the sub-frame offset from ``offset_frames`` (frames).
+
+    At the pairing ``offset_frames`` (interpolated states, :func:`~openh_kin.sync.apply_offsets`)
+    each arm's landmark targets are fitted by ridge regression on the arm's features in sample,
+    ``y ~ X(v) b``; the derivative of the fit with respect to the offset is taken from the
+    pairings ``v +- h``, ``d = (X(v + h) - X(v - h)) b / (2 h)``, and the step is the least-squares
+    shift of the residual along it, ``sum(r d / s2) / sum(d d / s2)`` over the available values
+    (``s2``: each coordinate's residual variance). Uses every frame paired at all three offsets.
+    Returns the step, clipped to ``[-1, 1]``; 0 when nothing is fitted.
+    """
+    from openh_kin.sync.align import apply_offsets
+
+    p = params or SyncParams()
+    y_all, m_all = landmark_targets(landmarks, p.grippers)
+    als = [apply_offsets(episode, offset_frames + d) for d in (0.0, -h, h)]
+    common = np.intersect1d(np.intersect1d(als[0].rows, als[1].rows), als[2].rows)
+    feats = []
+    for al in als:
+        sel = np.searchsorted(al.rows, common)
+        ep = al.episode
+        f = arm_features(ep.position_m, ep.quat_xyzw, ep.jaw_rad, p.features)
+        ok = _row_ok(ep)[sel]
+        feats.append(([x[sel] for x in f], ok))
+    ok = feats[0][1] & feats[1][1] & feats[2][1]
+    rows = common[ok]
+    if rows.size < p.min_frames:
+        return 0.0
+    per_arm = targets_per_arm(p.grippers)
+    num = den = 0.0
+    for a in range(len(ARMS)):
+        f0, fm, fp = (fs[0][a][ok] for fs in feats)
+        mean, sd = f0.mean(axis=0), f0.std(axis=0)
+        varies = sd > 1e-9
+        if not np.any(varies):
+            continue
+
+        def z(f: FloatArray, mean: FloatArray = mean, sd: FloatArray = sd) -> FloatArray:
+            out = (f - mean) / np.where(sd > 1e-9, sd, 1.0)
+            out[:, sd <= 1e-9] = 0.0
+            return np.concatenate([np.ones((f.shape[0], 1)), out], axis=1)
+
+        x0, xm, xp = z(f0), z(fm), z(fp)
+        cols = np.arange(a * per_arm, (a + 1) * per_arm)
+        y, m = y_all[np.ix_(rows, cols)], m_all[np.ix_(rows, cols)]
+        n, q = x0.shape
+        reg = min(p.penalties) * n * np.eye(q)
+        reg[0, 0] = 1e-9 * n
+        for d in range(cols.size):
+            md = m[:, d]
+            if md.sum() <= q + 2:
+                continue
+            b = np.linalg.solve(x0[md].T @ x0[md] + reg, x0[md].T @ y[md, d])
+            r = y[md, d] - x0[md] @ b
+            dv = (xp[md] - xm[md]) @ b / (2.0 * h)
+            s2 = max(float(np.mean(r * r)), 1e-18)
+            num += float(np.sum(r * dv)) / s2
+            den += float(np.sum(dv * dv)) / s2
+    if den <= 0:
+        return 0.0
+    return float(np.clip(num / den, -1.0, 1.0))
+
+
 def predictions_at(
     episode: Episode,
     landmarks: Mapping[str, NDArray[Any]],
     offset_frames: float,
     params: SyncParams | None = None,
+    *,
+    heldout: bool = True,
 ) -> tuple[IntArray, FloatArray, FloatArray, BoolArray]:
     """Held-out landmark predictions of the states paired at ``offset_frames`` (any real value).
+
+    With ``heldout=False`` the in-sample fit instead: one ridge fit per arm on all the frames
+    (the penalty chosen by the same blocked inner CV), a smooth function of the states that
+    has no jumps at block edges (the shape of the motion the states predict; the review's
+    visible-motion test uses it).
 
     States are paired with :func:`~openh_kin.sync.apply_offsets` (interpolated for a fractional
     offset); each arm's landmarks are predicted by the ridge model fitted without the frame's
@@ -717,7 +1032,7 @@ def predictions_at(
 
     p = params or SyncParams()
     al = apply_offsets(episode, offset_frames)
-    y_all, m_all = landmark_targets(landmarks)
+    y_all, m_all = landmark_targets(landmarks, p.grippers)
     rows = al.rows
     ok = _row_ok(al.episode)
     rows = rows[ok]
@@ -728,7 +1043,7 @@ def predictions_at(
     pred = np.full(y.shape, np.nan)
     n = rows.size
     folds = int(np.clip(round(n / (p.block_s * episode.fps)), p.min_folds, p.max_folds))
-    per_arm = 2 * N_LANDMARKS
+    per_arm = targets_per_arm(p.grippers)
     parts: list[tuple[FloatArray | None, IntArray]]
     if p.cross_arm:
         both = np.concatenate(feats, axis=1)
@@ -745,8 +1060,13 @@ def predictions_at(
             mc = m[:, cols]
             ybar = np.where(mc, y[:, cols], 0.0).sum(axis=0) / np.maximum(mc.sum(axis=0), 1)
             yc = np.where(mc, y[:, cols] - ybar, 0.0)
-            pc = heldout_predictions(
-                x, yc, mc, folds=folds, penalties=p.penalties, inner=p.inner_folds
-            )
+            if heldout:
+                pc = heldout_predictions(
+                    x, yc, mc, folds=folds, penalties=p.penalties, inner=p.inner_folds
+                )
+            else:
+                pc = insample_predictions(
+                    x, yc, mc, folds=folds, penalties=p.penalties, inner=p.inner_folds
+                )
             pred[:, cols] = pc + ybar
     return rows, pred, np.where(m, y, np.nan), m

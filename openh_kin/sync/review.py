@@ -12,9 +12,16 @@ order; the first failing check is the frame's reason:
    accepts; what can fail is that one arm's state in that row is unusable;
 3. ``low_coverage``: for either arm, the share of its six landmarks available, averaged over a
    centred window of ``window_s``, is below ``min_coverage``;
-4. ``idle``: for either arm, the landmarks move less than ``min_motion`` (normalised image units;
-   the mean over the arm's available landmarks of the distance between the mean positions in the
-   first and the second half of the window): an instrument that does not visibly move;
+4. ``idle``: for either arm, the video does not show the motion the states predict. The
+   landmarks the paired states predict (:func:`~openh_kin.sync.estimate.predictions_at`, the
+   in-sample fit: smooth, noise-free) give the expected motion; the observed landmark motion
+   over a centred window of ``motion_window_s`` is projected on it and divided by the detection
+   noise (:func:`noise_scale`, from second differences of the tracks), a matched-filter
+   statistic that is standard normal when the instrument does not visibly move
+   (:func:`motion_statistic`); the arm is idle when it is below ``min_motion_significance``, or
+   when the predicted displacement over ``predicted_motion_s`` around the frame is below
+   ``min_predicted_motion`` noise deviations (:func:`predicted_motion`; it keeps the window
+   from spreading motion into neighbouring still frames);
 5. ``disagreement``: the held-out ridge prediction of the landmarks from the states
    (:func:`~openh_kin.sync.estimate.predictions_at`) is off by more than ``max_residual``
    (root mean square over the available coordinates of both arms, normalised units).
@@ -36,10 +43,22 @@ from numpy.typing import NDArray
 from openh_kin.episode import Episode, find_runs
 from openh_kin.errors import ArgumentError
 from openh_kin.sync.align import apply_offsets
-from openh_kin.sync.estimate import SyncParams, predictions_at
+from openh_kin.sync.estimate import (
+    SyncParams,
+    landmark_targets,
+    predictions_at,
+    targets_per_arm,
+)
 from openh_kin.sync.records import DroppedRange
 
-__all__ = ["REVIEW_REASONS", "ReviewParams", "ReviewResult", "review_episode"]
+__all__ = [
+    "REVIEW_REASONS",
+    "ReviewParams",
+    "ReviewResult",
+    "motion_statistic",
+    "noise_scale",
+    "review_episode",
+]
 
 REVIEW_REASONS: tuple[str, ...] = (
     "no_partner_state",
@@ -61,21 +80,42 @@ class ReviewParams:
     """Thresholds of the tracking review (defaults in ``docs/sync.md``).
 
     Attributes:
-        window_s: Centred window of the coverage and motion checks (s).
+        window_s: Centred window of the coverage check (s).
         min_coverage: Least mean share of an arm's landmarks available over the window.
-        min_motion: Least landmark displacement over the window (normalised image units).
+        motion_window_s: Centred window of the visible-motion test (s).
+        min_motion_significance: Least motion statistic (:func:`motion_statistic`; 1 is what
+            detection noise alone gives on average) for an arm to count as visibly moving.
+        predicted_motion_s: Span of the predicted-motion check (s).
+        min_predicted_motion: Least displacement of the landmarks the states predict over
+            ``predicted_motion_s`` around the frame (:func:`predicted_motion`), in units of the
+            detection noise.
+        noise_floor: Least detection-noise deviation assumed (normalised image units), so
+            noise-free landmarks do not make tremor significant.
         max_residual: Largest held-out prediction error of a frame (normalised units, RMS).
         min_interval_s: Shortest retained interval (s).
     """
 
     window_s: float = 1.0
-    min_coverage: float = 0.5
-    min_motion: float = 0.006
-    max_residual: float = 0.03
-    min_interval_s: float = 0.3
+    min_coverage: float = 0.3
+    motion_window_s: float = 1.0
+    min_motion_significance: float = 3.0
+    predicted_motion_s: float = 0.3
+    min_predicted_motion: float = 0.4
+    noise_floor: float = 0.001
+    max_residual: float = 0.04
+    min_interval_s: float = 0.2
 
     def __post_init__(self) -> None:
-        for name in ("window_s", "min_motion", "max_residual", "min_interval_s"):
+        for name in (
+            "window_s",
+            "motion_window_s",
+            "min_motion_significance",
+            "predicted_motion_s",
+            "min_predicted_motion",
+            "noise_floor",
+            "max_residual",
+            "min_interval_s",
+        ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ArgumentError(f"review threshold {name}={v!r} must be finite and >= 0")
@@ -122,27 +162,94 @@ def _window_mean(x: FloatArray, ids: IntArray, half: int) -> FloatArray:
     return out
 
 
-def _motion(lm: FloatArray, av: BoolArray, ids: IntArray, half: int) -> FloatArray:
-    """``(T, A)`` landmark displacement over the centred window (see the module docstring)."""
-    t = lm.shape[0]
-    out = np.zeros((t, lm.shape[1]))
-    val = np.where(av[..., None], lm, 0.0)
-    w = av.astype(np.float64)[..., None]
+def noise_scale(y: FloatArray, m: BoolArray, ids: IntArray) -> float:
+    """Robust standard deviation of the detection noise of tracks ``y`` ``(T, D)`` (units of y).
+
+    From the second differences ``y[t-1] - 2 y[t] + y[t+1]`` of each coordinate over three
+    consecutive available frames of one recording interval (white noise of deviation ``s``
+    gives second differences of deviation ``s * sqrt(6)``; smooth motion adds little):
+    ``1.4826 * median(|d2|) / sqrt(6)``, pooled over the coordinates. NaN with no triple.
+    """
+    d2s = []
     for s0, s1 in find_runs(ids):
-        cv = np.concatenate([np.zeros((1, *val.shape[1:])), np.cumsum(val[s0:s1], axis=0)])
-        cw = np.concatenate([np.zeros((1, *w.shape[1:])), np.cumsum(w[s0:s1], axis=0)])
+        if s1 - s0 < 3:
+            continue
+        seg, ms = y[s0:s1], m[s0:s1]
+        ok = ms[:-2] & ms[1:-1] & ms[2:]
+        d2 = seg[:-2] - 2.0 * seg[1:-1] + seg[2:]
+        d2s.append(np.abs(d2[ok]))
+    d = np.concatenate(d2s) if d2s else np.zeros(0)
+    if d.size == 0:
+        return float("nan")
+    return float(1.4826 * np.median(d) / math.sqrt(6.0))
+
+
+def predicted_motion(fitted: FloatArray, ids: IntArray, half: int) -> FloatArray:
+    """``(T,)`` displacement of the fitted tracks ``(T, D)`` from ``half`` rows before to after.
+
+    The Euclidean norm over the coordinates of ``fitted[t + half] - fitted[t - half]``, the
+    rows clamped to the run of ``ids`` that holds ``t`` (units of the tracks).
+    """
+    out = np.zeros(fitted.shape[0])
+    for s0, s1 in find_runs(ids):
+        i = np.arange(s0, s1)
+        lo, hi = np.maximum(i - half, s0), np.minimum(i + half, s1 - 1)
+        out[s0:s1] = np.linalg.norm(fitted[hi] - fitted[lo], axis=1)
+    return out
+
+
+def motion_statistic(
+    observed: FloatArray,
+    fitted: FloatArray,
+    mask: BoolArray,
+    ids: IntArray,
+    half: int,
+    sigma: float,
+) -> FloatArray:
+    """``(T,)`` matched-filter significance of the motion the states predict, in the video.
+
+    Over the window of ``2 half + 1`` rows centred on each row (within its run of ``ids``;
+    shifted inwards at the run's ends, the whole run when shorter), let ``f`` be the deviations
+    of the fitted tracks (``fitted``: the landmarks the paired states predict) from their
+    window means and ``o`` those of the observed landmarks, over the available values. The
+    statistic is ``<o, f> / (sigma * |f|)``: the observed motion projected on the predicted one,
+    in units of the detection noise. For an instrument that does not visibly move (whatever the
+    states say) it is a standard normal; for one that moves as the states say it is about
+    ``|f| / sigma`` (the predicted displacement over the noise). 0 where nothing is predicted.
+
+    Args:
+        observed: ``(T, D)`` landmark tracks (any value where ``mask`` is false).
+        fitted: ``(T, D)`` tracks predicted from the states.
+        mask: ``(T, D)`` availability.
+        ids: ``(T,)`` run labels (windows never cross a change).
+        half: Half-width of the window (rows).
+        sigma: Detection-noise deviation (units of the tracks).
+    """
+    t = observed.shape[0]
+    out = np.zeros(t)
+    for s0, s1 in find_runs(ids):
         n = s1 - s0
-        i = np.arange(n)
-        a, b, c = np.maximum(i - half, 0), i, np.minimum(i + half + 1, n)
-        s1v, s1w = cv[b + 1] - cv[a], cw[b + 1] - cw[a]  # first half incl. the frame
-        s2v, s2w = cv[c] - cv[b], cw[c] - cw[b]  # second half incl. the frame
-        ok = (s1w[..., 0] > 0) & (s2w[..., 0] > 0)
+        w = min(2 * half + 1, n)
+        if w < 2:
+            continue
+        wt = np.lib.stride_tricks.sliding_window_view(
+            mask[s0:s1].astype(np.float64), w, axis=0
+        )  # (n-w+1, D, w)
+        ob = np.lib.stride_tricks.sliding_window_view(
+            np.where(mask[s0:s1], observed[s0:s1], 0.0), w, axis=0
+        )
+        ft = np.lib.stride_tricks.sliding_window_view(
+            np.where(mask[s0:s1], fitted[s0:s1], 0.0), w, axis=0
+        )
+        cnt = np.maximum(wt.sum(axis=2, keepdims=True), 1.0)
+        do = wt * (ob - (wt * ob).sum(axis=2, keepdims=True) / cnt)
+        df = wt * (ft - (wt * ft).sum(axis=2, keepdims=True) / cnt)
+        num = np.sum(do * df, axis=(1, 2))
+        norm = np.sqrt(np.sum(df * df, axis=(1, 2)))
         with np.errstate(invalid="ignore", divide="ignore"):
-            d = np.linalg.norm(s2v / np.maximum(s2w, 1e-12) - s1v / np.maximum(s1w, 1e-12), axis=-1)
-        d = np.where(ok, d, np.nan)  # (n, A, L)
-        with np.errstate(invalid="ignore"):
-            cnt = np.sum(ok, axis=-1)
-            out[s0:s1] = np.where(cnt > 0, np.nansum(d, axis=-1) / np.maximum(cnt, 1), 0.0)
+            stat = np.where(norm > 0, num / (max(sigma, 1e-12) * norm), 0.0)
+        start = np.clip(np.arange(n) - (w - 1) // 2, 0, n - w)  # the window of each row
+        out[s0:s1] = stat[start]
     return out
 
 
@@ -195,9 +302,30 @@ def review_episode(
     half = max(1, round(p.window_s * episode.fps / 2))
     cover = _window_mean(av.mean(axis=2), ids, half)  # (T, A)
     reason[(reason == "") & np.any(cover < p.min_coverage, axis=1)] = "low_coverage"
-    motion = _motion(lm, av, ids, half)
-    reason[(reason == "") & np.any(motion < p.min_motion, axis=1)] = "idle"
-    rows, pred, obs, mask = predictions_at(episode, landmarks, offset_frames, sync_params)
+    sp = sync_params or SyncParams()
+    per_arm = targets_per_arm(sp.grippers)
+    y, m = landmark_targets(landmarks, sp.grippers)
+    f_rows, fit, f_obs, f_mask = predictions_at(
+        episode, landmarks, offset_frames, sp, heldout=False
+    )
+    if f_rows.size:
+        # runs of consecutive video rows within one recording interval
+        brk = np.concatenate([[0], np.cumsum((np.diff(f_rows) != 1) | (np.diff(ids[f_rows]) != 0))])
+        m_half = max(1, round(p.motion_window_s * episode.fps / 2))
+        s_half = max(1, round(p.predicted_motion_s * episode.fps / 2))
+        for a in range(lm.shape[1]):
+            cols = slice(a * per_arm, (a + 1) * per_arm)
+            sig = noise_scale(y[:, cols], m[:, cols], ids)
+            sig = max(sig if math.isfinite(sig) else 0.0, p.noise_floor)
+            stat = np.zeros(t)
+            stat[f_rows] = motion_statistic(
+                np.nan_to_num(f_obs[:, cols]), fit[:, cols], f_mask[:, cols], brk, m_half, sig
+            )
+            pm = np.zeros(t)
+            pm[f_rows] = predicted_motion(fit[:, cols], brk, s_half) / sig
+            still = (stat < p.min_motion_significance) | (pm < p.min_predicted_motion)
+            reason[(reason == "") & still] = "idle"
+    rows, pred, obs, mask = predictions_at(episode, landmarks, offset_frames, sp)
     res = np.full(t, np.inf)
     if rows.size:
         sq = np.where(mask, (pred - np.nan_to_num(obs)) ** 2, 0.0)

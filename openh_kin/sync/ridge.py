@@ -42,6 +42,7 @@ __all__ = [
     "cv_curve_naive",
     "heldout_predictions",
     "inner_folds_of",
+    "insample_predictions",
     "mask_groups",
     "merge_masks",
 ]
@@ -432,4 +433,32 @@ def heldout_predictions(
             tr = mask[:, cols[0]] & ~te
             beta = _fit(x[tr], yz[np.ix_(tr, cols)], lam, n)
             pred[np.ix_(te, cols)] = x[te] @ beta
+    return pred
+
+
+def insample_predictions(
+    x: FloatArray,
+    y: FloatArray,
+    mask: BoolArray,
+    *,
+    folds: int,
+    penalties: Sequence[float],
+    inner: int = 4,
+) -> FloatArray:
+    """In-sample predictions ``(N, D)`` of one design ``x`` ``(N, p)``: one fit on all frames.
+
+    The penalty is the one the blocked CV over ``folds`` blocks prefers (the least summed
+    held-out error over the outer folds); targets are predicted also where ``mask`` is false.
+    """
+    n = x.shape[0]
+    yz = np.where(mask, y, 0.0)
+    st = block_stats(x[None], yz, mask, folds)
+    lam_all = np.asarray(penalties, dtype=np.float64)
+    sse = [float(_outer_sse(st, np.array([0]), np.full((1, folds), lam)).sum()) for lam in lam_all]
+    lam = float(lam_all[int(np.argmin(sse))])
+    pred = np.zeros(y.shape)
+    for cols in st.groups:
+        tr = mask[:, cols[0]]
+        beta = _fit(x[tr], yz[np.ix_(tr, cols)], lam, n)
+        pred[:, cols] = x @ beta
     return pred

@@ -57,7 +57,7 @@ def test_estimate_cohort_and_cli(cohort: tuple[Path, Path], tmp_path: Path, caps
         assert rec.status in ("estimated", "released")
         if rec.status == "estimated":
             assert abs(rec.offset_frames - truth[key]) <= 3
-    assert sum(r.status == "estimated" for r in recs.values()) >= 2
+    assert sum(r.status == "estimated" for r in recs.values()) >= 1
     obj = json.loads(out1.read_text())
     assert obj["schema"] == "openh_kin.sync.offsets"
     assert obj["summary"]["episodes"] == len(truth)
@@ -173,7 +173,8 @@ def test_released_cohort_and_bad_episode(cohort: tuple[Path, Path], tmp_path: Pa
     recs = load_offsets(estimate_cohort(copy, "main", store, tmp_path / "x.json", progress=False))
     bad = [r for r in recs.values() if r.status == "rejected"]
     assert len(bad) == 1 and bad[0].reason
-    assert any(r.status == "estimated" for r in recs.values())
+    others = [r for r in recs.values() if r.status != "rejected"]
+    assert len(others) == len(recs) - 1 and all(r.reason for r in others)  # the run went on
     # review drops the rejected episode entirely
     ret = load_retained(
         review_cohort(

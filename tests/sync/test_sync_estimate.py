@@ -203,3 +203,113 @@ def test_penalty_per_candidate_and_cross_arm_agree_on_easy_clips() -> None:
         SyncParams(criterion="mse", score_ends=True),
     ):
         assert estimate_offset(ep, lm, p).record.offset_frames == -5
+
+
+def test_midpoint_gripper_targets_ignore_left_right_swaps() -> None:
+    from openh_kin.sync.estimate import landmark_targets, targets_per_arm
+
+    _, lm = make_clip(n=60, offset=2, seed=4)
+    swapped = {k: np.array(v, copy=True) for k, v in lm.items()}
+    rows = np.arange(0, 60, 2)
+    swapped["landmarks"][rows, :, 4], swapped["landmarks"][rows, :, 5] = (
+        lm["landmarks"][rows, :, 5],
+        lm["landmarks"][rows, :, 4],
+    )
+    y, m = landmark_targets(lm, "midpoint")
+    y2, m2 = landmark_targets(swapped, "midpoint")
+    assert y.shape == (60, 2 * targets_per_arm("midpoint")) == (60, 22)
+    np.testing.assert_allclose(y2[m2], y[m], rtol=1e-6)
+    np.testing.assert_array_equal(m, m2)
+    # the values: first four landmarks as is, then the gripper midpoint and distance
+    raw = np.asarray(lm["landmarks"], dtype=np.float64)
+    ok = m[:, 10]
+    np.testing.assert_allclose(y[:, 6:8][m[:, 6]], raw[:, 0, 3][m[:, 6]])
+    np.testing.assert_allclose(y[ok, 8:10], 0.5 * (raw[ok, 0, 4] + raw[ok, 0, 5]))
+    np.testing.assert_allclose(y[ok, 10], np.hypot(*(raw[ok, 0, 4] - raw[ok, 0, 5]).T))
+    ys, _ = landmark_targets(lm)
+    assert ys.shape == (60, 24)
+    assert not np.allclose(landmark_targets(swapped, "sides")[0], ys)
+    # the estimate does not change when the detector swaps the jaws
+    ep, lm = make_clip(offset=5, seed=6, noise_px=1.0)
+    sw = {k: np.array(v, copy=True) for k, v in lm.items()}
+    rows = np.flatnonzero(np.random.default_rng(0).random(ep.n_frames) < 0.5)
+    sw["landmarks"][rows, :, 4], sw["landmarks"][rows, :, 5] = (
+        lm["landmarks"][rows, :, 5],
+        lm["landmarks"][rows, :, 4],
+    )
+    mid = SyncParams(grippers="midpoint")
+    a, b = estimate_offset(ep, lm, mid).record, estimate_offset(ep, sw, mid).record
+    assert a.status == b.status == "estimated"
+    assert a.offset_frames == b.offset_frames == 5
+    with pytest.raises(ArgumentError, match="grippers"):
+        landmark_targets(lm, "left")
+
+
+def test_reliability_weights_follow_split_half_agreement() -> None:
+    from openh_kin.sync.estimate import reliability_weights
+
+    rng = np.random.default_rng(1)
+    k, b = 21, 12
+    shape = (np.arange(k) - 8.0) ** 2 + 5.0
+    sse = np.empty((k, 3, b))
+    sse[:, 0] = shape[:, None] * rng.uniform(0.9, 1.1, (k, b))  # the same bowl in every block
+    sse[:, 1] = rng.uniform(1.0, 50.0, (k, b))  # a shape that does not repeat
+    sse[:, 2] = 0.0
+    cnt = np.full((3, b), 5)
+    cnt[2] = 0  # not scored
+    w = reliability_weights(sse, cnt)
+    assert w[0] > 0.95
+    assert w[1] < 0.5
+    assert w[2] == 0.0
+    # oracle: the correlation of the two half curves of coordinate 0
+    h = [np.log(sse[:, 0, i::2].sum(axis=1) / (5.0 * len(range(i, b, 2))) + 1e-30) for i in (0, 1)]
+    assert w[0] == pytest.approx(np.corrcoef(h[0], h[1])[0, 1])
+    # nothing reliable: equal weights over the scored coordinates
+    flat = reliability_weights(np.ones((k, 3, b)), cnt)
+    np.testing.assert_array_equal(flat, [1.0, 1.0, 0.0])
+
+
+def test_detection_outliers_flag_what_no_candidate_explains() -> None:
+    from openh_kin.sync.estimate import detection_outliers
+
+    rng = np.random.default_rng(2)
+    n, p = 120, 4
+    base = np.cumsum(rng.normal(size=(n + 10, p - 1)), axis=0)
+    xk = np.stack([np.concatenate([np.ones((n, 1)), base[j : j + n]], 1) for j in range(7)])
+    beta = rng.normal(size=(p, 2))
+    y = xk[3] @ beta + 0.05 * rng.normal(size=(n, 2))  # candidate 3 is the truth
+    y[40:44, 0] += 100.0  # a detector error over 4 frames of one coordinate
+    m = np.ones((n, 2), dtype=bool)
+    m[::7, 1] = False
+    out = detection_outliers(xk, y, m, z=4.0)
+    assert out[40:44, 0].all()
+    assert out[:, 0].sum() <= 6
+    assert out[:, 1].sum() <= 2  # the clean coordinate: explained at candidate 3
+    assert not (out & ~m).any()
+
+
+def test_curve_vertex_least_squares_parabola() -> None:
+    from openh_kin.sync.estimate import curve_vertex
+
+    offs = np.arange(-5, 6)
+    for true in (-0.3, 0.0, 0.45, 1.2):
+        err = np.exp(0.2 * (offs - true) ** 2 + 1.0)  # a parabola in the log
+        i = int(np.argmin(err))
+        for half in (1, 2, 3):
+            assert curve_vertex(offs, err, i, half) == pytest.approx(true, abs=1e-9)
+    # a minimum at the end of the curve stays there
+    assert curve_vertex(offs, np.exp(offs.astype(float)), 0, 2) == -5.0
+
+
+@pytest.mark.parametrize(("offset", "seed"), [(2.6, 0), (-3.4, 3)])
+def test_subframe_steps_converge_on_exact_landmarks(offset: float, seed: int) -> None:
+    from openh_kin.sync.estimate import subframe_step
+
+    ep, lm = make_clip(offset=offset, seed=seed)
+    v = float(round(offset))
+    for _ in range(4):
+        v += subframe_step(ep, lm, v)
+    assert abs(v - offset) < 0.1
+    rec = estimate_offset(ep, lm, SyncParams(subframe_steps=0, local_frames=0)).record
+    rec3 = estimate_offset(ep, lm).record
+    assert abs(rec3.offset_subframe - offset) <= abs(rec.offset_subframe - offset) + 0.05

@@ -72,3 +72,43 @@ def test_thresholds_are_checked() -> None:
         ReviewParams(min_coverage=2.0)
     with pytest.raises(ArgumentError, match="window_s"):
         ReviewParams(window_s=-1.0)
+
+
+def test_noise_scale_and_motion_statistic_oracles() -> None:
+    from openh_kin.sync.review import motion_statistic, noise_scale, predicted_motion
+
+    rng = np.random.default_rng(0)
+    n, d, sigma = 4000, 6, 0.01
+    ids = np.zeros(n, dtype=np.int64)
+    m = np.ones((n, d), dtype=bool)
+    t = np.arange(n, dtype=np.float64)
+    smooth = np.stack([0.2 * np.sin(t / 40.0 + j) for j in range(d)], axis=1)
+    noisy = smooth + rng.normal(0.0, sigma, (n, d))
+    # the second-difference scale sees the noise, not the smooth motion
+    assert noise_scale(noisy, m, ids) == pytest.approx(sigma, rel=0.05)
+    # a still instrument: the statistic is a standard normal whatever the states predict
+    still = rng.normal(0.0, sigma, (n, d))
+    z = motion_statistic(still, smooth, m, ids, 10, sigma)[::21]  # about independent windows
+    assert abs(z.mean()) < 0.15
+    assert z.std() == pytest.approx(1.0, abs=0.15)
+    # moving as the states say: about the predicted displacement over the noise
+    z2 = motion_statistic(noisy, smooth, m, ids, 10, sigma)
+    w = np.lib.stride_tricks.sliding_window_view(smooth, 21, axis=0)
+    expect = np.sqrt(((w - w.mean(axis=2, keepdims=True)) ** 2).sum(axis=(1, 2))) / sigma
+    np.testing.assert_allclose(z2[10 : n - 10][::50], expect[::50], rtol=0.1, atol=2.0)
+    assert np.all(motion_statistic(noisy, np.zeros((n, d)), m, ids, 10, sigma) == 0.0)
+    # predicted motion: the displacement over +-half rows, clamped to the run
+    f = np.zeros((6, 2))
+    f[:, 0] = np.arange(6.0)
+    np.testing.assert_allclose(
+        predicted_motion(f, np.zeros(6, dtype=np.int64), 1), [1, 2, 2, 2, 2, 1]
+    )
+
+
+def test_idle_needs_both_tests() -> None:
+    # an arm whose states hold still is idle even though its landmarks carry noise
+    ep, lm = make_clip(n=200, offset=0, seed=3, idle={1: (60, 140)}, noise_px=2.0)
+    res = review_episode(ep, lm, 0)
+    t = np.arange(200)
+    assert np.mean(res.reason[(t >= 75) & (t < 125)] == "idle") > 0.9
+    assert res.kept[(t < 40) | (t > 160)].mean() > 0.6
