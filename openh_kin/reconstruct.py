@@ -16,7 +16,7 @@ Conventions:
   (the set ``A`` of the paper, :attr:`openh_kin.episode.Intervals.pair_mask`); a false pair
   drops its motion term, so the system decouples there and nothing crosses a recording gap.
 * ``frame_mask`` ``(..., T)`` bool is true for real frames and false for padding added to batch
-  episodes of unequal length. Padded frames get a unit diagonal, zero right-hand side and no
+  episodes of unequal length. Padded frames get a positive diagonal, zero right-hand side and no
   motion terms, so they never influence real frames; their outputs are exactly zero.
 * Quaternions are scalar-last ``xyzw`` (:mod:`openh_kin.quaternion`), ``⊗`` the Hamilton
   product.
@@ -823,7 +823,7 @@ class _QuaternionWLS(torch.autograd.Function):
     Normalisation of ``o`` and ``d``, cumulative rotations, change of variables and sign
     alignment, one shared factorisation with four right-hand sides, ``N(Z* ⊗ C)``.
 
-    Flat inputs: ``wq (N, T)`` (``4 w / s_q²``, 1 at padding), ``vq (N, T-1)`` (``4 λ v /
+    Flat inputs: ``wq (N, T)`` (``4 w / s_q²``, > 0 at padding), ``vq (N, T-1)`` (``4 λ v /
     s_Δq²``, 0 off pairs), ``obs (N, T, 4)``, ``incr (N, T-1, 4)``, masks ``fm``, ``pm`` (``None``
     = all true). The backward of the prefix product uses, for unit ``C``, ``H_t = Ḡ_t ⊗ C_t⁻¹``:
     the total adjoint of ``C_t`` is ``(Σ_{s>=t in its interval} H_s) ⊗ C_t``, a reverse cumulative
