@@ -226,20 +226,39 @@ def loader_pass(ds: OpenHKinematics, workers: int) -> int:
     return n
 
 
+def fresh(root: Path, stats: Any, stores: Sequence[Path], cache: bool | str) -> OpenHKinematics:
+    """A new dataset with the statistics given (nothing read yet: a cold first epoch)."""
+    return OpenHKinematics(
+        root, "main", 1, "all", stores=list(stores), stats=stats, cache=cache, progress=False
+    )
+
+
+def one_pass(ds: OpenHKinematics, items: Sequence[int] | None = None) -> int:
+    """Every sample (or ``items``) once with ``ds[i]`` in this process; returns frames."""
+    idx = range(len(ds)) if items is None else items
+    return sum(int(ds[i]["timestamp_s"].shape[0]) for i in idx)
+
+
 def bench_ours_vs_bare(root: Path, repeat: int, version: str) -> None:
     store = root / "landmarks" / "main.h5"
     t0 = time.perf_counter()
-    ds = OpenHKinematics(root, "main", 1, "all", stores=[store], stats_cache=False, progress=False)
+    ds0 = OpenHKinematics(
+        root, "main", 1, "all", stores=[store], stats_cache=False, cache=False, progress=False
+    )
     build = time.perf_counter() - t0
-    n = len(ds)
+    n = len(ds0)
+    stats = ds0.stats
+    warm = fresh(root, stats, [store], "preload")
     print(
         f"\nOpenHKinematics(split='all', stores=[landmarks]): {n} episodes, "
-        f"{int(ds.lengths.sum())} frames, {len(ds.feature_names)} features; built (statistics "
-        f"fitted on {ds.stats.n_episodes if ds.stats else 0} training episodes) in {build:.2f} s"
+        f"{int(ds0.lengths.sum())} frames, {len(ds0.feature_names)} features; built (statistics "
+        f"fitted on {stats.n_episodes if stats else 0} training episodes) in {build:.2f} s; "
+        f"cache: estimate {warm.cache_estimate_bytes / 2**20:.1f} MiB, preloaded "
+        f"{warm.cache_bytes / 2**20:.1f} MiB"
     )
-    items = bare_items(root, ds.keys)
+    items = bare_items(root, ds0.keys)
     v3 = version == "v3.0"
-    s = ds[0]
+    s = ds0[0]
     ref = to_numpy(pq.read_table(items[0][1], columns=["observation.state"]))
     if v3:
         ref = {"observation.state": ref["observation.state"][items[0][2] : items[0][3]]}
@@ -253,10 +272,22 @@ def bench_ours_vs_bare(root: Path, repeat: int, version: str) -> None:
             return sum(pool.map(_bare_worker, [(h, str(store), v3) for h in halves]))
 
     methods = {
-        "loader": ("OpenHKinematics, DataLoader batch 8, 2 workers", lambda: loader_pass(ds, 2)),
+        "loader_cold": (
+            "DataLoader b8 w2, cold (new dataset, 1st epoch)",
+            lambda: loader_pass(fresh(root, stats, [store], True), 2),
+        ),
+        "loader_warm": ("DataLoader b8 w2, warm (preloaded cache)", lambda: loader_pass(warm, 2)),
         "bare": ("bare pyarrow + h5py loop, 1 process", lambda: bare_pass(items, str(store), v3)),
         "bare2": ("bare pyarrow + h5py loop, 2 processes", bare2),
-        "ours1": ("OpenHKinematics ds[i], 1 process", lambda: sum(1 for i in range(n) if ds[i])),
+        "ours1_off": (
+            "ds[i] 1 process, cache=False",
+            lambda: one_pass(fresh(root, stats, [store], False)),
+        ),
+        "ours1_cold": (
+            "ds[i] 1 process, cold (new dataset, 1st epoch)",
+            lambda: one_pass(fresh(root, stats, [store], True)),
+        ),
+        "ours1_warm": ("ds[i] 1 process, warm (cache filled)", lambda: one_pass(warm)),
     }
     wall = dict.fromkeys(methods, float("inf"))
     cpu = dict.fromkeys(methods, float("inf"))
@@ -269,16 +300,17 @@ def bench_ours_vs_bare(root: Path, repeat: int, version: str) -> None:
     print(f"{head:52}{'episodes/s':>12}{'CPU ms/episode':>16}")
     for name, (label, _) in methods.items():
         print(f"{label:52}{n / wall[name]:12.1f}{1e3 * cpu[name] / n:16.2f}")
-    r = {k: wall["bare"] / v for k, v in wall.items()}
-    print(
-        f"ratio DataLoader / bare 1-process: {r['loader']:.2f}x (target >= 0.5x); "
-        f"/ bare 2-process: {wall['bare2'] / wall['loader']:.2f}x; "
-        f"ours 1-process / bare 1-process: {r['ours1']:.2f}x (CPU per episode "
-        f"{cpu['bare'] / cpu['ours1']:.2f}x)"
-    )
+    for kind in ("cold", "warm"):
+        lo = f"loader_{kind}"
+        print(
+            f"ratio DataLoader {kind} / bare 1-process: {wall['bare'] / wall[lo]:.2f}x wall, "
+            f"{cpu['bare'] / cpu[lo]:.2f}x CPU per episode (target >= 0.5x); / bare 2-process: "
+            f"{wall['bare2'] / wall[lo]:.2f}x wall"
+        )
     print(
         "CPU ms/episode counts this process and its children (DataLoader workers, pool "
-        "processes), so it does not depend on the load; episodes/s is wall clock."
+        "processes), so it moves less with the load; episodes/s is wall clock. Cold rows "
+        "include building the dataset (statistics given, so no fitting pass)."
     )
 
 
@@ -297,16 +329,19 @@ def bench_lerobot(root: Path, repeat: int, version: str) -> None:
         return
     leaf = get_cohort("main").leaves[0].path
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    t0 = time.perf_counter()
     lr = LeRobotDataset(f"bench/{leaf.rsplit('/', 1)[-1]}", root=root / leaf, video_backend="pyav")
     hf = lr.hf_dataset.select_columns(["observation.state", "timestamp"])
+    t_open = time.perf_counter() - t0
     reader = LeafReader(root / leaf, root=root)
     bounds = []
     start = 0
     for m in reader.episodes:
         bounds.append((start, start + m.length))
         start += m.length
-    ds = OpenHKinematics(root, "main", 1, "all", stats_cache=False, progress=False)
-    pos = {k: i for i, k in enumerate(ds.keys)}
+    ds0 = OpenHKinematics(root, "main", 1, "all", stats_cache=False, cache=False, progress=False)
+    stats = ds0.stats
+    pos = {k: i for i, k in enumerate(ds0.keys)}
     mine = [pos[reader.episode_key(m.episode_index)] for m in reader.episodes]
     n = len(mine)
 
@@ -319,20 +354,56 @@ def bench_lerobot(root: Path, repeat: int, version: str) -> None:
             rows += int(st.shape[0])
         return rows
 
-    def ours() -> int:
-        return sum(int(ds[i]["timestamp_s"].shape[0]) for i in mine)
-
     a0, b0 = bounds[0]
     lst = hf[a0:b0]["observation.state"]
     lst = torch.stack(lst) if isinstance(lst, list) else lst
-    if not np.array_equal(lst[:, :3].numpy(), ds[mine[0]]["position_m"][0].numpy()):
+    if not np.array_equal(lst[:, :3].numpy(), ds0[mine[0]]["position_m"][0].numpy()):
         raise SystemExit("lerobot and OpenHKinematics disagree on the first episode")
-    to, _ = timed(ours, repeat)
-    tl, _ = timed(theirs, repeat)
-    print(f"lerobot {lv}, {version}, leaf {leaf}: {n} episodes, one process, best of {repeat}")
-    print(f"{'OpenHKinematics ds[i] (normalised samples)':52}{n / to:12.1f} episodes/s")
-    print(f"{'LeRobotDataset.hf_dataset[a:b] (state, timestamp)':52}{n / tl:12.1f} episodes/s")
-    print(f"ratio ours / lerobot: {tl / to:.1f}x (target >= 10x)")
+    t0 = time.perf_counter()
+    warm = fresh(root, stats, [], True)
+    t_build = time.perf_counter() - t0
+    one_pass(warm, mine)  # fills the cache: later passes are warm
+    holder: dict[str, OpenHKinematics] = {}
+
+    def cold() -> int:  # a new dataset (built outside the timing), its first pass
+        return one_pass(holder.pop("ds"), mine)
+
+    methods: dict[str, tuple[str, Callable[[], int], Callable[[], None] | None]] = {
+        "off": ("OpenHKinematics ds[i], cache=False", lambda: one_pass(ds0, mine), None),
+        "cold": (
+            "OpenHKinematics ds[i], cold (1st epoch)",
+            cold,
+            lambda: holder.__setitem__("ds", fresh(root, stats, [], True)),
+        ),
+        "warm": ("OpenHKinematics ds[i], warm (cached)", lambda: one_pass(warm, mine), None),
+        "theirs": ("LeRobotDataset.hf_dataset[a:b] (state, timestamp)", theirs, None),
+    }
+    wall = dict.fromkeys(methods, float("inf"))
+    cpu = dict.fromkeys(methods, float("inf"))
+    for _ in range(repeat):  # interleaved
+        for name, (_, fn, setup) in methods.items():
+            if setup is not None:
+                setup()
+            gc.collect()
+            c0, t0 = time.process_time(), time.perf_counter()
+            fn()
+            wall[name] = min(wall[name], time.perf_counter() - t0)
+            cpu[name] = min(cpu[name], time.process_time() - c0)
+    print(
+        f"lerobot {lv}, {version}, leaf {leaf}: {n} episodes, one process, best of {repeat}; "
+        f"opening: LeRobotDataset {t_open:.2f} s, OpenHKinematics (statistics given) "
+        f"{t_build:.2f} s"
+    )
+    print(f"{'':52}{'episodes/s':>12}{'CPU us/episode':>16}{'ratio wall':>12}{'ratio CPU':>11}")
+    for name, (label, _, _) in methods.items():
+        print(
+            f"{label:52}{n / wall[name]:12.1f}{1e6 * cpu[name] / n:16.1f}"
+            f"{wall['theirs'] / wall[name]:11.1f}x{cpu['theirs'] / cpu[name]:10.1f}x"
+        )
+    print(
+        "ratio = lerobot's time / ours (target >= 10x). Cold: a new dataset's first pass "
+        "(reads, checks, pairing, alignment, normalisation); warm: later passes (cache)."
+    )
 
 
 def main(argv: list[str] | None = None) -> int:

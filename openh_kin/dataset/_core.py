@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import pyarrow as pa
 import torch
 from numpy.typing import NDArray
 from torch.utils.data import Dataset
@@ -38,7 +39,6 @@ from openh_kin.errors import (
     SplitError,
 )
 from openh_kin.files import dumps_json, hash_bytes, package_version
-from openh_kin.quaternion import align_hemisphere
 
 from ._batching import (
     EpisodeSampler,
@@ -64,7 +64,17 @@ SPLITS: tuple[str, ...] = ("train", "val", "trainval", "test", "all")
 """Accepted ``split`` values; ``all`` is every episode of the splits file."""
 
 _LRU = 4
-"""Aligned episodes kept per process (windows of one episode are cut from one read)."""
+"""Prepared episodes kept per process when the cache is off (windows of one episode are cut
+from one read)."""
+
+_FILE_LRU = 4
+"""Parquet files whose state columns a process keeps (one read per file, not per episode)."""
+
+CACHE_AUTO_BYTES = 512 * 2**20
+"""``cache=None`` keeps prepared episodes when the split's estimate is at most this (bytes)."""
+
+CACHE_MODES: tuple[str, ...] = ("lazy", "preload")
+"""String values of ``cache=`` (``True`` is ``"lazy"``)."""
 
 _NO_ANCHOR = np.array([0.0, 0.0, 0.0, 1.0])
 
@@ -73,6 +83,13 @@ _NUMPY_DTYPES: dict[torch.dtype, Any] = {
     torch.float32: np.float32,
     torch.float64: np.float64,
 }
+
+_STATE_BYTES_PER_FRAME = 8 + 8 + 2 + 8 + 1 + 2 + 2
+"""Per frame, besides the floating arrays: timestamp, interval id, C/S masks, video frame,
+pair mask, validity and the quaternion sign bits (bytes)."""
+
+_STATE_FLOATS_PER_FRAME = 2 * (3 + 4 + 1) + 2 * (3 + 1)
+"""Floating values per frame: position, quaternion, jaw per arm, plus their normalised forms."""
 
 
 def default_cache_dir() -> Path:
@@ -118,12 +135,38 @@ class _Aligned:
         return np.asarray(np.diff(self.interval_id) == 0)
 
 
+@dataclass
+class _Prepared:
+    """One episode as samples are cut from it: every array in its final dtype.
+
+    ``frame`` arrays are ``(T, ...)``, ``arm`` arrays ``(2, T, ...)``; quaternions are already
+    sign-aligned over the whole episode (``quat_neg`` ``(2, T)``: ``<q, anchor> < 0``, which a
+    window starting inside an interval flips), normalised fields already computed, so a sample
+    is a slice and a copy of each array.
+    """
+
+    n_frames: int
+    frame: dict[str, NDArray[Any]]
+    arm: dict[str, NDArray[Any]]
+    static: dict[str, NDArray[Any]]
+    pair_mask: NDArray[np.bool_]
+    quat_neg: NDArray[np.bool_]
+    meta: dict[str, Any]
+
+    @property
+    def nbytes(self) -> int:
+        arrays = [*self.frame.values(), *self.arm.values(), *self.static.values()]
+        return int(sum(a.nbytes for a in arrays) + self.pair_mask.nbytes + self.quat_neg.nbytes)
+
+
 class _Process:
     """Per-process handles and caches (rebuilt in every DataLoader worker)."""
 
     def __init__(self) -> None:
         self.pid = os.getpid()
-        self.episodes: OrderedDict[int, _Aligned] = OrderedDict()
+        self.episodes: OrderedDict[int, _Prepared] = OrderedDict()
+        self.aligned: OrderedDict[int, _Aligned] = OrderedDict()
+        self.files: OrderedDict[str, pa.Table | None] = OrderedDict()
         self.videos: OrderedDict[str, VideoReader] = OrderedDict()
 
 
@@ -160,8 +203,17 @@ class OpenHKinematics(Dataset[dict[str, Any]]):
             ``"trainval"`` (default for ``split="trainval"``).
         stats_cache: Folder of the statistics' JSON cache; ``True``: ``default_cache_dir() /
             "stats"``; ``False``: fit every time, write nothing.
-        in_memory: Read every episode of the split once at construction and keep it (small
-            cohorts; forked workers share it, spawned ones receive a copy).
+        cache: Keep each episode, once read and prepared (offsets, retained intervals, sign
+            alignment, normalisation, store rows, all in their final dtypes), in this process's
+            memory, so later reads of it only slice and copy arrays. ``None`` (default): on when
+            the split's estimate (:attr:`cache_estimate_bytes`) is at most
+            ``CACHE_AUTO_BYTES`` (512 MiB); ``True`` or ``"lazy"``: on, filled at first touch;
+            ``"preload"``: filled at construction (in the parent, so forked DataLoader workers
+            share it copy-on-write and spawned ones receive a copy); ``False``: off (a few
+            episodes are kept for windows). Each process holds at most the whole split:
+            about 127 bytes per frame for the states plus ``2 F (2 s + 1)`` per store of ``F``
+            features (``s`` bytes per value: 1.9 kB for the landmark store in float32).
+        in_memory: Old name of ``cache="preload"``.
         dtype: Floating dtype of state and feature tensors (timestamps are float64).
         progress: Show progress bars while fitting statistics or indexing windows.
 
@@ -202,6 +254,7 @@ class OpenHKinematics(Dataset[dict[str, Any]]):
         stats: NormStats | None = None,
         fit_split: str | None = None,
         stats_cache: str | os.PathLike[str] | bool = True,
+        cache: bool | str | None = None,
         in_memory: bool = False,
         dtype: torch.dtype = torch.float32,
         progress: bool = True,
@@ -219,7 +272,8 @@ class OpenHKinematics(Dataset[dict[str, Any]]):
         self.transform = transform
         self.with_frames = bool(with_frames)
         self.camera = camera
-        self.in_memory = bool(in_memory)
+        self.cache_mode = _check_cache(cache, in_memory)
+        self.in_memory = self.cache_mode == "preload"
         if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
             raise ArgumentError(f"dtype={dtype!r} must be a floating torch dtype")
         self.dtype = dtype
@@ -250,8 +304,13 @@ class OpenHKinematics(Dataset[dict[str, Any]]):
         self.keys: tuple[str, ...] = tuple(self._usable(keys))
         self._check_review(self.keys)
         self._pos = {k: i for i, k in enumerate(self.keys)}
-        self._memory: dict[int, _Aligned] = {}
         self._proc = _Process()
+        self._cache: dict[int, _Prepared] = {}
+        self.cache_estimate_bytes = self._estimate_bytes()
+        self.cached = self.cache_mode in CACHE_MODES or (
+            self.cache_mode == "auto" and self.cache_estimate_bytes <= CACHE_AUTO_BYTES
+        )
+        self._fitted: dict[str, _Aligned] = {}
         self.stats: NormStats | None = None
         if self.normalize:
             self.stats = stats if stats is not None else self._fit_or_load(fit_split, stats_cache)
@@ -262,11 +321,17 @@ class OpenHKinematics(Dataset[dict[str, Any]]):
                 )
         elif stats is not None:
             raise ArgumentError("stats= was given with normalize=False; drop one of them")
+        if self.cached:  # the episodes read to fit the statistics are not read twice
+            for pos, key in enumerate(self.keys):
+                al = self._fitted.get(key)
+                if al is not None:
+                    self._cache[pos] = self._prepare(al)
+        self._fitted.clear()
         self._index, lengths = self._build_index()
         self.lengths = np.asarray(lengths, dtype=np.int64)
-        if self.in_memory:
+        if self.cache_mode == "preload":
             for pos in self._iter_progress(range(len(self.keys)), "loading episodes"):
-                self._memory[pos] = self._aligned(pos)
+                self._prepared(pos)
         self._close_handles()
 
     # ------------------------------------------------------------------ construction
@@ -484,6 +549,8 @@ class OpenHKinematics(Dataset[dict[str, Any]]):
             if self.pairing.retained is not None and not self.pairing.retained_of(key):
                 continue
             al = self._load(key)
+            if self.cached and key in self._pos:
+                self._fitted[key] = al
             acc.add(
                 al.position_m, al.quat_xyzw, al.jaw_rad, al.valid, al.pair_mask, al.features_raw
             )
@@ -503,11 +570,11 @@ class OpenHKinematics(Dataset[dict[str, Any]]):
             return index, lengths
         assert self.stride_s is not None
         for pos in self._iter_progress(range(len(self.keys)), "indexing windows"):
-            al = self._aligned(pos)
-            fps = self._reader(parse_episode_key(al.key)[0]).info.fps
+            p = self._prepared(pos)
+            fps = float(p.meta["fps"])
             w = max(round(self.window_s * fps), 1)
             step = max(round(self.stride_s * fps), 1)
-            for a, b in find_runs(al.interval_id).tolist():
+            for a, b in find_runs(p.frame["interval_id"]).tolist():
                 for s in range(a, b - w + 1, step):
                     index.append((pos, s, s + w))
                     lengths.append(w)
@@ -525,45 +592,218 @@ class OpenHKinematics(Dataset[dict[str, Any]]):
             v.close()
         proc.videos.clear()
         proc.episodes.clear()
+        proc.aligned.clear()
+        proc.files.clear()
         for s in self.sources:
             s.close()
         for r in self._readers.values():
             r.close()
 
     def close(self) -> None:
-        """Close open files of this process (they reopen on the next read)."""
+        """Close open files of this process (they reopen on the next read); the cache stays."""
         self._close_handles()
+
+    def clear_cache(self) -> None:
+        """Drop this process's cached episodes (they are read again at the next touch)."""
+        self._cache.clear()
+        self._close_handles()
+
+    @property
+    def cache_bytes(self) -> int:
+        """Bytes of the prepared episodes this process holds in its cache now."""
+        return sum(p.nbytes for p in self._cache.values())
 
     def __getstate__(self) -> dict[str, Any]:
         state = dict(self.__dict__)
         state["_proc"] = None
+        state["_fitted"] = {}
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
         self._proc = _Process()
 
-    def _aligned(self, pos: int) -> _Aligned:
-        mem = self._memory.get(pos)
-        if mem is not None:
-            return mem
+    def _estimate_bytes(self) -> int:
+        """Bytes the cache would hold for every episode of the split (declared lengths)."""
+        frames = 0
+        for key in self.keys:
+            leaf, idx = parse_episode_key(key)
+            frames += int(self._reader(leaf).meta(idx).length)
+        item = torch.empty(0, dtype=self.dtype).element_size()
+        per = _STATE_BYTES_PER_FRAME + _STATE_FLOATS_PER_FRAME * item
+        per += sum(2 * len(s.feature_names) * (2 * item + 1) for s in self.sources)
+        return int(frames * per)
+
+    def _prepared(self, pos: int) -> _Prepared:
+        """Episode ``pos`` ready to slice: from the cache, else read, paired and prepared."""
+        hit = self._cache.get(pos)
+        if hit is not None:
+            return hit
         proc = self._process()
         hit = proc.episodes.get(pos)
         if hit is not None:
             proc.episodes.move_to_end(pos)
             return hit
+        p = self._prepare(self._load(self.keys[pos]))
+        if self.cached:
+            self._cache[pos] = p
+        else:
+            proc.episodes[pos] = p
+            while len(proc.episodes) > _LRU:
+                proc.episodes.popitem(last=False)
+        return p
+
+    def _aligned(self, pos: int) -> _Aligned:
+        """Episode ``pos`` paired, in float64 (a few kept per process; for :meth:`trajectory`)."""
+        proc = self._process()
+        hit = proc.aligned.get(pos)
+        if hit is not None:
+            proc.aligned.move_to_end(pos)
+            return hit
         al = self._load(self.keys[pos])
-        proc.episodes[pos] = al
-        while len(proc.episodes) > _LRU:
-            proc.episodes.popitem(last=False)
+        proc.aligned[pos] = al
+        while len(proc.aligned) > _LRU:
+            proc.aligned.popitem(last=False)
         return al
+
+    def _prepare(self, al: _Aligned) -> _Prepared:
+        """Sign alignment, normalisation and dtypes, once per episode (see :class:`_Prepared`)."""
+        np_dt = _NUMPY_DTYPES.get(self.dtype, np.float32)
+
+        def f(a: Any) -> NDArray[Any]:
+            return np.ascontiguousarray(a, dtype=np_dt)
+
+        st = self.stats
+        anchor = st.q_anchor_xyzw if st is not None else None
+        quat = _align_quats(al.quat_xyzw, al.valid, al.interval_id, anchor)
+        ref = np.broadcast_to(_NO_ANCHOR if anchor is None else anchor, (2, 4))
+        neg = np.einsum("atk,ak->at", quat, ref) < 0
+        c = np.ascontiguousarray(al.calibration, dtype=bool)
+        frame = {
+            "timestamp_s": np.ascontiguousarray(al.timestamp_s, dtype=np.float64),
+            "interval_id": np.ascontiguousarray(al.interval_id, dtype=np.int64),
+            "calibration_mask": c,
+            "scoring_mask": ~c,
+            "video_frame": np.ascontiguousarray(al.video_rows, dtype=np.int64),
+        }
+        arm: dict[str, NDArray[Any]] = {
+            "position_m": f(al.position_m),
+            "quat_xyzw": f(quat),
+            "jaw_rad": f(al.jaw_rad),
+            "state_valid": np.ascontiguousarray(al.valid, dtype=bool),
+        }
+        for name, a in al.fields.items():
+            arm[name] = np.ascontiguousarray(a) if a.dtype == bool else f(a)
+        static: dict[str, NDArray[Any]] = {}
+        if st is not None:
+            center = al.center_m
+            arm["position_norm"] = f(st.normalize_position(al.position_m, center[:, None, :]))
+            arm["jaw_norm"] = f(np.asarray(st.normalize_jaw(al.jaw_rad)))
+            static["position_center_m"] = f(center)
+            if al.features_raw is not None:
+                feats, ok = st.normalize_features(al.features_raw)
+                arm["features"] = f(feats)
+                arm["features_available"] = np.ascontiguousarray(ok)
+        key = al.key
+        leaf, idx = parse_episode_key(key)
+        asg = self.splits.episodes[key]
+        meta = {
+            "key": key,
+            "cohort": self.cohort.name,
+            "leaf": leaf,
+            "episode_index": idx,
+            "stratum": asg.stratum,
+            "group": asg.group,
+            "fold": self.fold,
+            "split": asg.split_in(self.fold) if self.split in ("all", "trainval") else self.split,
+            "fps": float(self._reader(leaf).info.fps),
+            "offset_frames": al.offset_frames,
+            "offset_status": al.offset_status,
+        }
+        return _Prepared(
+            n_frames=al.n_frames,
+            frame=frame,
+            arm=arm,
+            static=static,
+            pair_mask=np.asarray(np.diff(frame["interval_id"]) == 0),
+            quat_neg=np.ascontiguousarray(neg),
+            meta=meta,
+        )
+
+    def _read_episode(self, leaf: str, idx: int) -> Episode:
+        """``LeafReader.read_episode``'s episode, its rows cut from one read of its data file.
+
+        The state columns of a parquet file are read once per process (a few files kept) and
+        each episode's rows go through ``LeafReader.episode_from_table``, the reader's own
+        checks and repairs; anything unusual (a missing column, rows that do not match the
+        episode table, an unreadable file) falls back to ``read_episode``, which then gives
+        the reader's own result or error.
+        """
+        from openh_kin.io.parquet_rows import where_of
+
+        reader = self._reader(leaf)
+        meta = reader.meta(idx)
+        if idx not in reader.rejected:
+            tbl = self._file_table(reader, meta)
+            if tbl is not None:
+                if reader.info.is_v3:
+                    a, b = (int(x) for x in meta.row_range)
+                else:
+                    a, b = 0, tbl.num_rows
+                if 0 <= a < b <= tbl.num_rows and b - a == meta.length:
+                    prov = {
+                        "source": "file",
+                        "data_file": str(meta.data_file),
+                        "row_range": (a, b),
+                        "videos": {k: str(v.path) for k, v in meta.videos.items()},
+                    }
+                    try:
+                        return reader.episode_from_table(
+                            tbl.slice(a, b - a), idx, where=where_of(meta), provenance=prov
+                        )
+                    except FormatError:
+                        pass  # read_episode below raises (or repairs) as the reader does
+        return reader.read_episode(idx)
+
+    def _file_table(self, reader: LeafReader, meta: Any) -> pa.Table | None:
+        """The columns an episode uses, of every row of its data file (``None``: not usable)."""
+        from openh_kin.io.leaf_layout import TASK_COLUMN, TOOL_COLUMNS
+
+        path = os.fspath(meta.data_file)
+        proc = self._process()
+        if path in proc.files:
+            proc.files.move_to_end(path)
+            return proc.files[path]
+        tbl: pa.Table | None = None
+        try:
+            import pyarrow.parquet as pq
+
+            cols = list(reader.arm_map.columns)
+            pf = pq.ParquetFile(path, memory_map=True)
+            try:
+                names = set(pf.schema_arrow.names)
+                if all(c in names for c in cols) and "episode_index" in names:
+                    want = [*cols, "timestamp", "frame_index", "episode_index", "task_index"]
+                    want += list(TOOL_COLUMNS.values())
+                    if not reader.tasks:
+                        want.append(TASK_COLUMN)
+                    use = [c for c in dict.fromkeys(want) if c in names]
+                    tbl = pf.read(columns=use).combine_chunks()
+            finally:
+                pf.close()
+        except (OSError, pa.ArrowException, FormatError):
+            tbl = None
+        proc.files[path] = tbl
+        while len(proc.files) > _FILE_LRU:
+            proc.files.popitem(last=False)
+        return tbl
 
     def _load(self, key: str) -> _Aligned:
         """Read one episode, pair it (``apply_offsets`` once) and read its store rows."""
         from openh_kin.metrics import calibration_masks
 
         leaf, idx = parse_episode_key(key)
-        ep: Episode = self._reader(leaf).read_episode(idx)
+        ep: Episode = self._read_episode(leaf, idx)
         off, status = self.pairing.offset_of(key)
         if self.pairing.active:
             sync = sync_module()
@@ -630,71 +870,46 @@ class OpenHKinematics(Dataset[dict[str, Any]]):
         if not isinstance(i, (int, np.integer)) or isinstance(i, bool) or not -n <= i < n:
             raise IndexError(f"sample index {i!r} out of range for {n} samples")
         pos, start, stop = self._index[int(i)]
-        al = self._aligned(pos)
-        sample = self._sample(al, start, al.n_frames if stop < 0 else stop, int(i))
+        p = self._prepared(pos)
+        sample = self._sample(p, start, p.n_frames if stop < 0 else stop, int(i))
         if self.transform is not None:
             sample = self.transform(sample)
         return sample
 
-    def _sample(self, al: _Aligned, s: int, e: int, i: int) -> dict[str, Any]:
-        dt = self.dtype
-        key = al.key
-        leaf, idx = parse_episode_key(key)
-        ids = al.interval_id[s:e]
-        ids = ids - (ids[0] if ids.size else 0)
-        valid = al.valid[:, s:e]
-        anchor = self.stats.q_anchor_xyzw if self.stats is not None else None
-        quat = _align_quats(al.quat_xyzw[:, s:e], valid, ids, anchor)
-        pos_m = al.position_m[:, s:e]
-        jaw = al.jaw_rad[:, s:e]
-        t = _tensor
+    def _sample(self, p: _Prepared, s: int, e: int, i: int) -> dict[str, Any]:
+        """Slices ``[s, e)`` of a prepared episode, each copied into a tensor of its own."""
+        whole = s == 0 and e == p.n_frames
+        post = None if self.dtype in _NUMPY_DTYPES else self.dtype
+        fr = p.frame
+        t = _own
+        ids = fr["interval_id"] if whole else fr["interval_id"][s:e]
+        ids_t = t(ids)
+        if ids.size and ids[0] != 0:
+            ids_t -= int(ids[0])
         out: dict[str, Any] = {
-            "timestamp_s": t(al.timestamp_s[s:e]),
-            "interval_id": t(ids),
-            "pair_mask": t(np.diff(ids) == 0),
-            "calibration_mask": t(al.calibration[s:e]),
-            "scoring_mask": t(~al.calibration[s:e]),
-            "video_frame": t(al.video_rows[s:e]),
-            "position_m": t(pos_m, dt),
-            "quat_xyzw": t(quat, dt),
-            "jaw_rad": t(jaw, dt),
-            "state_valid": t(valid),
+            "timestamp_s": t(fr["timestamp_s"] if whole else fr["timestamp_s"][s:e]),
+            "interval_id": ids_t,
+            "pair_mask": t(p.pair_mask if whole else p.pair_mask[s : max(e - 1, s)]),
         }
-        for name, arr in al.fields.items():
-            a = arr[:, s:e]
-            out[name] = t(a) if a.dtype == bool else t(a, dt)
-        st = self.stats
-        if st is not None:
-            center = al.center_m
-            out["position_norm"] = t(st.normalize_position(pos_m, center[:, None, :]), dt)
-            out["jaw_norm"] = t(np.asarray(st.normalize_jaw(jaw)), dt)
-            out["position_center_m"] = t(center, dt)
-            if al.features_raw is not None:
-                feats, ok = st.normalize_features(al.features_raw[:, s:e])
-                out["features"] = t(feats, dt)
-                out["features_available"] = t(ok)
+        for name in ("calibration_mask", "scoring_mask", "video_frame"):
+            out[name] = t(fr[name] if whole else fr[name][s:e])
+        for name, arr in p.arm.items():
+            out[name] = t(arr if whole else arr[:, s:e], post)
+        for name, arr in p.static.items():
+            out[name] = t(arr, post)
+        if not whole:  # a window inside an interval starts on the anchor's side
+            q = out["quat_xyzw"]
+            valid = p.arm["state_valid"][:, s:e]
+            for a in range(valid.shape[0]):
+                v = valid[a]
+                if v.any() and p.quat_neg[a, s + int(np.argmax(v))]:
+                    m = torch.from_numpy(v)
+                    q[a, m] = -q[a, m]
         if self.with_frames:
-            out["frames"] = t(self._video(key).read(al.video_rows[s:e]))
-        asg = self.splits.episodes[key]
-        out.update(
-            {
-                "key": key,
-                "cohort": self.cohort.name,
-                "leaf": leaf,
-                "episode_index": idx,
-                "stratum": asg.stratum,
-                "group": asg.group,
-                "fold": self.fold,
-                "split": asg.split_in(self.fold)
-                if self.split in ("all", "trainval")
-                else self.split,
-                "fps": float(self._reader(leaf).info.fps),
-                "offset_frames": al.offset_frames,
-                "offset_status": al.offset_status,
-                "window_start": int(s),
-                "index": i,
-            }
-        )
+            out["frames"] = t(self._video(p.meta["key"]).read(fr["video_frame"][s:e]))
+        out.update(p.meta)
+        out["window_start"] = int(s)
+        out["index"] = i
         return out
 
     # ------------------------------------------------------------------ batching
@@ -866,13 +1081,32 @@ class OpenHKinematics(Dataset[dict[str, Any]]):
 
 
 # ---------------------------------------------------------------------- helpers
-def _tensor(a: NDArray[Any], dtype: torch.dtype | None = None) -> torch.Tensor:
-    """A tensor owning its memory: a sample never aliases the cached (read-only) episode."""
-    arr = np.asarray(a)
-    np_dtype = _NUMPY_DTYPES.get(dtype) if dtype is not None else arr.dtype
-    if np_dtype is None:  # e.g. bfloat16: no numpy twin
-        return torch.from_numpy(np.array(arr, copy=True, order="C")).to(dtype)
-    return torch.from_numpy(arr.astype(np_dtype, order="C", copy=True))
+def _own(a: NDArray[Any], dtype: torch.dtype | None = None) -> torch.Tensor:
+    """A tensor owning a copy of ``a`` (a sample never aliases the cached episode)."""
+    out = torch.from_numpy(a.copy())
+    return out if dtype is None or not out.is_floating_point() else out.to(dtype)
+
+
+def _check_cache(cache: bool | str | None, in_memory: bool) -> str:
+    """``"auto"``, ``"lazy"``, ``"preload"`` or ``"off"`` from ``cache=`` and ``in_memory=``."""
+    if in_memory:
+        if cache not in (None, "preload"):
+            raise ArgumentError(
+                f"in_memory=True is cache='preload', and cache={cache!r} was given too; drop "
+                "in_memory"
+            )
+        return "preload"
+    if cache is None:
+        return "auto"
+    if cache is True:
+        return "lazy"
+    if cache is False:
+        return "off"
+    if isinstance(cache, str) and cache in CACHE_MODES:
+        return cache
+    raise ArgumentError(
+        f"cache={cache!r} must be None (automatic), True, False, 'lazy' or 'preload'"
+    )
 
 
 def _resolve_root(root: str | os.PathLike[str] | None) -> Path:
@@ -933,17 +1167,27 @@ def _align_quats(
     """Quaternions ``(2, T, 4)`` with signs aligned to the anchor and continuous in intervals.
 
     Each interval's first valid frame gets ``<q, anchor> >= 0`` (``w >= 0`` without an anchor);
-    the interval's later valid frames are made hemisphere-continuous from it.
+    the interval's later valid frames are made hemisphere-continuous from it (consecutive valid
+    frames ``<q_t, q_{t-1}> >= 0``, as :func:`~openh_kin.quaternion.align_hemisphere`); invalid
+    frames are left as they are. Vectorised over the frames: one pass per arm.
     """
     out = np.array(quat, dtype=np.float64, copy=True)
     for a in range(out.shape[0]):
+        idx = np.flatnonzero(valid[a])
+        if idx.size == 0:
+            continue
         ref = _NO_ANCHOR if anchor is None else anchor[a]
-        for s, e in find_runs(interval_id).tolist():
-            idx = s + np.flatnonzero(valid[a, s:e])
-            if idx.size == 0:
-                continue
-            sub = out[a, idx]
-            if float(sub[0] @ ref) < 0:
-                sub = -sub
-            out[a, idx] = align_hemisphere(sub)
+        q = out[a, idx]
+        ids = interval_id[idx]
+        start = np.ones(idx.size, dtype=bool)
+        start[1:] = ids[1:] != ids[:-1]
+        flip = np.ones(idx.size)
+        flip[1:] = np.where(np.sum(q[1:] * q[:-1], axis=-1) < 0, -1.0, 1.0)
+        flip[start] = 1.0
+        run = np.cumprod(flip)  # the sign products since the first frame, reset below
+        first = np.flatnonzero(start)
+        seg = np.cumsum(start) - 1
+        s0 = np.where(np.sum(q[first] * ref, axis=-1) < 0, -1.0, 1.0)
+        sign = (s0 * run[first])[seg] * run
+        out[a, idx] = q * sign[:, None]
     return out

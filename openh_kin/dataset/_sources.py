@@ -40,6 +40,9 @@ __all__ = [
 LANDMARKS_SCHEMA_ID = "openh_kin.stores.landmarks"
 """Schema id of the perception module's landmark store (contract, docs/dataset.md)."""
 
+LANDMARK_FIELD_ARRAYS: tuple[str, ...] = ("landmarks", "available", "mask_desc", "depth_desc")
+"""The landmark store's arrays a sample reads (``score`` and ``n_instances`` are not read)."""
+
 VISUAL_SCHEMA_ID = "openh_kin.stores.visual"
 """Schema id of the stage-1 visual store (``openh_kin.train.stage1``, docs/features.md)."""
 
@@ -314,7 +317,12 @@ class LandmarkSource(StoreSource):
     def _open(self) -> Any:
         from openh_kin.io.stores import LandmarkStore
 
-        return LandmarkStore(self.path)
+        class _Fields(LandmarkStore):
+            """The store read for samples: only the four arrays they use (same checks)."""
+
+            arrays = LANDMARK_FIELD_ARRAYS
+
+        return _Fields(self.path)
 
     def fields(self, key: str, rows: NDArray[np.int64], n_frames: int) -> dict[str, NDArray[Any]]:
         """Fields at ``rows`` (see the class docstring); store arrays are ``(T, 2, ...)``."""

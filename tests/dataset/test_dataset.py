@@ -240,7 +240,7 @@ def test_transform_sees_every_sample(synth_main: Path):
 def test_in_memory_gives_the_same_samples(synth_main: Path):
     a = _ds(synth_main, "test")
     b = _ds(synth_main, "test", in_memory=True, stats=a.stats)
-    assert len(b._memory) == len(b.keys)
+    assert b.cache_mode == "preload" and len(b._cache) == len(b.keys)
     for i in range(len(a)):
         for k, v in a[i].items():
             if isinstance(v, torch.Tensor):
