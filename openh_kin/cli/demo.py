@@ -2,11 +2,12 @@
 
 Generates (or reuses) a small synthetic main cohort in a work folder, runs the landmarks stage
 (classical segmenter), the sync stage (``openh-sync estimate`` and ``review``), makes the splits,
-builds :class:`~openh_kin.dataset.OpenHKinematics` for one fold and prints a report: episodes
-per split, offsets recovered against the generator's truth, repairs and rejections, one sample's
-fields and shapes, and a landmark-to-state ridge baseline scored with the paper's metrics through
-:mod:`openh_kin.evaluate` (with ``--out``, also the Fig. 4-style PNGs). A stage whose module is
-not in this build is reported as ``skipped (not available)``, never imitated.
+builds :class:`~openh_kin.dataset.OpenHKinematics` for one fold on the review's retained
+intervals (``--no-review``: on every paired frame) and prints a report: episodes and retained
+frames per split, offsets recovered against the generator's truth, repairs and rejections, one
+sample's fields and shapes, and a landmark-to-state ridge baseline scored with the paper's
+metrics through :mod:`openh_kin.evaluate` (with ``--out``, also the Fig. 4-style PNGs). A stage
+whose module is not in this build is reported as ``skipped (not available)``, never imitated.
 
 The work folder is ``--out DIR`` (everything is kept there) or
 ``${XDG_CACHE_HOME:-~/.cache}/openh-kin/demo``. It is an Open-H-style root: ``Surgical/...``
@@ -45,6 +46,7 @@ examples:
   openh-kin demo                                   # work folder in ~/.cache/openh-kin/demo
   openh-kin demo --out demo-run                    # keep everything, PNGs included
   openh-kin demo --out demo-run --episodes 45 --force
+  openh-kin demo --no-review                       # dataset on every paired frame
 
 The report goes to stdout (and to <out>/report.md with --out); progress bars go to stderr.
 """
@@ -72,8 +74,8 @@ class DemoConfig:
         resolution: ``(width, height)`` of the synthetic video.
         episode_frames: ``(lo, hi)`` frames per episode.
         workers: Processes rendering the synthetic episodes.
-        apply_review: Build the dataset on the review's retained intervals (else on every
-            frame that keeps a partner under the estimated offsets).
+        apply_review: Build the dataset on the review's retained intervals (default; else
+            on every frame that keeps a partner under the estimated offsets: ``--no-review``).
     """
 
     episodes: int = 24
@@ -82,7 +84,7 @@ class DemoConfig:
     resolution: tuple[int, int] = (160, 90)
     episode_frames: tuple[int, int] = (90, 150)
     workers: int = 2
-    apply_review: bool = False
+    apply_review: bool = True
 
     def data_key(self) -> dict[str, Any]:
         """What the synthetic data depend on (the fold does not)."""
@@ -151,8 +153,8 @@ def _review_hint(cfg: DemoConfig) -> Iterator[None]:
         if not cfg.apply_review:
             raise
         raise SplitError(
-            f"{exc} (--apply-review: the review's retained intervals leave this partition "
-            "without frames; run without --apply-review or with more --episodes)"
+            f"{exc} (the review's retained intervals leave this partition without frames; "
+            "run with more --episodes, or with --no-review to use every paired frame)"
         ) from exc
 
 
@@ -621,7 +623,12 @@ def run_demo(
                 f"chosen on val), scored on {base['test_episodes']} test episodes"
             )
     # -- report
-    res.summary["splits"] = _split_rows(splits, cfg.fold)
+    kept = None
+    if retained.is_file():
+        from openh_kin.sync import read_retained
+
+        kept = read_retained(retained).retained
+    res.summary["splits"] = _split_rows(splits, cfg.fold, kept)
     res.summary["reader"] = _reader_summary(work)
     if offsets.is_file():
         res.summary["offsets"] = _offsets_vs_truth(work, offsets)
@@ -645,19 +652,25 @@ def run_demo(
     return res
 
 
-def _split_rows(splits: Any, fold: int) -> list[dict[str, Any]]:
+def _split_rows(
+    splits: Any, fold: int, kept: Mapping[str, Any] | None = None
+) -> list[dict[str, Any]]:
+    """Episodes, frames and settings per split; with the review's ``kept`` rows, what it keeps."""
     rows = []
     for split in ("train", "val", "test", "trainval"):
         keys = splits.keys(fold, split)
         per = Counter(splits.stratum_of(k) for k in keys)
-        rows.append(
-            {
-                "split": split,
-                "episodes": len(keys),
-                "frames": sum(splits.episodes[k].n_frames for k in keys),
-                "strata": dict(sorted(per.items())),
-            }
-        )
+        row: dict[str, Any] = {
+            "split": split,
+            "episodes": len(keys),
+            "frames": sum(splits.episodes[k].n_frames for k in keys),
+            "strata": dict(sorted(per.items())),
+        }
+        if kept is not None:
+            runs = {k: kept.get(k) or () for k in keys}
+            row["retained_episodes"] = sum(1 for r in runs.values() if r)
+            row["retained_frames"] = sum(b - a for r in runs.values() for a, b in r)
+        rows.append(row)
     return rows
 
 
@@ -698,10 +711,21 @@ def _render(res: DemoResult, cfg: DemoConfig, metrics_md: str) -> str:
             f"| {stage} | {res.stages.get(stage, 'not run')} | {res.seconds.get(stage, 0.0):.1f} |"
         )
     out += ["", f"## Episodes per split (fold {cfg.fold})", ""]
-    out += ["| split | episodes | frames | per setting |", "|---|---:|---:|---|"]
-    for r in res.summary["splits"]:
+    rows = res.summary["splits"]
+    with_review = bool(rows) and "retained_frames" in rows[0]
+    if with_review:
+        note = "used" if cfg.apply_review else "not used: --no-review"
+        out += [
+            f"| split | episodes | frames | retained episodes ({note}) | retained frames | "
+            "per setting |",
+            "|---|---:|---:|---:|---:|---|",
+        ]
+    else:
+        out += ["| split | episodes | frames | per setting |", "|---|---:|---:|---|"]
+    for r in rows:
         per = ", ".join(f"{k} {v}" for k, v in r["strata"].items())
-        out.append(f"| {r['split']} | {r['episodes']} | {r['frames']} | {per} |")
+        kept = f" {r['retained_episodes']} | {r['retained_frames']} |" if with_review else ""
+        out.append(f"| {r['split']} | {r['episodes']} | {r['frames']} |{kept} {per} |")
     out += ["", "## Offsets recovered vs true", ""]
     off = res.summary.get("offsets")
     if off is None:
@@ -743,9 +767,9 @@ def _render(res: DemoResult, cfg: DemoConfig, metrics_md: str) -> str:
     else:
         drops = ", ".join(f"{k} {v}" for k, v in rv["frames_dropped"].items()) or "none"
         used = (
-            "applied to the dataset (--apply-review)"
+            "applied to the dataset (--no-review builds it on every paired frame)"
             if cfg.apply_review
-            else "reported, not applied to the dataset (pass --apply-review to apply them)"
+            else "reported, not applied to the dataset (--no-review)"
         )
         out.append(
             f"- review: {rv['episodes_retained']} of {rv['episodes']} episodes keep frames, "
@@ -825,9 +849,10 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     )
     p.add_argument("--workers", type=int, default=d.workers, help="rendering processes")
     p.add_argument(
-        "--apply-review",
+        "--no-review",
         action="store_true",
-        help="train and score on the review's retained intervals only",
+        help="build the dataset on every paired frame; the review is still run and reported "
+        "(default: on the review's retained intervals)",
     )
     p.add_argument("--no-plots", action="store_true", help="write no PNGs (with --out)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -845,7 +870,7 @@ def run(args: argparse.Namespace) -> int:
         resolution=tuple(args.resolution),
         episode_frames=(int(args.episode_frames[0]), int(args.episode_frames[1])),
         workers=max(1, args.workers),
-        apply_review=args.apply_review,
+        apply_review=not args.no_review,
     )
     run_demo(
         args.out,

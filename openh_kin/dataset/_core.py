@@ -215,11 +215,19 @@ class OpenHKinematics(Dataset[dict[str, Any]]):
             features (``s`` bytes per value: 1.9 kB for the landmark store in float32).
         in_memory: Old name of ``cache="preload"``.
         dtype: Floating dtype of state and feature tensors (timestamps are float64).
-        progress: Show progress bars while fitting statistics or indexing windows.
+        progress: Show progress bars while fitting statistics, indexing windows or
+            downloading.
+        download: Fetch the cohort's leaves that are not under ``root`` from the Hugging Face
+            Hub (:func:`openh_kin.hub.ensure_cohort`; ``root`` is created when missing). Without
+            it, missing leaves raise :class:`~openh_kin.errors.DatasetNotFoundError` naming the
+            ``openh-kin download`` command that fetches them.
+        download_options: Passed to :func:`openh_kin.hub.download` (``revision``, ``jobs``,
+            ``endpoint``, ``token``).
 
     Raises:
         ArgumentError: a bad argument (the message names it, the value and the accepted range).
-        DatasetNotFoundError: no root, or a leaf or file that does not exist.
+        DatasetNotFoundError: no root, a leaf of the cohort not under it (with
+            ``download=False``), or a file that does not exist.
         SplitError: the splits do not match the cohort, a split episode is not on disk, or the
             training partition cannot be fitted.
         FormatError: a file (store, offsets, leaf) that does not follow its format.
@@ -258,9 +266,13 @@ class OpenHKinematics(Dataset[dict[str, Any]]):
         in_memory: bool = False,
         dtype: torch.dtype = torch.float32,
         progress: bool = True,
+        download: bool = False,
+        download_options: Mapping[str, Any] | None = None,
     ) -> None:
-        self.root = _resolve_root(root)
         self.cohort = resolve_cohort(cohort)
+        self.progress = progress
+        self.root = _resolve_root(root, self.cohort.name, create=bool(download))
+        self._ensure_data(bool(download), download_options)
         if split not in SPLITS:
             raise ArgumentError(f"split={split!r} is not one of {list(SPLITS)}")
         if isinstance(fold, bool) or not isinstance(fold, (int, np.integer)):
@@ -277,7 +289,6 @@ class OpenHKinematics(Dataset[dict[str, Any]]):
         if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
             raise ArgumentError(f"dtype={dtype!r} must be a floating torch dtype")
         self.dtype = dtype
-        self.progress = progress
         self.window_s, self.stride_s = _check_window(window_s, stride_s)
         self.splits = self._load_splits(splits)
         self.splits_checksum = self.splits.checksum or self.splits.to_json_obj()["checksum"]
@@ -335,6 +346,38 @@ class OpenHKinematics(Dataset[dict[str, Any]]):
         self._close_handles()
 
     # ------------------------------------------------------------------ construction
+    def _ensure_data(self, download: bool, options: Mapping[str, Any] | None) -> None:
+        """The cohort's leaves are under the root, or fetched (``download``), or an error."""
+        if options is not None and not isinstance(options, Mapping):
+            raise ArgumentError(
+                f"download_options={options!r} must be a mapping of openh_kin.hub.download "
+                "options (revision, jobs, endpoint, token)"
+            )
+        if not self.cohort.leaves:  # episodes not identified in the release: nothing to check
+            if download:
+                raise ArgumentError(
+                    f"cohort {self.cohort.name!r} lists no leaves, so download=True cannot "
+                    "fetch it; fetch its leaves with openh-kin download --leaves ... --root "
+                    f"{self.root}"
+                )
+            return
+        from openh_kin.hub import ensure_cohort
+
+        kwargs = {"progress": bool(self.progress), **dict(options or {})} if download else {}
+        try:
+            ensure_cohort(self.root, self.cohort, download=download, **kwargs)
+        except DatasetNotFoundError as exc:
+            env = os.environ.get(ENV_ROOT)
+            src = (
+                f"${ENV_ROOT}"
+                if env and Path(env).expanduser() == self.root
+                else "the root= argument"
+            )
+            raise DatasetNotFoundError(
+                f"{exc}. The root {self.root} comes from {src}: point root= or the environment "
+                f"variable {ENV_ROOT} at the Open-H root that holds the cohort"
+            ) from exc
+
     def _load_splits(self, splits: Any) -> Splits:
         from openh_kin.splits import Splits, load_splits, make_splits
 
@@ -1109,19 +1152,28 @@ def _check_cache(cache: bool | str | None, in_memory: bool) -> str:
     )
 
 
-def _resolve_root(root: str | os.PathLike[str] | None) -> Path:
+def _resolve_root(root: str | os.PathLike[str] | None, cohort: str, *, create: bool) -> Path:
+    """The Open-H root: ``root``, else ``$OPENH_ROOT``; created when ``create`` (downloads)."""
     if root is None:
         env = os.environ.get(ENV_ROOT)
         if not env:
             raise DatasetNotFoundError(
                 f"no Open-H root: pass root=... or set the environment variable {ENV_ROOT} to "
-                "the folder that holds Surgical/ (openh-kin demo makes a synthetic one)"
+                f"the folder that holds Surgical/; fetch cohort {cohort!r} into it with "
+                f"openh-kin download --cohort {cohort} --root DIR (or download=True), or make "
+                "a synthetic one with openh-kin demo"
             )
         root = env
     p = Path(root).expanduser()
+    if create and not p.exists():
+        p.mkdir(parents=True)
     if not p.is_dir():
         src = f" (from ${ENV_ROOT})" if os.environ.get(ENV_ROOT) == str(root) else ""
-        raise DatasetNotFoundError(f"Open-H root {p}{src} does not exist or is not a folder")
+        raise DatasetNotFoundError(
+            f"Open-H root {p}{src} does not exist or is not a folder; fetch cohort {cohort!r} "
+            f"there with openh-kin download --cohort {cohort} --root {p} (or pass "
+            f"download=True), or set {ENV_ROOT} to the folder that holds Surgical/"
+        )
     return p
 
 

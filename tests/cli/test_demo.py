@@ -94,24 +94,71 @@ def test_demo_reports_the_sync_stage_against_the_truth(first_run):  # type: igno
     assert "estimated offsets within one frame of the truth" in res.report
     rv = res.summary["review"]
     assert rv["episodes"] == 9 and rv["frames_retained"] >= 0
-    assert "(pass --apply-review to apply them)" in res.report
-    assert "offsets" in res.stages["dataset"] and "retained" not in res.stages["dataset"]
-    from openh_kin.errors import SplitError
+    # the review's retained intervals are applied by default, and shown per split
+    assert "applied to the dataset (--no-review builds it on every paired frame)" in res.report
+    assert "offsets" in res.stages["dataset"] and "retained intervals" in res.stages["dataset"]
+    assert all("retained" in v for v in res.summary["excluded"].values())
     from openh_kin.splits import load_splits
     from openh_kin.sync import load_retained
 
     kept = load_retained(out / "sync" / "retained.json")
-    train = load_splits(out / "splits" / "main.json").keys(1, "train")
-    cfg = replace(TINY, apply_review=True)
-    if not any(kept.get(k) for k in train):  # the review dropped every training frame
-        with pytest.raises(SplitError, match="run without --apply-review or with more"):
-            run_demo(out, config=cfg, progress=False, plots=False, echo=None)
-        return
-    applied = run_demo(out, config=cfg, progress=False, plots=False, echo=None)
-    assert applied.stages["synthetic cohort"].startswith("reused")  # not a data setting
-    assert "retained intervals" in applied.stages["dataset"]
-    assert "applied to the dataset (--apply-review)" in applied.report
-    assert all("retained" in v for v in applied.summary["excluded"].values())
+    splits = load_splits(out / "splits" / "main.json")
+    rows = {r["split"]: r for r in res.summary["splits"]}
+    for name, r in rows.items():
+        keys = splits.keys(1, name)
+        assert r["retained_frames"] == sum(b - a for k in keys for a, b in kept.get(k) or ())
+        assert r["retained_episodes"] == sum(1 for k in keys if kept.get(k))
+        assert f"| {name} | {r['episodes']} | {r['frames']} | {r['retained_episodes']} | " in (
+            res.report
+        )
+    assert "| retained episodes (used) | retained frames |" in res.report
+    assert rows["train"]["retained_frames"] + rows["val"]["retained_frames"] == (
+        rows["trainval"]["retained_frames"]
+    )
+    # the dataset's whole-episode lengths are the retained rows of the kept episodes
+    from openh_kin.dataset import OpenHKinematics
+
+    train = OpenHKinematics(
+        out,
+        "main",
+        1,
+        "train",
+        offsets=out / "sync" / "offsets.json",
+        retained=out / "sync" / "retained.json",
+        stats_cache=False,
+        progress=False,
+    )
+    assert int(train.lengths.sum()) == rows["train"]["retained_frames"]
+    plain = run_demo(
+        out, config=replace(TINY, apply_review=False), progress=False, plots=False, echo=None
+    )
+    assert plain.stages["synthetic cohort"].startswith("reused")  # not a data setting
+    assert "retained" not in plain.stages["dataset"]
+    assert "reported, not applied to the dataset (--no-review)" in plain.report
+    assert "| retained episodes (not used: --no-review) |" in plain.report
+
+
+def test_demo_review_that_empties_a_partition_says_what_to_do(first_run, monkeypatch):  # type: ignore[no-untyped-def]
+    out, _, _ = first_run
+    if not hasattr(sync, "review_cohort"):
+        pytest.skip("this build has no openh_kin.sync.review_cohort")
+    from openh_kin.errors import SplitError
+    from openh_kin.sync import read_retained, write_retained
+
+    rf = read_retained(out / "sync" / "retained.json")
+    empty = out.parent / "empty"
+    if not empty.exists():
+        import shutil
+
+        shutil.copytree(out, empty)
+    write_retained(
+        empty / "sync" / "retained.json",
+        {k: [] for k in rf.retained},
+        offsets=rf.offsets,
+        force=True,
+    )
+    with pytest.raises(SplitError, match="with --no-review to use every paired frame"):
+        run_demo(empty, config=TINY, progress=False, plots=False, echo=None)
 
 
 def test_demo_refuses_other_settings_in_an_explicit_folder(first_run):  # type: ignore[no-untyped-def]

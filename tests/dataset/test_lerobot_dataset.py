@@ -107,3 +107,56 @@ def test_openhkinematics_equals_lerobot_dataset(root: Path) -> None:
             assert abs(float(s["timestamp_s"][t]) - float(item["timestamp"])) < 1e-6
             frame = np.rint(item[CAM].numpy() * 255.0).astype(np.uint8).transpose(1, 2, 0)
             np.testing.assert_array_equal(s["frames"][t].numpy(), frame)
+
+
+@pytest.mark.parametrize("cache", [False, "preload"])
+def test_synthetic_main_cohort_states_equal_lerobot(tmp_path: Path, cache: object) -> None:
+    """``openh-kin synth --gap-share 0`` leaves: every episode's states, both ways, exactly."""
+    from openh_kin.cohorts import get_cohort, parse_episode_key
+    from openh_kin.synth import make_cohort
+
+    root = tmp_path / "root"
+    make_cohort(
+        root,
+        "main",
+        episodes=9,
+        resolution=(64, 64),
+        codec="libx264",
+        episode_frames=(20, 40),
+        gap_share=0.0,
+        version=READS,
+        seed=11,
+        progress=False,
+    )
+    make_splits(root, "main").save(root / "splits" / "main.json")
+    ds = OpenHKinematics(
+        root, "main", 1, "all", normalize=False, cache=cache, stats_cache=False, progress=False
+    )
+    assert ds.cached == (cache == "preload")
+    seen = 0
+    for spec in get_cohort("main").leaves:
+        theirs = lerobot_dataset.LeRobotDataset(
+            f"local/{spec.path.rsplit('/', 1)[-1]}", root=root / spec.path, video_backend="pyav"
+        )
+        hf = theirs.hf_dataset
+        ep_col = np.asarray([int(x) for x in hf["episode_index"]])
+        for i, key in enumerate(ds.keys):
+            leaf, idx = parse_episode_key(key)
+            if leaf != spec.path:
+                continue
+            rows = np.flatnonzero(ep_col == idx)
+            sl = hf[int(rows[0]) : int(rows[-1]) + 1]
+            state = np.stack([np.asarray(x) for x in sl["observation.state"]])
+            ts = np.asarray([float(x) for x in sl["timestamp"]])
+            s = ds[i]
+            assert s["timestamp_s"].shape == (rows.size,) and int(s["interval_id"].max()) == 0
+            np.testing.assert_allclose(s["timestamp_s"].numpy(), ts, atol=1e-6)
+            for a in range(2):
+                part = state[:, 8 * a : 8 * a + 8]
+                np.testing.assert_array_equal(s["position_m"][a].numpy(), part[:, :3])
+                q = s["quat_xyzw"][a].numpy()
+                same = np.all(q == part[:, 3:7], axis=1) | np.all(q == -part[:, 3:7], axis=1)
+                assert same.all()  # signs aligned, rotations identical
+                np.testing.assert_array_equal(s["jaw_rad"][a].numpy(), part[:, 7])
+            seen += 1
+    assert seen == len(ds.keys) == 9
