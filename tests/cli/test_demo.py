@@ -112,8 +112,9 @@ def test_demo_reports_the_sync_stage_against_the_truth(first_run):  # type: igno
             res.report
         )
     assert "| retained episodes (used) | retained frames |" in res.report
-    assert rows["train"]["retained_frames"] + rows["val"]["retained_frames"] == (
-        rows["trainval"]["retained_frames"]
+    assert (
+        rows["train"]["retained_frames"] + rows["val"]["retained_frames"]
+        == (rows["trainval"]["retained_frames"])
     )
     # the dataset's whole-episode lengths are the retained rows of the kept episodes
     from openh_kin.dataset import OpenHKinematics
