@@ -68,7 +68,13 @@ _LRU = 4
 from one read)."""
 
 _FILE_LRU = 4
-"""Parquet files whose state columns a process keeps (one read per file, not per episode)."""
+"""Parquet files whose state columns a process keeps with the cache off (one read per file)."""
+
+_FILE_ROWS_UNCACHED = 250_000
+"""With the cache off, a v3.0 file of more rows is read per episode (its row groups only)."""
+
+_FILE_ROWS_CACHED = 2_000_000
+"""With the cache on, a v3.0 file of more rows is read per episode (its row groups only)."""
 
 CACHE_AUTO_BYTES = 512 * 2**20
 """``cache=None`` keeps prepared episodes when the split's estimate is at most this (bytes)."""
@@ -690,6 +696,8 @@ class OpenHKinematics(Dataset[dict[str, Any]]):
         p = self._prepare(self._load(self.keys[pos]))
         if self.cached:
             self._cache[pos] = p
+            if len(self._cache) == len(self.keys):
+                proc.files.clear()  # every episode is prepared: no file is read again
         else:
             proc.episodes[pos] = p
             while len(proc.episodes) > _LRU:
@@ -825,7 +833,9 @@ class OpenHKinematics(Dataset[dict[str, Any]]):
             pf = pq.ParquetFile(path, memory_map=True)
             try:
                 names = set(pf.schema_arrow.names)
-                if all(c in names for c in cols) and "episode_index" in names:
+                most = _FILE_ROWS_CACHED if self.cached else _FILE_ROWS_UNCACHED
+                small = not reader.info.is_v3 or pf.metadata.num_rows <= most
+                if small and all(c in names for c in cols) and "episode_index" in names:
                     want = [*cols, "timestamp", "frame_index", "episode_index", "task_index"]
                     want += list(TOOL_COLUMNS.values())
                     if not reader.tasks:
@@ -837,8 +847,9 @@ class OpenHKinematics(Dataset[dict[str, Any]]):
         except (OSError, pa.ArrowException, FormatError):
             tbl = None
         proc.files[path] = tbl
-        while len(proc.files) > _FILE_LRU:
-            proc.files.popitem(last=False)
+        if not self.cached:  # cached: kept until every episode of the split is (_prepared)
+            while len(proc.files) > _FILE_LRU:
+                proc.files.popitem(last=False)
         return tbl
 
     def _load(self, key: str) -> _Aligned:

@@ -232,6 +232,22 @@ def test_one_read_per_file_gives_the_readers_episodes(
     assert len(reads) == len(files)  # one read per parquet file, not one per episode
     if version == "v3.0":
         assert len(files) < len(refs)
+        # a file larger than the bound is read per episode (its row groups), as the reader does
+        monkeypatch.setattr(core, "_FILE_ROWS_UNCACHED", 0)
+        big = _ds(root, normalize=False, cache=False)
+        calls: list[int] = []
+        real_read = LeafReader.read_episode
+
+        def spy(self: LeafReader, i: int):  # type: ignore[no-untyped-def]
+            calls.append(i)
+            return real_read(self, i)
+
+        monkeypatch.setattr(LeafReader, "read_episode", spy)
+        key = big.keys[0]
+        leaf, idx = parse_episode_key(key)
+        got = big._read_episode(leaf, idx)
+        assert calls == [idx]
+        np.testing.assert_array_equal(got.timestamp_s, refs[key].timestamp_s)
 
 
 def _align_loop(quat, valid, ids, anchor):  # type: ignore[no-untyped-def]
