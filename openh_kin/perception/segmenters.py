@@ -460,7 +460,12 @@ class ClassicalParams:
             (``1 - minor / major`` standard deviation); rounder ones are tissue spots.
         split_gap_px: Border contacts further apart than this (along the border) are separate
             instruments of one merged component.
-        seed_px: Radius around a border contact whose pixels fit its instrument's line.
+        seed_px: Smallest geodesic distance (pixels, along the mask) from a border contact
+            within which pixels fit its instrument's line.
+        seed_widths: That distance in lengths of the contact (so the fitted piece of shaft is
+            elongated whatever its width).
+        metal_run_px: The shaft ends at the first run of this many axis slices (1 px each,
+            from the entry) that are not dark.
         hinge_frac: Share of the metal region's length along the axis taken by the wrist (the
             synthetic wrist link is 9.1 mm of 19.3 mm of metal).
     """
@@ -472,6 +477,8 @@ class ClassicalParams:
     min_elongation: float = 0.6
     split_gap_px: int = 12
     seed_px: float = 30.0
+    seed_widths: float = 2.5
+    metal_run_px: int = 3
     hinge_frac: float = 0.47
 
 
@@ -487,16 +494,16 @@ class ClassicalSegmenter:
     2. **Shape.** Connected components (8-neighbour) of at least ``min_area_frac`` of the
        image; a component that touches no border must be elongated (``min_elongation``), so
        round tissue spots are dropped. A component whose border contacts are several runs
-       more than ``split_gap_px`` apart holds crossing or touching instruments: each contact
-       seeds a line (PCA of the pixels within ``seed_px`` of it) and every pixel goes to the
-       nearest line.
+       more than ``split_gap_px`` apart holds crossing or touching instruments: it is split
+       between the contacts by geodesic distance and by each contact's shaft band (see
+       :meth:`_split`), so a far instrument keeps its part beyond a crossing.
     3. **Parts along the principal axis.** Slices across the axis (oriented from the entry)
        with more than ``dark_share`` dark pixels (luma <= ``dark_y_max``) are shaft up to the
-       last such slice; the metal beyond is wrist for the first ``hinge_frac`` of its length and
-       jaws after it, split into left and right by the side of the jaws' median line. The jaw
-       on the image-left of the axis, looking from the entry to the tip, is called "left": the
-       rendered jaws are mirror-symmetric, so the tool's own left cannot be told from the image
-       and this convention matches it about half the time (see ``docs/perception.md``).
+       first run of ``metal_run_px`` slices that are not; the metal beyond is wrist for the first ``hinge_frac`` of its length and
+       jaws after it, split in two by the jaws' median line across the axis. The half that is
+       bluer (larger mean ``Cb - Cr``) is the left gripper: the synthetic instrument's left jaw
+       is blue-anodised (``docs/synthetic.md``), the one cue that tells its mirror-symmetric
+       jaws apart in the image.
 
     Score: the share of the instance's pixels whose chroma is well inside the threshold.
 
@@ -572,7 +579,7 @@ class ClassicalSegmenter:
                     entry = np.array(
                         [lcols[contact].mean() + 0.5, lrows[contact].mean() + 0.5], np.float64
                     )
-                parts[pr, pc] = self._parts(pr, pc, ycc[pr, pc, 0], entry)
+                parts[pr, pc] = self._parts(pr, pc, ycc[pr, pc, 0], -chroma[pr, pc], entry)
                 margin = (p.chroma_max - chroma[pr, pc]) / max(p.chroma_max, 1.0)
                 score = float(np.clip(margin, 0.0, 1.0).mean())
                 out.append(Instance(mask, parts, score))
@@ -586,32 +593,83 @@ class ClassicalSegmenter:
         lrows: NDArray[np.intp],
         lcols: NDArray[np.intp],
     ) -> list[tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.intp] | None]]:
-        """Split a merged component: each pixel to the nearest seed line of a border contact."""
+        """Split a merged component into one piece per border contact.
+
+        1. Geodesic distance (8-neighbour, inside the component) of every pixel to each
+           contact; the pixels geodesically nearest a contact and within
+           ``max(seed_px, seed_widths * contact length)`` of it (along the mask) give its instrument's line: principal axis through their mean,
+           and a band half-width (90th percentile of their distances to the line, + 1 px).
+        2. A pixel inside exactly one band (ahead of that contact) goes to that instrument:
+           this separates crossings, where the far instrument continues beyond the near one.
+           Pixels in several bands (where instruments meet or run side by side) or in none
+           (open jaws, a bent wrist) go to the geodesically nearest contact.
+        """
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import dijkstra
+
+        p = self.params
         x = cc + 0.5
         y = rr + 0.5
-        dists = []
-        for contact in contacts:
+        n = rr.size
+        r0, c0 = int(rr.min()), int(cc.min())
+        hh, ww = int(rr.max()) - r0 + 1, int(cc.max()) - c0 + 1
+        index = np.full((hh + 2, ww + 2), -1, np.intp)
+        index[rr - r0 + 1, cc - c0 + 1] = np.arange(n)
+        src_l, dst_l, wt_l = [], [], []
+        for dr, dc, wgt in (
+            (0, 1, 1.0),
+            (1, 0, 1.0),
+            (1, 1, math.sqrt(2.0)),
+            (1, -1, math.sqrt(2.0)),
+        ):
+            nb = index[rr - r0 + 1 + dr, cc - c0 + 1 + dc]
+            ok = nb >= 0
+            src_l.append(np.arange(n)[ok])
+            dst_l.append(nb[ok])
+            wt_l.append(np.full(int(ok.sum()), wgt))
+        src, dst, wt = np.concatenate(src_l), np.concatenate(dst_l), np.concatenate(wt_l)
+        graph = coo_matrix((wt, (src, dst)), shape=(n, n)).tocsr()
+        k_n = len(contacts)
+        geo = np.empty((k_n, n))
+        for k, contact in enumerate(contacts):
+            starts = index[lrows[contact] - r0 + 1, lcols[contact] - c0 + 1]
+            starts = starts[starts >= 0]
+            geo[k] = dijkstra(graph, directed=False, indices=starts, min_only=True)
+        geo_owner = np.argmin(geo, axis=0)
+        in_band = np.zeros((k_n, n), bool)
+        for k, contact in enumerate(contacts):
             ex, ey = float(lcols[contact].mean() + 0.5), float(lrows[contact].mean() + 0.5)
-            near = (x - ex) ** 2 + (y - ey) ** 2 <= self.params.seed_px**2
-            if near.sum() < 3:
-                near = (x - ex) ** 2 + (y - ey) ** 2 <= (2 * self.params.seed_px) ** 2
-            sx, sy = x[near], y[near]
+            reach = max(p.seed_px, p.seed_widths * float(contact.size))
+            seed = (geo_owner == k) & (geo[k] <= reach)
+            if seed.sum() < 3:
+                continue
+            sx, sy = x[seed], y[seed]
             mx, my = float(sx.mean()), float(sy.mean())
-            dx, dy = sx - mx, sy - my
-            th = 0.5 * math.atan2(2.0 * float(dx @ dy), float(dx @ dx - dy @ dy))
-            nx, ny = -math.sin(th), math.cos(th)
-            dists.append(np.abs((x - mx) * nx + (y - my) * ny))
-        owner = np.argmin(np.stack(dists), axis=0)
-        return [(rr[owner == k], cc[owner == k], contacts[k]) for k in range(len(contacts))]
+            dx0, dy0 = sx - mx, sy - my
+            th = 0.5 * math.atan2(2.0 * float(dx0 @ dy0), float(dx0 @ dx0 - dy0 @ dy0))
+            ux, uy = math.cos(th), math.sin(th)
+            if (mx - ex) * ux + (my - ey) * uy < 0:
+                ux, uy = -ux, -uy
+            half = float(np.percentile(np.abs(dx0 * uy - dy0 * ux), 90)) + 1.0
+            perp = np.abs((x - mx) * uy - (y - my) * ux)
+            ahead = (x - ex) * ux + (y - ey) * uy >= 0.0
+            in_band[k] = ahead & (perp <= half)
+        single = in_band.sum(axis=0) == 1
+        owner = np.where(single, np.argmax(in_band, axis=0), geo_owner)
+        return [(rr[owner == k], cc[owner == k], contacts[k]) for k in range(k_n)]
 
     def _parts(
         self,
         rr: NDArray[np.intp],
         cc: NDArray[np.intp],
         luma: NDArray[np.uint8],
+        blue: NDArray[np.int16],
         entry: NDArray[np.float64] | None,
     ) -> NDArray[np.uint8]:
-        """Part label of each pixel: shaft (1), wrist (2), left (3) or right (4) gripper."""
+        """Part label of each pixel: shaft (1), wrist (2), left (3) or right (4) gripper.
+
+        ``luma`` is Y and ``blue`` is ``Cb - Cr`` of each pixel (8-bit YCrCb units).
+        """
         p = self.params
         x = cc + 0.5
         y = rr + 0.5
@@ -633,9 +691,17 @@ class ClassicalSegmenter:
         drk = np.bincount(bins, weights=dark.astype(np.float64), minlength=tot.size)
         with np.errstate(invalid="ignore", divide="ignore"):
             share = np.where(tot > 0, drk / np.maximum(tot, 1), 0.0)
-        shaft_bins = np.flatnonzero(share > p.dark_share)
+        # the shaft ends at the first run of metal_run_px slices (from the entry) that are
+        # not dark: later dark slices are shaded jaw tips or edges, not shaft
+        light = (share <= p.dark_share) & (tot > 0)
+        m = max(int(p.metal_run_px), 1)
+        if light.size >= m:
+            run = np.convolve(light.astype(np.int32), np.ones(m, np.int32), mode="valid") == m
+            starts = np.flatnonzero(run)
+        else:
+            starts = np.flatnonzero(light) if light.all() else np.zeros(0, np.intp)
         labels = np.ones(s.shape, np.uint8)
-        s_w = s0 - 1.0 if shaft_bins.size == 0 else s0 + float(shaft_bins.max()) + 1.0
+        s_w = s0 + float(starts[0]) if starts.size else float(s.max()) + 1.0
         metal = s >= s_w
         if metal.any():
             s1 = float(s.max())
@@ -645,8 +711,13 @@ class ClassicalSegmenter:
             labels[wrist] = 2
             if jaw.any():
                 mid = float(np.median(t[jaw]))
-                labels[jaw & (t < mid)] = 3
-                labels[jaw & (t >= mid)] = 4
+                one = jaw & (t < mid)
+                other = jaw & (t >= mid)
+                # the blue-anodised jaw is the tool's left one (docs/synthetic.md)
+                if one.any() and other.any() and blue[other].mean() > blue[one].mean():
+                    one, other = other, one
+                labels[one] = 3
+                labels[other] = 4
         return labels
 
 

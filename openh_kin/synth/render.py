@@ -4,7 +4,9 @@ The scene is a static textured tissue surface (seeded multi-octave value noise m
 per-leaf palette, with vessels and wet highlights) at a known depth, lit by a light whose gain
 and centre drift slowly, and two instruments. Each instrument is four parts, each a tapered
 cylinder between two 3-D points: shaft (RCM to wrist, flat ends), wrist (round at the shaft
-end, flat at the hinge) and the left and right jaws (flat at the base, round at the tip). A
+end, flat at the hinge) and the left and right jaws (flat at the base, round at the tip). The
+shaft is black, the wrist and right jaw bare metal, the left jaw blue-anodised (the cue that
+tells the mirror-symmetric jaws apart). A
 part covers the pixels within its projected radius ``max(fx r / z, min_half_width_px)`` of its
 projected axis segment; its depth there is the
 perspective-correct axis depth minus the cylinder's bulge. Parts are z-tested against the
@@ -74,7 +76,10 @@ class SceneStyle:
         vignette: Relative width of the light spot (larger is flatter).
         noise_sigma: Sensor noise standard deviation (0-255 units).
         shaft_rgb: Shaft colour.
-        metal_rgb: Wrist and jaw colour.
+        metal_rgb: Wrist and right-jaw colour.
+        left_jaw_rgb: Left-jaw colour: the synthetic instrument's left jaw (tool ``+x`` side)
+            is blue-anodised, an asymmetric cue that tells the jaws apart in the image (the
+            geometry of the two jaws is mirror-symmetric).
     """
 
     tissue_dark: RGB = (110.0, 30.0, 35.0)
@@ -91,6 +96,7 @@ class SceneStyle:
     noise_sigma: float = 2.0
     shaft_rgb: RGB = (38.0, 38.0, 42.0)
     metal_rgb: RGB = (175.0, 175.0, 182.0)
+    left_jaw_rgb: RGB = (135.0, 165.0, 220.0)
 
     def __post_init__(self) -> None:
         if self.pattern not in ("organic", "rings", "pad"):
@@ -193,6 +199,7 @@ class Renderer:
         tone = np.float32(rng.uniform(0.9, 1.1))
         self._shaft = np.asarray(st.shaft_rgb, dtype=np.float32) * tone * tint
         self._metal = np.asarray(st.metal_rgb, dtype=np.float32) * tone * tint
+        self._left_jaw = np.asarray(st.left_jaw_rgb, dtype=np.float32) * tone * tint
 
     # -- scene -------------------------------------------------------------------------------
     def _make_depth(self, rng: np.random.Generator) -> Any:
@@ -305,7 +312,7 @@ class Renderer:
                 (pose.jaw_bases_m[1], pose.jaw_tips_m[1], rj0, rj1, (False, True)),
             )
             for part, (a, b, ra, rb, caps) in enumerate(parts):
-                color = self._shaft if part == 0 else self._metal
+                color = (self._shaft, self._metal, self._left_jaw, self._metal)[part]
                 self._draw(fr, a, b, ra, rb, caps, part_label(arm, part), color)
         out = fr.rgb
         out *= self.illumination(t_s)[:, :, None]

@@ -194,3 +194,26 @@ def test_make_segmenter_errors() -> None:
         make_segmenter("masks")
     with pytest.raises(ArgumentError, match="needs weights"):
         make_segmenter("sam3")
+
+
+def test_classical_segmenter_names_the_blue_jaw_left(synth_root: Path) -> None:
+    """Jaw pixels the classical segmenter labels agree with the true left/right jaw."""
+    agree = total = 0
+    seg = ClassicalSegmenter()
+    with GroundTruth(synth_root / LEAF / "synth" / "ground_truth.h5") as gt:
+        labels = {ep: gt.labels(ep) for ep in gt.episode_indices}
+    for ep, lab in labels.items():
+        with LeafReader(synth_root / LEAF).open_video(ep) as video:
+            frames = list(video)
+        for f, lb in zip(frames, lab, strict=True):
+            for inst in seg.segment(f):
+                assert inst.parts is not None
+                for a in (0, 1):
+                    truth = lb.astype(np.int16) - 4 * a
+                    jaws = inst.mask & (truth >= 3) & (truth <= 4) & (inst.parts >= 3)
+                    if jaws.sum() < 20:
+                        continue
+                    agree += int((inst.parts[jaws] == truth[jaws]).sum())
+                    total += int(jaws.sum())
+    assert total > 500
+    assert agree / total > 0.7, agree / total  # mirror-symmetric guessing gives about 0.5

@@ -269,3 +269,17 @@ def test_thin_parts_are_drawn_at_low_resolution(res: tuple[int, int]) -> None:
     _, labels, _ = _renderer(cam).render([pose, None], 0.0)
     for part in range(4):
         assert (labels == part_label(0, part)).sum() >= 1
+
+
+def test_left_jaw_carries_the_blue_cue() -> None:
+    """The left jaw (tool +x) is blue-anodised; the right jaw and wrist are bare metal."""
+    cam = PinholeCamera.from_fov(320, 180, 60.0)
+    r = _renderer(cam)
+    pose = _pose(np.array([0.0, 0.0, 0.08]), np.array([0.09, -0.01, -0.03]), 0.9, roll=1.2)
+    rgb, labels, _ = r.render([pose, None], 0.0)
+    img = rgb.astype(np.float64)
+    blue = 0.5 * img[..., 2] - 0.5 * img[..., 0]  # Cb - Cr up to a scale, no luma term
+    left, right, wrist = (labels == part_label(0, p) for p in (2, 3, 1))
+    assert left.sum() > 30 and right.sum() > 30
+    assert np.median(blue[left]) > np.median(blue[right]) + 15.0
+    assert abs(np.median(blue[right]) - np.median(blue[wrist])) < 5.0
