@@ -10,8 +10,10 @@ Prints, on the same synthetic episodes and in the same process:
 - the classical segmenter alone (``ClassicalSegmenter.segment`` on decoded frames);
 - ``gt`` segmenter + gt depth reading from the sidecar (the HDF5 side of a gt run).
 
-Wall and CPU (process) seconds are both printed, since the machine may be shared; frames/s
-are computed from wall time. The cohort is generated into a temporary folder unless ``--root``
+Wall and CPU (process) seconds are both printed, and frames/s from each: on a shared machine
+the CPU-time figure is the load-independent one (the process is single-threaded; BLAS and
+OpenCV threads are not used by these stages). The load average is printed at the start and
+the end. The cohort is generated into a temporary folder unless ``--root``
 points at one (``--cohort`` names it).
 
 Usage: python tools/bench_landmarks.py [--episodes 6] [--root DIR --cohort main] [--repeat 3]
@@ -46,7 +48,8 @@ def timed(fn):  # type: ignore[no-untyped-def]
 
 def line(name: str, frames: int, wall: float, cpu: float) -> None:
     print(
-        f"{name:44s} {frames:7d} frames {wall:8.2f} s wall {cpu:8.2f} s cpu {frames / wall:9.1f} frames/s"
+        f"{name:44s} {frames:7d} frames {wall:8.2f} s wall {cpu:8.2f} s cpu "
+        f"{frames / wall:9.1f} frames/s wall {frames / max(cpu, 1e-9):9.1f} frames/s cpu"
     )
 
 
@@ -142,6 +145,7 @@ def main() -> None:
 
     n, wall, cpu = timed(classical)
     line("classical segmenter", n, wall, cpu)
+    print(f"load average {os.getloadavg()[0]:.2f}")
     if tmp is not None:
         tmp.cleanup()
 

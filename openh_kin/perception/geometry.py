@@ -201,14 +201,19 @@ def _runs(flags: NDArray[np.bool_]) -> list[tuple[int, int]]:
         return []
     if flags.all():
         return [(0, n)]
-    # rotate so that the array starts just after a False
+    # run starts and ends (circular), listed from the first False on as before
     first_false = int(np.argmin(flags))
-    rolled = np.roll(flags, -first_false)
-    padded = np.concatenate([[False], rolled, [False]])
-    d = np.diff(padded.astype(np.int8))
-    starts = np.flatnonzero(d == 1)
-    stops = np.flatnonzero(d == -1)
-    return [((int(s) + first_false) % n, int(e - s)) for s, e in zip(starts, stops, strict=False)]
+    starts = np.flatnonzero(flags[1:] & ~flags[:-1]) + 1
+    if flags[0] and not flags[-1]:
+        starts = np.concatenate([[0], starts])
+    ends = np.flatnonzero(flags[:-1] & ~flags[1:])
+    if flags[-1] and not flags[0]:
+        ends = np.concatenate([ends, [n - 1]])
+    if ends[0] < starts[0]:  # the first run wraps around the end
+        ends = np.roll(ends, -1)
+    lengths = (ends - starts) % n + 1
+    order = np.argsort((starts - first_false) % n, kind="stable")
+    return [(int(starts[i]), int(lengths[i])) for i in order]
 
 
 def instance_geometry(
@@ -236,19 +241,20 @@ def instance_geometry(
     if m.ndim != 2:
         raise ArgumentError(f"mask must be (H, W), got shape {m.shape}")
     h, w = m.shape
-    m8 = m.view(np.uint8) if m.dtype == np.bool_ else (m != 0).view(np.uint8)
-    bx, by, bw, bh = _bounding_rect(m8)
-    if bw == 0:
+    mb = m if m.dtype == np.bool_ else m != 0
+    flat = np.flatnonzero(mb)
+    if flat.size == 0:
         return None
-    rows, cols = np.nonzero(m8[by : by + bh, bx : bx + bw])
-    rows = rows + by
-    cols = cols + bx
+    rows, cols = np.divmod(flat, w)
     n = int(rows.size)
+    r_lo, r_hi = int(rows[0]), int(rows[-1])  # row-major order
+    c_lo, c_hi = int(cols.min()), int(cols.max())
+    bx, by, bw, bh = c_lo, r_lo, c_hi - c_lo + 1, r_hi - r_lo + 1
     x = cols.astype(np.float64) + 0.5
     y = rows.astype(np.float64) + 0.5
     cx, cy = float(x.mean()), float(y.mean())
     dx, dy = x - cx, y - cy
-    sxx, syy, sxy = float(dx @ dx) / n, float(dy @ dy) / n, float(dx @ dy) / n
+    sxx, syy, sxy = _dot(dx, dx) / n, _dot(dy, dy) / n, _dot(dx, dy) / n
     # closed-form eigen decomposition of [[sxx, sxy], [sxy, syy]]
     half_tr = 0.5 * (sxx + syy)
     disc = math.sqrt(max(0.25 * (sxx - syy) ** 2 + sxy * sxy, 0.0))
@@ -266,16 +272,18 @@ def instance_geometry(
         p = np.asarray(parts)
         if p.shape != m.shape:
             raise ArgumentError(f"parts has shape {p.shape}, mask {m.shape}; they must agree")
-        pv = np.clip(p[rows, cols].astype(np.intp), 0, 4)
+        pf = p.reshape(-1)[flat]
+        pv = np.minimum(pf, 4) if pf.dtype == np.uint8 else np.clip(pf.astype(np.intp), 0, 4)
 
     # -- entry: the longest border contact (most shaft pixels when parts are known)
     lrows, lcols, lpts = _loop(w, h)
-    on = m[lrows, lcols]
-    runs = _runs(on)
-    border_pixels = int(on.sum()) if runs else 0
+    touches = bx == 0 or by == 0 or bx + bw == w or by + bh == h
+    on = mb[lrows, lcols] if touches else None
+    runs = _runs(on) if on is not None else []
+    border_pixels = int(on.sum()) if on is not None and runs else 0
     entry_on_border = bool(runs)
     if runs:
-        nloop = on.size
+        nloop = lrows.size
         if parts is not None and len(runs) > 1:
             lp = np.asarray(parts)[lrows, lcols]
             shaft = lp == 1
@@ -387,7 +395,7 @@ def instance_geometry(
         distal=distal,
         entry_on_border=entry_on_border,
         entry_side=entry_side,
-        bbox=(int(cols.min()), int(rows.min()), int(cols.max()), int(rows.max())),
+        bbox=(c_lo, r_lo, c_hi, r_hi),
         border_pixels=border_pixels,
         part_pixels=counts,
         part_centroids=pc,
@@ -434,7 +442,7 @@ def _body_midpoint(
                 break
             slope, icpt = _line_fit(pos[keep], w[keep])
             resid = w - (icpt + slope * pos)
-            scale = float(np.median(np.abs(resid[keep]))) + 0.5
+            scale = _median(np.abs(resid[keep])) + 0.5
             keep = keep & (resid > -2.5 * scale)
         else:
             w0 = icpt
@@ -445,28 +453,39 @@ def _body_midpoint(
     return np.array([cx, cy]) + (s0 + sigma * (s1 - s0)) * bax
 
 
+def _dot(a: FloatArray, b: FloatArray) -> float:
+    """``a @ b`` of two pixel vectors without BLAS.
+
+    OpenBLAS runs ``ddot`` of long vectors (about 10,000 entries and more) on several threads,
+    which on a loaded machine is many times slower than numpy's own (pairwise) sum.
+    """
+    return float(np.multiply(a, b).sum())
+
+
+def _median(v: FloatArray) -> float:
+    """``np.median`` of a non-empty 1-D array with one partition (same value)."""
+    n = int(v.size)
+    k = n // 2
+    if n % 2:
+        return float(np.partition(v, k)[k])
+    q = np.partition(v, (k - 1, k))
+    return float((q[k - 1] + q[k]) / 2.0)
+
+
 def _line_fit(x: FloatArray, y: FloatArray) -> tuple[float, float]:
     """Least-squares ``(slope, intercept)`` of ``y ~ x`` (closed form)."""
     mx, my = float(x.mean()), float(y.mean())
     dx = x - mx
-    sxx = float(dx @ dx)
-    slope = float(dx @ (y - my)) / sxx if sxx > 0 else 0.0
+    sxx = _dot(dx, dx)
+    slope = _dot(dx, y - my) / sxx if sxx > 0 else 0.0
     return slope, my - slope * mx
-
-
-def _bounding_rect(mask_u8: NDArray[np.uint8]) -> tuple[int, int, int, int]:
-    """``(x, y, w, h)`` of the nonzero pixels (``w = 0`` when there are none)."""
-    import cv2
-
-    x, y, w, h = cv2.boundingRect(np.ascontiguousarray(mask_u8))
-    return int(x), int(y), int(w), int(h)
 
 
 def _pca_line(x: FloatArray, y: FloatArray, like: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Area centroid and unit principal axis of points, the axis signed like ``like``."""
     cx, cy = float(x.mean()), float(y.mean())
     dx, dy = x - cx, y - cy
-    bxx, byy, bxy = float(dx @ dx), float(dy @ dy), float(dx @ dy)
+    bxx, byy, bxy = _dot(dx, dx), _dot(dy, dy), _dot(dx, dy)
     if abs(bxx - byy) + abs(bxy) > 1e-12:
         th = 0.5 * math.atan2(2.0 * bxy, bxx - byy)
         ax = np.array([math.cos(th), math.sin(th)])

@@ -499,11 +499,11 @@ class ClassicalSegmenter:
        :meth:`_split`), so a far instrument keeps its part beyond a crossing.
     3. **Parts along the principal axis.** Slices across the axis (oriented from the entry)
        with more than ``dark_share`` dark pixels (luma <= ``dark_y_max``) are shaft up to the
-       first run of ``metal_run_px`` slices that are not; the metal beyond is wrist for the first ``hinge_frac`` of its length and
-       jaws after it, split in two by the jaws' median line across the axis. The half that is
-       bluer (larger mean ``Cb - Cr``) is the left gripper: the synthetic instrument's left jaw
-       is blue-anodised (``docs/synthetic.md``), the one cue that tells its mirror-symmetric
-       jaws apart in the image.
+       first run of ``metal_run_px`` slices that are not; the metal beyond is wrist for the
+       first ``hinge_frac`` of its length and jaws after it, split in two by the jaws' median
+       line across the axis. The half that is bluer (larger mean ``Cb - Cr``) is the left
+       gripper: the synthetic instrument's left jaw is blue-anodised (``docs/synthetic.md``),
+       the one cue that tells its mirror-symmetric jaws apart in the image.
 
     Score: the share of the instance's pixels whose chroma is well inside the threshold.
 
@@ -597,8 +597,9 @@ class ClassicalSegmenter:
 
         1. Geodesic distance (8-neighbour, inside the component) of every pixel to each
            contact; the pixels geodesically nearest a contact and within
-           ``max(seed_px, seed_widths * contact length)`` of it (along the mask) give its instrument's line: principal axis through their mean,
-           and a band half-width (90th percentile of their distances to the line, + 1 px).
+           ``max(seed_px, seed_widths * contact length)`` of it (along the mask) give its
+           instrument's line (principal axis through their mean) and a band half-width
+           (90th percentile of their distances to the line, + 1 px).
         2. A pixel inside exactly one band (ahead of that contact) goes to that instrument:
            this separates crossings, where the far instrument continues beyond the near one.
            Pixels in several bands (where instruments meet or run side by side) or in none
@@ -646,7 +647,7 @@ class ClassicalSegmenter:
             sx, sy = x[seed], y[seed]
             mx, my = float(sx.mean()), float(sy.mean())
             dx0, dy0 = sx - mx, sy - my
-            th = 0.5 * math.atan2(2.0 * float(dx0 @ dy0), float(dx0 @ dx0 - dy0 @ dy0))
+            th = 0.5 * math.atan2(2.0 * _dot(dx0, dy0), _dot(dx0, dx0) - _dot(dy0, dy0))
             ux, uy = math.cos(th), math.sin(th)
             if (mx - ex) * ux + (my - ey) * uy < 0:
                 ux, uy = -ux, -uy
@@ -675,7 +676,7 @@ class ClassicalSegmenter:
         y = rr + 0.5
         cx, cy = float(x.mean()), float(y.mean())
         dx, dy = x - cx, y - cy
-        th = 0.5 * math.atan2(2.0 * float(dx @ dy), float(dx @ dx - dy @ dy))
+        th = 0.5 * math.atan2(2.0 * _dot(dx, dy), _dot(dx, dx) - _dot(dy, dy))
         ax, ay = math.cos(th), math.sin(th)
         dark = luma <= p.dark_y_max
         s = dx * ax + dy * ay
@@ -719,6 +720,11 @@ class ClassicalSegmenter:
                 labels[one] = 3
                 labels[other] = 4
         return labels
+
+
+def _dot(a: NDArray[np.floating], b: NDArray[np.floating]) -> float:
+    """``a @ b`` without BLAS (see :func:`openh_kin.perception.geometry._dot`)."""
+    return float(np.multiply(a, b).sum())
 
 
 def _elongation(cols: NDArray[np.intp], rows: NDArray[np.intp]) -> float:
