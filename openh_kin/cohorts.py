@@ -55,6 +55,8 @@ __all__ = [
     "BALANCES",
     "COHORTS",
     "COHORTS_SCHEMA",
+    "DEFAULT_ENTRY_SIDES",
+    "ENTRY_SIDES",
     "PAIRINGS",
     "POLICIES",
     "SPLIT_NAMES",
@@ -83,6 +85,14 @@ POLICIES: tuple[str, ...] = ("kfold", "evaluate_only", "fixed")
 """``kfold``: grouped K-fold CV; ``evaluate_only``: every episode is test data for networks
 fitted on another cohort's split (``fit_on``); ``fixed``: one fixed train/val/test partition
 of groups with given counts."""
+
+ENTRY_SIDES: tuple[str, ...] = ("left", "right", "top", "bottom")
+"""Image sides an instrument can enter from (``entry_sides``)."""
+
+DEFAULT_ENTRY_SIDES: dict[str, str] = {"psm1": "right", "psm2": "left"}
+"""Side convention of a cohort without ``entry_sides``: PSM1 from the right, PSM2 the left."""
+
+_OPPOSITE_SIDE = {"left": "right", "right": "left", "top": "bottom", "bottom": "top"}
 
 PAIRINGS: tuple[str, ...] = ("estimate", "released")
 """How a cohort pairs video frames with states: offsets estimated by ``openh-sync estimate``,
@@ -187,6 +197,10 @@ class Cohort:
         source: Where the definition came from (``"builtin"`` or a file path).
         pairing: ``"estimate"``: video-to-state offsets are estimated (``openh-sync``);
             ``"released"``: the released pairing is kept (the paper's CAO and Hamlyn).
+        entry_sides: Image side each arm's instrument enters from, ``{"psm1": side,
+            "psm2": side}`` with opposite sides among ``left``/``right``/``top``/``bottom``,
+            for instrument perception's arm assignment; ``None``: PSM1 from the right, PSM2
+            from the left (:data:`DEFAULT_ENTRY_SIDES`).
     """
 
     name: str
@@ -205,6 +219,11 @@ class Cohort:
     paper: Mapping[str, Any] = field(default_factory=dict)
     source: str = "builtin"
     pairing: str = "estimate"
+    entry_sides: Mapping[str, str] | None = None
+
+    def sides(self) -> dict[str, str]:
+        """:attr:`entry_sides`, or :data:`DEFAULT_ENTRY_SIDES` when the cohort sets none."""
+        return dict(self.entry_sides if self.entry_sides is not None else DEFAULT_ENTRY_SIDES)
 
     @property
     def block_size(self) -> int | None:
@@ -285,6 +304,8 @@ class Cohort:
             out["default_stratum"] = self.default_stratum
         if self.pairing != "estimate":
             out["pairing"] = self.pairing
+        if self.entry_sides is not None:
+            out["entry_sides"] = dict(self.entry_sides)
         return out
 
     def definition_hash(self) -> str:
@@ -292,6 +313,7 @@ class Cohort:
         d = self.to_dict()
         d.pop("episode_manifest")
         d.pop("pairing", None)  # how videos are paired does not change which episodes split how
+        d.pop("entry_sides", None)  # nor does the perception side convention
         return hash_bytes(dumps_json(d).encode("utf-8"))
 
     @classmethod
@@ -344,6 +366,7 @@ class Cohort:
             paper=dict(m.paper),
             source=source,
             pairing=m.pairing,
+            entry_sides=dict(m.entry_sides) if m.entry_sides is not None else None,
         )
 
 
@@ -474,6 +497,34 @@ class CohortModel(BaseModel):
     default_stratum: str | None = None
     paper: dict[str, Any] = Field(default_factory=dict)
     pairing: Annotated[str, _choice("pairing", PAIRINGS)] = "estimate"
+    entry_sides: dict[str, str] | None = None
+
+    @field_validator("entry_sides")
+    @classmethod
+    def _entry_sides(cls, value: dict[str, str] | None) -> dict[str, str] | None:
+        if value is None:
+            return None
+        if set(value) != {"psm1", "psm2"}:
+            raise _custom(
+                "entry_sides",
+                "entry_sides {value} must name exactly psm1 and psm2",
+                value=sorted(value),
+            )
+        bad = sorted(v for v in value.values() if v not in ENTRY_SIDES)
+        if bad:
+            raise _custom(
+                "entry_sides",
+                "entry_sides {value}: sides must be among " + str(list(ENTRY_SIDES)),
+                value=bad,
+            )
+        if _OPPOSITE_SIDE[value["psm1"]] != value["psm2"]:
+            raise _custom(
+                "entry_sides",
+                "entry_sides {value}: psm1 and psm2 must enter from opposite sides "
+                "(left/right or top/bottom)",
+                value=dict(value),
+            )
+        return value
 
     @field_validator("name")
     @classmethod

@@ -10,7 +10,7 @@ two instruments' *entry points* along the image's x axis (``left``/``right``) or
 (``top``/``bottom``): the arm whose side is ``right`` is the one whose entry lies further right.
 Entry points stay on their arm's side when the instruments cross in the image (their remote
 centres of motion do not move), which is why assignment uses them rather than centroids.
-:func:`entry_side` gives the per-cohort default; it belongs in the cohort registry.
+:func:`entry_side` reads the cohort registry's ``entry_sides`` field (``openh_kin.cohorts``).
 
 **Per frame** (:meth:`ArmTracker.update`):
 
@@ -32,18 +32,19 @@ centres of motion do not move), which is why assignment uses them rather than ce
 
 from __future__ import annotations
 
+import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from openh_kin.cohorts import DEFAULT_ENTRY_SIDES, Cohort
 from openh_kin.errors import ArgumentError
 from openh_kin.io.landmark_layout import ARMS
 from openh_kin.perception.geometry import InstanceGeometry
 
 __all__ = [
-    "COHORT_SIDES",
     "DEFAULT_SIDES",
     "ArmTracker",
     "TrackerConfig",
@@ -51,23 +52,27 @@ __all__ = [
     "side_check",
 ]
 
-DEFAULT_SIDES: dict[str, str] = {"psm1": "right", "psm2": "left"}
-"""PSM1 enters from the image right, PSM2 from the left."""
-
-COHORT_SIDES: dict[str, dict[str, str]] = {
-    "main": {"psm1": "right", "psm2": "left"},
-    "cao": {"psm1": "right", "psm2": "left"},
-    "hamlyn": {"psm1": "right", "psm2": "left"},
-    "jhu_extra": {"psm1": "right", "psm2": "left"},
-}
-"""Per-cohort side conventions (to move into the cohort registry as a field)."""
+DEFAULT_SIDES: dict[str, str] = dict(DEFAULT_ENTRY_SIDES)
+"""PSM1 enters from the image right, PSM2 from the left (a cohort without ``entry_sides``)."""
 
 _OPPOSITE = {"left": "right", "right": "left", "top": "bottom", "bottom": "top"}
 
 
-def entry_side(cohort_name: str) -> dict[str, str]:
-    """The side each arm enters the image from in ``cohort_name`` (default: PSM1 right)."""
-    return dict(COHORT_SIDES.get(cohort_name, DEFAULT_SIDES))
+def entry_side(cohort: str | os.PathLike[str] | Cohort) -> dict[str, str]:
+    """The side each arm enters the image from in ``cohort``.
+
+    The cohort registry's field ``entry_sides`` (``openh_kin.cohorts``; ``cohort`` is a name,
+    a cohort JSON file or a :class:`Cohort`), or PSM1 from the right and PSM2 from the left
+    when the cohort sets none or the name is not registered.
+    """
+    from openh_kin.cohorts import resolve_cohort
+    from openh_kin.errors import SplitError
+
+    try:
+        c = resolve_cohort(cohort)
+    except SplitError:  # an unknown name: the default convention
+        return dict(DEFAULT_SIDES)
+    return c.sides()
 
 
 def _check_sides(sides: Mapping[str, str]) -> tuple[int, int]:

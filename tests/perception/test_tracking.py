@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
 
-from openh_kin.errors import ArgumentError
+from openh_kin.cohorts import Cohort
+from openh_kin.errors import ArgumentError, FormatError
 from openh_kin.perception.geometry import instance_geometry
 from openh_kin.perception.tracking import ArmTracker, TrackerConfig, entry_side
 
@@ -33,12 +37,45 @@ def left_tool(tip_x: float, tip_y: float = 100.0):  # type: ignore[no-untyped-de
     return inst((-30, 110), (tip_x, tip_y))
 
 
-def test_entry_side_table() -> None:
-    assert entry_side("main") == {"psm1": "right", "psm2": "left"}
-    assert entry_side("hamlyn") == {"psm1": "right", "psm2": "left"}
+def test_entry_side_comes_from_the_cohort_registry(tmp_path: Path) -> None:
+    from openh_kin.cohorts import get_cohort
+
+    for name in ("main", "cao", "hamlyn", "jhu_extra"):
+        assert get_cohort(name).entry_sides == {"psm1": "right", "psm2": "left"}
+        assert entry_side(name) == {"psm1": "right", "psm2": "left"}
     assert entry_side("some-new-cohort") == {"psm1": "right", "psm2": "left"}
     with pytest.raises(ArgumentError, match="opposite sides"):
         ArmTracker(TrackerConfig(sides={"psm1": "right", "psm2": "top"}))
+    # a cohort file with its own convention, and one without the field
+    obj = {
+        "name": "from_above",
+        "leaves": ["Surgical/x/y"],
+        "entry_sides": {"psm1": "top", "psm2": "bottom"},
+    }
+    path = tmp_path / "from_above.json"
+    path.write_text(json.dumps(obj))
+    assert entry_side(str(path)) == {"psm1": "top", "psm2": "bottom"}
+    c = Cohort.from_dict({"name": "plain", "leaves": ["Surgical/x/y"]})
+    assert c.entry_sides is None and entry_side(c) == {"psm1": "right", "psm2": "left"}
+    # the field stays out of the definition hash (splits files keep matching)
+    with_sides = Cohort.from_dict({**obj, "name": "plain"})
+    assert with_sides.definition_hash() == c.definition_hash()
+    assert Cohort.from_dict(with_sides.to_dict()).entry_sides == obj["entry_sides"]
+
+
+@pytest.mark.parametrize(
+    ("sides", "message"),
+    [
+        ({"psm1": "right"}, "must name exactly psm1 and psm2"),
+        ({"psm1": "right", "psm2": "up"}, "sides must be among"),
+        ({"psm1": "right", "psm2": "top"}, "opposite sides"),
+        ({"psm1": "left", "psm2": "left"}, "opposite sides"),
+    ],
+)
+def test_registry_entry_sides_are_validated(sides: dict[str, str], message: str) -> None:
+    obj = {"name": "bad", "leaves": ["Surgical/x/y"], "entry_sides": sides}
+    with pytest.raises(FormatError, match=f"cohort 'bad'.*entry_sides.*{message}"):
+        Cohort.from_dict(obj, source="bad.json")
 
 
 @pytest.mark.parametrize("order", [(0, 1), (1, 0)])
