@@ -29,6 +29,8 @@ examples:
       --cohort main --out landmarks/main.h5
 
 A run is resumable: episodes already complete in the store are skipped (--force starts over).
+With --keep-going an episode whose video or mask file is unreadable is skipped (one line each;
+the exit status is then 1) and a later run retries it.
 With --shard i/n (or under torchrun, one shard per rank) each shard writes
 <out stem>.shard-III-of-NNN.h5; `landmarks merge` joins them after checking that they cover
 the cohort exactly once. See docs/perception.md.
@@ -81,6 +83,13 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
         action="store_true",
         help="check each episode's assignment against its recorded kinematics",
     )
+    p.add_argument(
+        "--keep-going",
+        action="store_true",
+        help="skip an episode whose video or mask file is unreadable (one line each, listed "
+        "in the store's 'failures' attribute) and go on; without it the first such error "
+        "stops the run",
+    )
     add_shard(p)
     p.set_defaults(func=run)
     m = add_merge(p, run_merge)
@@ -114,12 +123,20 @@ def run(args: argparse.Namespace) -> int:
         device=args.device,
         segmenter_options=options,
         check_sides=args.check_sides,
+        keep_going=args.keep_going,
     )
-    if not args.quiet:
-        from openh_kin.io.stores import LandmarkStore
+    from openh_kin.io.stores import LandmarkStore
 
-        with LandmarkStore(path) as st:
+    with LandmarkStore(path) as st:
+        failures = st.failures
+        if not args.quiet:
             print(f"{path}: {len(st)} episodes ({st.segmenter})", file=sys.stderr)
+            if failures:
+                print(
+                    f"{len(failures)} episodes skipped (unreadable inputs; see the lines above "
+                    "or the store's 'failures' attribute)",
+                    file=sys.stderr,
+                )
             if args.check_sides:
                 verdicts = [st.episode_attrs(k).get("side_check") for k in st]
                 bad = [k for k, v in zip(st.keys(), verdicts, strict=True) if _disagrees(v)]
@@ -128,7 +145,7 @@ def run(args: argparse.Namespace) -> int:
                     + (f" (first: {bad[0]})" if bad else ""),
                     file=sys.stderr,
                 )
-    return 0
+    return 1 if failures else 0
 
 
 def _disagrees(verdict: Any) -> bool:

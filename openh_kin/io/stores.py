@@ -3,8 +3,10 @@
 Format ``openh_kin.stores.landmarks`` version 1 (:data:`LANDMARKS_SCHEMA`), documented in
 ``docs/perception.md``. Root attributes are the library's provenance header
 (:meth:`openh_kin.files.Schema.h5_attrs`: ``schema``, ``schema_version``, ``openh_kin_version``,
-``parameters`` and ``inputs`` as JSON text) plus ``segmenter``. One group per episode key
-(``<leaf>/episode_NNNNNN``, nested groups as h5py makes them from the slash path) holds, for
+``parameters`` and ``inputs`` as JSON text) plus ``segmenter`` and, after a run, ``failures``
+(JSON text: the episodes it skipped with ``keep_going``, :attr:`LandmarkStore.failures`).
+One group per episode key (``<leaf>/episode_NNNNNN``, nested groups as h5py makes them from
+the slash path) holds, for
 ``T`` video frames and arms ``("psm1", "psm2")``:
 
 ============== ================= =====================================================
@@ -38,7 +40,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any, ClassVar
 
 import numpy as np
@@ -135,6 +137,26 @@ class LandmarkStore(ArrayStore):
     def trailing_shapes(self) -> dict[str, tuple[int, ...]]:  # noqa: D102
         return _trailing_shapes()
 
+    @property
+    def failures(self) -> list[dict[str, Any]]:
+        """Episodes the last run skipped (``keep_going``): ``[{"key", "error", "kind"}]``.
+
+        Root attribute ``failures`` (JSON text); empty when the run skipped none or the
+        attribute is absent (stores of runs without ``keep_going``).
+        """
+        raw = self._attrs.get("failures")
+        if raw is None:
+            return []
+        try:
+            out = json.loads(raw) if isinstance(raw, str) else raw
+        except json.JSONDecodeError as exc:
+            from openh_kin.errors import FormatError
+
+            raise FormatError(
+                f"{self.path}: root attribute 'failures' is not JSON ({exc})"
+            ) from None
+        return list(out)
+
     def episode_attrs(self, key: str) -> dict[str, Any]:
         """An episode group's attributes (``tracking_events`` decoded from JSON)."""
         out = super().episode_attrs(key)
@@ -192,6 +214,16 @@ class LandmarkStoreWriter(ArrayStoreWriter):
 
     def _root_attrs(self) -> dict[str, Any]:
         return {"segmenter": self.segmenter}
+
+    def set_failures(self, failures: Sequence[Mapping[str, Any]]) -> None:
+        """Record the episodes this run skipped as the root attribute ``failures``.
+
+        Stored as JSON text and flushed; a later run replaces the list (episodes it finishes
+        drop out of it).
+        """
+        f = self._file
+        f.attrs["failures"] = dumps_json([dict(x) for x in failures]).strip()
+        f.flush()
 
     def _check_settings(self, f: Any) -> None:
         found_seg = str(decode_attr(f.attrs.get("segmenter", "")))

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import sys
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,7 +23,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from openh_kin.errors import ArgumentError, FormatError, OutputExistsError
+from openh_kin.errors import (
+    ArgumentError,
+    DatasetNotFoundError,
+    FormatError,
+    OutputExistsError,
+    VideoError,
+)
 from openh_kin.files import hash_files
 from openh_kin.io.stores import LandmarkStore, LandmarkStoreWriter, episode_array_shapes
 from openh_kin.perception.depth import DepthSource, make_depth_source
@@ -49,6 +56,9 @@ __all__ = [
 
 BATCH_FRAMES = 16
 """Frames segmented per call of ``segment_batch``."""
+
+_INPUT_ERRORS = (FormatError, DatasetNotFoundError, VideoError)
+"""Errors of an episode's input files, which ``keep_going`` skips (bad arguments still stop)."""
 
 
 class EpisodeAccumulator:
@@ -291,6 +301,7 @@ def run_landmarks(
     segmenter_options: Mapping[str, Any] | None = None,
     depth_options: Mapping[str, Any] | None = None,
     check_sides: bool = False,
+    keep_going: bool = False,
 ) -> Path:
     """Write the landmark store of one cohort (or one shard of it).
 
@@ -317,6 +328,13 @@ def run_landmarks(
         check_sides: Also check each episode's assignment against its recorded kinematics
             (:func:`~openh_kin.perception.tracking.side_check`); the verdict goes to the
             episode attribute ``side_check`` and disagreements to ``tracking_events``.
+        keep_going: Skip an episode whose inputs cannot be read (a corrupt or missing video
+            or mask file: ``FormatError``, ``DatasetNotFoundError``, ``VideoError``; bad
+            arguments still stop the run) and go on with the next;
+            each skipped episode is written to stderr as one line and recorded in the store's
+            root attribute ``failures`` (``LandmarkStore.failures``: ``[{"key", "error",
+            "kind"}]``), which a later run replaces. Without it the first such error stops
+            the run (the episodes finished before stay in the store).
 
     Returns:
         The path written.
@@ -378,6 +396,7 @@ def run_landmarks(
         force=force,
         resume=resume and not force,
     )
+    failures: list[dict[str, str]] = []
     try:
         todo = [e for e in episodes if e.key not in writer.done]
         bar = tqdm(
@@ -394,12 +413,21 @@ def run_landmarks(
 
                 readers.clear()  # leaves come in key order: one reader open at a time
                 readers[ep.leaf_dir] = LeafReader(ep.leaf_dir)
-            arrays, attrs = process_episode(ep, seg, dep, cfg, reader=readers[ep.leaf_dir])
-            if check_sides:
-                attrs["side_check"] = _side_check(readers[ep.leaf_dir], ep, arrays)
-                if attrs["side_check"]["agree"] is False:
-                    attrs["tracking_events"].append({"frame": -1, "event": "side_disagreement"})
+            try:
+                arrays, attrs = process_episode(ep, seg, dep, cfg, reader=readers[ep.leaf_dir])
+                if check_sides:
+                    attrs["side_check"] = _side_check(readers[ep.leaf_dir], ep, arrays)
+            except _INPUT_ERRORS as exc:
+                if not keep_going:
+                    raise
+                failures.append({"key": ep.key, "error": str(exc), "kind": type(exc).__name__})
+                writer.set_failures(failures)
+                tqdm.write(f"skipped {ep.key}: {exc}", file=sys.stderr)
+                continue
+            if check_sides and attrs["side_check"]["agree"] is False:
+                attrs["tracking_events"].append({"frame": -1, "event": "side_disagreement"})
             writer.add_episode(ep.key, arrays, attrs)
+        writer.set_failures(failures)
     finally:
         writer.close()
         for src in (seg, dep):

@@ -69,3 +69,40 @@ def test_bad_arguments(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> No
     with pytest.raises(SystemExit):
         main(["landmarks", "--help"])
     assert "landmarks merge" in capsys.readouterr().out
+
+
+def test_keep_going_flag(root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import shutil
+
+    import cv2
+
+    from openh_kin.perception.pipeline import cohort_episodes
+    from openh_kin.synth import GroundTruth
+
+    eps, _ = cohort_episodes(root, "main")
+    masks = tmp_path / "masks"
+    for e in eps:
+        (masks / e.key).mkdir(parents=True)
+        with GroundTruth(e.leaf_dir / "synth" / "ground_truth.h5") as gt:
+            lab = gt.labels(e.episode_index)
+        for t in range(lab.shape[0]):
+            cv2.imwrite(str(masks / e.key / f"{t:06d}.png"), lab[t])
+    bad = masks / eps[0].key / "000003.png"
+    bad.write_bytes(bad.read_bytes()[:25])
+    out = tmp_path / "lm.h5"
+    args = ["landmarks", "--root", str(root), "--cohort", "main", "--segmenter", "masks"]
+    args += ["--masks", str(masks), "--depth", "none", "--out", str(out), "--quiet"]
+    # without --keep-going: one line naming the file and the episode, exit 1
+    assert main(args) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and str(bad) in err and eps[0].key in err
+    # with it: the bad episode is skipped (one line), the others are written, exit 1
+    assert main([*args, "--keep-going"]) == 1
+    err = capsys.readouterr().err
+    assert err.count(f"skipped {eps[0].key}: ") == 1 and err.count("\n") == 1
+    with LandmarkStore(out) as st:
+        assert st.keys() == [e.key for e in eps[1:]]
+        assert [f["key"] for f in st.failures] == [eps[0].key]
+    shutil.rmtree(masks / eps[0].key)  # a missing mask folder is skipped the same way
+    assert main([*args, "--keep-going", "--force"]) == 1
+    assert f"skipped {eps[0].key}: " in capsys.readouterr().err

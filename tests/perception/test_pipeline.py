@@ -5,12 +5,13 @@ from __future__ import annotations
 import json
 import shutil
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 import pytest
 
-from openh_kin.errors import ArgumentError, FormatError, OutputExistsError
+from openh_kin.errors import ArgumentError, FormatError, OutputExistsError, VideoError
 from openh_kin.io.stores import EPISODE_ARRAYS, LandmarkStore
 from openh_kin.perception import DEPTH_DESC_NAMES, run_landmarks
 from openh_kin.perception import pipeline as pl
@@ -183,3 +184,66 @@ def test_side_check_needs_enough_frames() -> None:
     v = side_check(lm, np.ones((80, 2, 6), bool), pos)
     assert v["agree"] is True and v["r2_assigned"] == pytest.approx(1.0)
     assert side_check(lm[:, ::-1], np.ones((80, 2, 6), bool), pos)["agree"] is False
+
+
+def _mask_folder(root: Path, tmp_path: Path) -> tuple[list[Any], Path]:
+    eps, _ = cohort_episodes(root, "main")
+    masks = tmp_path / "masks"
+    for e in eps:
+        folder = masks / e.key
+        folder.mkdir(parents=True)
+        with GroundTruth(e.leaf_dir / "synth" / "ground_truth.h5") as gt:
+            lab = gt.labels(e.episode_index)
+        for t in range(lab.shape[0]):
+            cv2.imwrite(str(folder / f"{t:06d}.png"), lab[t])
+    return eps, masks
+
+
+def test_keep_going_skips_a_corrupt_mask_file(
+    synth_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    eps, masks = _mask_folder(synth_root, tmp_path)
+    bad = masks / eps[1].key / "000005.png"
+    good = bad.read_bytes()
+    bad.write_bytes(good[:30])
+    out = tmp_path / "lm.h5"
+    kw: dict[str, Any] = {"segmenter": "masks", "masks": masks, "progress": False}
+    run_landmarks(synth_root, "main", out, keep_going=True, **kw)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"skipped {eps[1].key}: ") and str(bad) in err[0]
+    with LandmarkStore(out) as st:
+        assert st.keys() == [eps[0].key, eps[2].key]  # the run went on after the bad episode
+        (f,) = st.failures
+        assert f["key"] == eps[1].key and f["kind"] == "FormatError" and str(bad) in f["error"]
+    # without keep_going the same store stops at the bad episode, one line naming it
+    with pytest.raises(FormatError) as info:
+        run_landmarks(synth_root, "main", out, **kw)
+    assert str(bad) in str(info.value) and eps[1].key in str(info.value)
+    bad.write_bytes(good)  # repaired: a resumed run finishes it and clears the failures
+    run_landmarks(synth_root, "main", out, keep_going=True, **kw)
+    with LandmarkStore(out) as st:
+        assert st.keys() == [e.key for e in eps] and st.failures == []
+
+
+def test_keep_going_skips_a_corrupt_video(
+    synth_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    root = tmp_path / "root"
+    shutil.copytree(synth_root, root)
+    eps, _ = cohort_episodes(root, "main")
+    victim = eps[0]
+    (video,) = (victim.leaf_dir / "videos").rglob(f"episode_{victim.episode_index:06d}.mp4")
+    video.write_bytes(video.read_bytes()[:400])  # truncated
+    out = tmp_path / "lm.h5"
+    kw: dict[str, Any] = {"segmenter": "classical", "depth": "none", "progress": False}
+    with pytest.raises((VideoError, FormatError)) as info:
+        run_landmarks(root, "main", out, **kw)
+    msg = str(info.value)
+    assert "\n" not in msg and (str(video) in msg or victim.key in msg), msg
+    with LandmarkStore(out) as st:
+        assert st.keys() == [] and st.failures == []
+    run_landmarks(root, "main", out, keep_going=True, **kw)
+    assert capsys.readouterr().err.count(f"skipped {victim.key}: ") == 1
+    with LandmarkStore(out) as st:
+        assert st.keys() == [e.key for e in eps[1:]]
+        assert [f["key"] for f in st.failures] == [victim.key]
