@@ -268,6 +268,8 @@ def instance_geometry(
     centroid = np.array([cx, cy])
 
     pv: NDArray[np.intp] | None = None
+    body_xy: tuple[FloatArray, FloatArray, NDArray[np.bool_]] | None = None
+    body_line: tuple[FloatArray, FloatArray] | None = None  # PCA of the body, when computed
     if parts is not None:
         p = np.asarray(parts)
         if p.shape != m.shape:
@@ -311,8 +313,9 @@ def instance_geometry(
         on_y_edge = bool((run_pts[:, 1] == 0.0).any() or (run_pts[:, 1] == float(h)).any())
         corner = on_x_edge and on_y_edge
         if corner and pv is not None and bool(((pv == 1) | (pv == 2)).any()):
-            bsel = (pv == 1) | (pv == 2)
-            lc, la = _pca_line(x[bsel], y[bsel], ax_v)
+            body_xy = _body_pixels(x, y, pv)
+            body_line = _pca_line(body_xy[0], body_xy[1], ax_v)
+            lc, la = body_line
         else:
             lc, la = centroid, ax_v
         cross = _exit_point(lc, -la, w, h) if corner else None
@@ -374,9 +377,10 @@ def instance_geometry(
     if bx == 0 or by == 0 or bx + bw == w or by + bh == h:
         edge = (rows == 0) | (rows == h - 1) | (cols == 0) | (cols == w - 1)
     if pv is not None and (counts[0] + counts[1]) > 0:
-        body_sel = (pv == 1) | (pv == 2)
-        bedge = None if edge is None else edge[body_sel]
-        axis_centroid = _body_midpoint(x[body_sel], y[body_sel], ax_v, bedge)
+        if body_xy is None:
+            body_xy = _body_pixels(x, y, pv)
+        bedge = None if edge is None else edge[body_xy[2]]
+        axis_centroid = _body_midpoint(body_xy[0], body_xy[1], ax_v, bedge, line=body_line)
     else:
         axis_centroid = _body_midpoint(x, y, ax_v, edge)
 
@@ -408,8 +412,21 @@ SIGMA_RANGE = (0.15, 0.85)
 """Clamp of the perspective fraction along the body axis (guards a poor width fit)."""
 
 
+def _body_pixels(
+    x: FloatArray, y: FloatArray, pv: NDArray[np.integer]
+) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
+    """Positions of the shaft and wrist pixels (part labels 1, 2) and their selection."""
+    sel = (pv == 1) | (pv == 2)
+    return x[sel], y[sel], sel
+
+
 def _body_midpoint(
-    x: FloatArray, y: FloatArray, axis: FloatArray, edge: NDArray[np.bool_] | None = None
+    x: FloatArray,
+    y: FloatArray,
+    axis: FloatArray,
+    edge: NDArray[np.bool_] | None = None,
+    *,
+    line: tuple[FloatArray, FloatArray] | None = None,
 ) -> FloatArray:
     """Image point of the 3-D midpoint of a cylinder's visible axis, from its mask pixels.
 
@@ -420,10 +437,10 @@ def _body_midpoint(
     across the oriented ``axis``, fitted by a line; slices holding a pixel of the image's
     outermost rows or columns (``edge``) are cut by the border and left out, and slices
     narrowed by occlusion are dropped as low outliers and the line refitted; ``sigma`` is
-    clamped to :data:`SIGMA_RANGE`. The point lies on the body's own principal axis line through its
-    area centroid.
+    clamped to :data:`SIGMA_RANGE`. The point lies on the body's own principal axis line
+    through its area centroid (``line``: that line from :func:`_pca_line` when already known).
     """
-    c, bax = _pca_line(x, y, axis)
+    c, bax = line if line is not None else _pca_line(x, y, axis)
     cx, cy = float(c[0]), float(c[1])
     s = (x - cx) * bax[0] + (y - cy) * bax[1]
     s0, s1 = float(s.min()), float(s.max())
