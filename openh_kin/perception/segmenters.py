@@ -454,7 +454,6 @@ class ClassicalParams:
         chroma_max: Largest ``(Cr - 128) - (Cb - 128)`` of an instrument pixel: instruments are
             grey to bluish, tissue and the training pad are red to yellow.
         dark_y_max: Luma at or below which an instrument pixel is dark (shaft).
-        dark_share: Share of dark pixels above which an axis slice belongs to the shaft.
         min_area_frac: Smallest component kept, fraction of the image.
         min_elongation: Components touching no border must be at least this elongated
             (``1 - minor / major`` standard deviation); rounder ones are tissue spots.
@@ -464,21 +463,17 @@ class ClassicalParams:
             within which pixels fit its instrument's line.
         seed_widths: That distance in lengths of the contact (so the fitted piece of shaft is
             elongated whatever its width).
-        metal_run_px: The shaft ends at the first run of this many axis slices (1 px each,
-            from the entry) that are not dark.
         hinge_frac: Share of the metal region's length along the axis taken by the wrist (the
             synthetic wrist link is 9.1 mm of 19.3 mm of metal).
     """
 
     chroma_max: float = 12.0
     dark_y_max: float = 95.0
-    dark_share: float = 0.4
     min_area_frac: float = 2e-4
     min_elongation: float = 0.6
     split_gap_px: int = 12
     seed_px: float = 30.0
     seed_widths: float = 2.5
-    metal_run_px: int = 3
     hinge_frac: float = 0.47
 
 
@@ -498,8 +493,9 @@ class ClassicalSegmenter:
        between the contacts by geodesic distance and by each contact's shaft band (see
        :meth:`_split`), so a far instrument keeps its part beyond a crossing.
     3. **Parts along the principal axis.** Slices across the axis (oriented from the entry)
-       with more than ``dark_share`` dark pixels (luma <= ``dark_y_max``) are shaft up to the
-       first run of ``metal_run_px`` slices that are not; the metal beyond is wrist for the
+       (1 px) are split once into shaft then metal, where the step fits best (fewest light
+       pixels before the cut plus dark pixels, luma <= ``dark_y_max``, after it: a lit shaft
+       highlight or a shaded metal edge does not move it); the metal beyond is wrist for the
        first ``hinge_frac`` of its length and jaws after it, split in two by the jaws' median
        line across the axis. The half that is bluer (larger mean ``Cb - Cr``) is the left
        gripper: the synthetic instrument's left jaw is blue-anodised (``docs/synthetic.md``),
@@ -690,19 +686,15 @@ class ClassicalSegmenter:
         bins = np.floor(s - s0).astype(np.intp)
         tot = np.bincount(bins)
         drk = np.bincount(bins, weights=dark.astype(np.float64), minlength=tot.size)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            share = np.where(tot > 0, drk / np.maximum(tot, 1), 0.0)
-        # the shaft ends at the first run of metal_run_px slices (from the entry) that are
-        # not dark: later dark slices are shaded jaw tips or edges, not shaft
-        light = (share <= p.dark_share) & (tot > 0)
-        m = max(int(p.metal_run_px), 1)
-        if light.size >= m:
-            run = np.convolve(light.astype(np.int32), np.ones(m, np.int32), mode="valid") == m
-            starts = np.flatnonzero(run)
-        else:
-            starts = np.flatnonzero(light) if light.all() else np.zeros(0, np.intp)
+        # the shaft ends where a dark-then-light step fits the slices best: the cut k (in
+        # slices from the entry) minimising light pixels before it plus dark pixels after it
+        light = tot - drk
+        cost = np.concatenate([[0.0], np.cumsum(light)]) + (
+            float(drk.sum()) - np.concatenate([[0.0], np.cumsum(drk)])
+        )
+        k_cut = int(np.argmin(cost))
         labels = np.ones(s.shape, np.uint8)
-        s_w = s0 + float(starts[0]) if starts.size else float(s.max()) + 1.0
+        s_w = s0 + float(k_cut) if k_cut < tot.size else float(s.max()) + 1.0
         metal = s >= s_w
         if metal.any():
             s1 = float(s.max())
