@@ -3,11 +3,16 @@
 :func:`evaluate_store` compares every episode of a store written for synthetic leaves with the
 leaves' sidecars (``GroundTruth``):
 
-* **Arm assignment.** A ``(frame, arm)`` pair counts when the ground truth labels at least one
-  pixel of that arm's instrument in the frame. It is *right* when the store has an instrument
-  for that arm and the store's landmarks lie closer to that arm's ground-truth landmarks than
-  to the other arm's (mean distance over the landmarks available in the store and in view in
-  the ground truth); with the other arm out of view, closer than ``max_error`` of the diagonal.
+* **Arm assignment.** A ``(frame, arm)`` pair counts when the ground truth labels at least
+  ``min_pixels_frac`` of the image (default 1e-4, the tracker's smallest instance: 6 pixels at
+  320x180) as that arm's instrument in the frame; smaller slivers are counted apart
+  (``below_min_pixels``). It is *right* when the store has an instrument for that arm and the
+  store's landmarks lie closer to that arm's ground-truth landmarks than to the other arm's
+  (mean distance over the landmarks available in the store and in view in the ground truth);
+  with the other arm out of view, closer than ``max_error`` of the diagonal. When none of the
+  arm's ground-truth landmarks is in view (only a jaw pokes into the image, its axis outside),
+  the store's landmarks are compared with the arm's labelled pixels instead: mean distance to
+  the nearest pixel of that arm against the other arm's (or below ``max_error``).
 * **Landmark error**: for ground-truth *visible* landmarks that the store has, the distance
   between the store's point and the ground truth's, in % of the image diagonal, per landmark
   type; visible landmarks the store lacks are counted as ``missing``.
@@ -31,7 +36,11 @@ __all__ = ["evaluate_store"]
 
 
 def evaluate_store(
-    store: str | os.PathLike[str], root: str | os.PathLike[str], *, max_error: float = 0.1
+    store: str | os.PathLike[str],
+    root: str | os.PathLike[str],
+    *,
+    max_error: float = 0.1,
+    min_pixels_frac: float = 1e-4,
 ) -> dict[str, Any]:
     """Assignment accuracy and landmark errors of ``store`` against synthetic ground truth.
 
@@ -40,17 +49,20 @@ def evaluate_store(
         root: The synthetic Open-H root holding the leaves (and their ``synth/`` sidecars).
         max_error: Largest mean landmark distance (fraction of the diagonal) for a single
             visible instrument to count as rightly assigned.
+        min_pixels_frac: Fewest labelled pixels (fraction of the image) for a ``(frame, arm)``
+            pair to count in the assignment accuracy.
 
     Returns:
-        ``{"assignment": {"pairs", "right", "accuracy"}, "landmarks": {name: {"n", "missing",
-        "median_pct", "p90_pct"}}, "swap_free": {...}, "episodes": n}``.
+        ``{"assignment": {"pairs", "right", "accuracy", "below_min_pixels",
+        "judged_by_pixels"}, "landmarks": {name: {"n", "missing", "median_pct", "p90_pct"}},
+        "swap_free": {...}, "episodes": n}``.
     """
     from openh_kin.io.stores import LandmarkStore
     from openh_kin.synth import GroundTruth
 
     base = Path(root)
     st = LandmarkStore(store)
-    pairs = right = 0
+    pairs = right = tiny = by_pixels = 0
     errs: dict[str, list[float]] = {n: [] for n in LANDMARK_NAMES}
     swap_errs: dict[str, list[float]] = {n: [] for n in LANDMARK_NAMES}
     missing = dict.fromkeys(LANDMARK_NAMES, 0)
@@ -74,15 +86,24 @@ def evaluate_store(
                     [((lab > 4 * a) & (lab <= 4 * a + 4)).reshape(t_n, -1).sum(1) for a in (0, 1)],
                     axis=1,
                 )
+                min_px = max(1, math.ceil(min_pixels_frac * h * w))
                 for t in range(t_n):
                     for a in (0, 1):
                         if counts[t, a] == 0:
+                            continue
+                        if counts[t, a] < min_px:
+                            tiny += 1
                             continue
                         pairs += 1
                         have = arr["available"][t, a]
                         if not have.any():
                             continue
-
+                        if not (have & g.in_view[t, a]).any():
+                            by_pixels += 1
+                            right += int(
+                                _pixel_verdict(got[t, a][have], lab[t], a, diag, max_error)
+                            )
+                            continue
                         da = _mean_dist(got[t, a], gt_px[t, a], have & g.in_view[t, a], diag)
                         db = _mean_dist(
                             got[t, a], gt_px[t, 1 - a], have & g.in_view[t, 1 - a], diag
@@ -132,10 +153,27 @@ def evaluate_store(
             "pairs": pairs,
             "right": right,
             "accuracy": right / pairs if pairs else math.nan,
+            "below_min_pixels": tiny,
+            "judged_by_pixels": by_pixels,
         },
         "landmarks": table(errs),
         "swap_free": table(swap_errs),
     }
+
+
+def _pixel_verdict(pts: Any, labels: Any, arm: int, diag: float, max_error: float) -> bool:
+    """Whether points ``(k, 2)`` (edge coordinates) lie nearer ``arm``'s labelled pixels."""
+
+    def mean_nearest(a: int) -> float:
+        rr, cc = np.nonzero((labels > 4 * a) & (labels <= 4 * a + 4))
+        if rr.size == 0:
+            return math.inf
+        px = np.stack([cc + 0.5, rr + 0.5], axis=1)
+        d = np.hypot(*(pts[:, None, :] - px[None, :, :]).transpose(2, 0, 1))
+        return float(d.min(axis=1).mean()) / diag
+
+    own, other = mean_nearest(arm), mean_nearest(1 - arm)
+    return own < other if math.isfinite(other) else own < max_error
 
 
 def _mean_dist(got: Any, ref: Any, ok: Any, diag: float) -> float:
