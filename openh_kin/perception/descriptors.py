@@ -227,7 +227,9 @@ def depth_descriptor(
         return out.astype(np.float32)
     d_all = frame.depth[geom.rows, geom.cols]
     fin = np.isfinite(d_all)
-    d_inst = (d_all if fin.all() else d_all[fin]).astype(np.float64)
+    # float32 as stored: medians and quantiles pick elements (exact in float64) and
+    # interpolate in Python floats, so no float64 copy is needed
+    d_inst = d_all if fin.all() else d_all[fin]
     r = radius_frac * math.hypot(geom.width, geom.height)
     pts, ok = geom.landmarks_px()
     depths = np.full(len(LANDMARK_NAMES), np.nan)
@@ -248,7 +250,7 @@ def depth_descriptor(
             vals = frame.depth[r0 : r1 + 1, c0 : c1 + 1][win]
             vals = vals[np.isfinite(vals)]
             if vals.size:
-                depths[k] = _median(vals.astype(np.float64))
+                depths[k] = _median(vals)
     else:
         px = (geom.cols if fin.all() else geom.cols[fin]) + 0.5
         py = (geom.rows if fin.all() else geom.rows[fin]) + 0.5
