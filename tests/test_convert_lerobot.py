@@ -54,7 +54,8 @@ def converted(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         src, "main", episodes=7, resolution=(64, 64), episode_frames=(24, 36), quirks=QUIRKS[:5],
         seed=3, gap_share=0.5, gap_frames=(2, 4),
         gap_encoding="frame_index",  # gaps survive float32_epoch only where frame_index jumps
-        # QUIRKS[:5]: convert does not yet read episodes served from PNG (missing_video_batch)
+        # QUIRKS[:5]: missing_video_batch re-encodes PNG frames (lossy), which the bit-identity
+        # checks here cannot take; tests/test_convert.py tests it on its own
     )  # fmt: skip
     report = convert(src, base / "v3", to="v3.0")
     return {"src": src, "out": base / "v3", "report": report}
@@ -95,3 +96,28 @@ def test_converted_quirky_leaves_load_with_repaired_states_and_identical_frames(
                 np.testing.assert_array_equal(frame, ours[t])
                 row += 1
     assert gaps >= 1
+
+
+def test_png_served_episodes_converted_to_v3_load_in_lerobot(tmp_path: Path) -> None:
+    """missing_video_batch: the episodes encoded from PNG frames load like the others."""
+    make_cohort(
+        tmp_path / "src", "cao", episodes=14, resolution=(64, 48), episode_frames=(16, 20),
+        quirks=["missing_video_batch"], gap_share=0.0, seed=4, codec="mpeg4",
+    )  # fmt: skip
+    [lc] = convert(tmp_path / "src", tmp_path / "v3", to="v3.0").leaves
+    assert lc.episodes == 14 and lc.repair_counts == {"video_encoded_from_images": 2}
+    ds = load_lerobot_dataset(lc.target, video_backend="pyav")
+    ours = LeafReader(lc.target)
+    assert ds.num_episodes == 14
+    row = 0
+    for e in range(14):
+        ep = ours.read_episode(e)
+        state = ep.state8().transpose(1, 0, 2).reshape(ep.n_frames, 16).astype(np.float32)
+        with ours.open_video(e, CAM) as vr:
+            frames = vr.read(list(range(ep.n_frames)))
+        for t in range(ep.n_frames):
+            item = ds[row]
+            np.testing.assert_array_equal(item["observation.state"].numpy(), state[t])
+            frame = np.rint(item[CAM].numpy() * 255.0).astype(np.uint8).transpose(1, 2, 0)
+            np.testing.assert_array_equal(frame, frames[t])
+            row += 1
