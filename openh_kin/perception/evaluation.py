@@ -17,8 +17,8 @@ leaves' sidecars (``GroundTruth``):
   between the store's point and the ground truth's, in % of the image diagonal, per landmark
   type; visible landmarks the store lacks are counted as ``missing``.
 * ``swap_free``: the same errors with left and right gripper taken in whichever order is
-  closer, because the renderings' jaws are mirror-symmetric (a mask cannot tell the tool's
-  left jaw from its right one, see ``docs/perception.md``).
+  closer: the jaws' shapes are mirror-symmetric (only the synthetic left jaw's blue tint tells
+  them apart, see ``docs/perception.md``), so this bounds what better jaw naming could gain.
 """
 
 from __future__ import annotations
