@@ -1,15 +1,26 @@
-"""Stage 1 on a synthetic main cohort against a per-arm training-mean predictor.
+"""Stage 1 on a synthetic main cohort against a training-mean predictor and ridge baselines.
 
 Generates a synthetic main cohort (or reuses ``--work``), writes its ground-truth-mask landmark
-store (``run_landmarks(segmenter="gt")``) and a ``pixels`` feature store, runs stage 1 on one
-fold (duration on validation, refit on train+val), then scores the test fold with
-``openh_kin.evaluate`` for the visual regressors and for a predictor that outputs, per arm, the
-training mean position, the training mean rotation (``q_anchor``) and the training mean jaw.
+store (``run_landmarks(segmenter="gt", depth="gt")``) and a ``pixels`` feature store, runs
+stage 1 on one fold (duration on validation, refit on train+val), then scores the test fold
+with ``openh_kin.evaluate`` for
 
-    python tools/stage1_synthetic.py --work stage1-work --episodes 120 --fold 1
+* the stage-1 visual regressors;
+* a per-arm training-mean predictor (training mean position, mean rotation, mean jaw);
+* two ridge regressions per arm on the landmark store's features of each frame (the dataset's
+  ``features`` block, imputed and standardised with training statistics): ``ridge
+  (landmarks)`` on the 12 image-centred landmark coordinates and 6 availability bits (what
+  the network gets next to the pixels), ``ridge (landmarks + mask + depth)`` on all 105
+  (coordinates, availability, ``x^mask``, ``x^depth``). Position: fit on features and targets
+  centred within each training episode (the linear counterpart of the centred stage-1 loss);
+  orientation: the nine rotation-matrix entries, projected to the nearest rotation (SVD);
+  jaw: the standardised angle. The penalty of each target is chosen on the fold's
+  validation episodes from 10^-1..10^4, then refitted on train+val (stage 1's protocol).
+
+    python tools/stage1_synthetic.py --work stage1-work --episodes 120 --frames 60,134 --seed 1
 
 Prints a Markdown table (calibrated position MAE in cm, orientation error in degrees, jaw
-error in degrees) and each phase's wall time.
+error in degrees), the stage-1 curves and each phase's wall and CPU time.
 """
 
 from __future__ import annotations
@@ -33,11 +44,102 @@ def _mean_quat(q: np.ndarray) -> np.ndarray:
     return out if out[3] >= 0 else -out
 
 
+LAMBDAS = (0.1, 1.0, 10.0, 100.0, 1000.0, 10000.0)
+
+
+def _ridge(x: np.ndarray, y: np.ndarray, lam: float) -> np.ndarray:
+    """``argmin ||x w - y||^2 + lam ||w||^2``, ``x (N, F)``, ``y (N, K)`` -> ``(F, K)``."""
+    return np.linalg.solve(x.T @ x + lam * np.eye(x.shape[1]), x.T @ y)
+
+
+def _demean(x: np.ndarray, episode: np.ndarray) -> np.ndarray:
+    out = x.copy()
+    for e in np.unique(episode):
+        m = episode == e
+        out[m] -= x[m].mean(0)
+    return out
+
+
+def _rows(ds: Any, cols: np.ndarray) -> dict[str, Any]:
+    """Per arm: valid frames' features, centred position, rotation matrix, jaw, episode."""
+    from scipy.spatial.transform import Rotation
+
+    out: dict[str, Any] = {"x": [], "pos": [], "rot": [], "jaw": [], "ep": []}
+    for a in range(2):
+        xs, ps, rs, js, es = [], [], [], [], []
+        for i in range(len(ds)):
+            s = ds[i]
+            v = s["state_valid"][a].numpy()
+            xs.append(s["features"][a].numpy()[v][:, cols].astype(np.float64))
+            ps.append(s["position_norm"][a].numpy()[v].astype(np.float64))
+            rs.append(Rotation.from_quat(s["quat_xyzw"][a].numpy()[v]).as_matrix().reshape(-1, 9))
+            js.append(s["jaw_norm"][a].numpy()[v].astype(np.float64))
+            es.append(np.full(int(v.sum()), i))
+        for k, part in zip(("x", "pos", "rot", "jaw", "ep"), (xs, ps, rs, js, es), strict=True):
+            out[k].append(np.concatenate(part))
+    return out
+
+
+class RidgeBaseline:
+    """Per-arm ridge regressions from per-frame store features (module docstring)."""
+
+    def __init__(self, cols: np.ndarray, lams: dict[str, float]) -> None:
+        self.cols, self.lams = cols, lams
+        self.w: list[dict[str, np.ndarray]] = []
+
+    def fit(self, data: dict[str, Any]) -> RidgeBaseline:
+        """Fit both arms on :func:`_rows` output."""
+        self.w = []
+        for a in range(2):
+            x, ep = data["x"][a], data["ep"][a]
+            x1 = np.concatenate([x, np.ones((len(x), 1))], 1)
+            self.w.append(
+                {
+                    "pos": _ridge(_demean(x, ep), data["pos"][a], self.lams["pos"]),
+                    "rot": _ridge(x1, data["rot"][a], self.lams["rot"]),
+                    "jaw": _ridge(x1, data["jaw"][a][:, None], self.lams["jaw"]),
+                }
+            )
+        return self
+
+    def predict(self, x: np.ndarray, a: int) -> dict[str, np.ndarray]:
+        """``x (T, F)`` one arm's features -> position_norm, rotation (T, 3, 3), jaw_norm."""
+        x1 = np.concatenate([x, np.ones((len(x), 1))], 1)
+        w = self.w[a]
+        m = (x1 @ w["rot"]).reshape(-1, 3, 3)
+        u, _, vt = np.linalg.svd(m)
+        d = np.ones((len(m), 3))
+        d[:, 2] = np.sign(np.linalg.det(u @ vt))
+        return {
+            "pos": x @ w["pos"],
+            "rot": u @ (d[:, :, None] * vt),
+            "jaw": (x1 @ w["jaw"])[:, 0],
+        }
+
+
+def _select_ridge(cols: np.ndarray, train: dict[str, Any], val: dict[str, Any]) -> dict[str, float]:
+    """Penalty per target (position, rotation, jaw) of least validation squared error."""
+    best: dict[str, tuple[float, float]] = {}
+    for lam in LAMBDAS:
+        model = RidgeBaseline(cols, {"pos": lam, "rot": lam, "jaw": lam}).fit(train)
+        err = {"pos": 0.0, "rot": 0.0, "jaw": 0.0}
+        for a in range(2):
+            p = model.predict(val["x"][a], a)
+            ep = val["ep"][a]
+            err["pos"] += float(((_demean(p["pos"], ep) - val["pos"][a]) ** 2).sum())
+            err["rot"] += float(((p["rot"].reshape(-1, 9) - val["rot"][a]) ** 2).sum())
+            err["jaw"] += float(((p["jaw"] - val["jaw"][a]) ** 2).sum())
+        for k, e in err.items():
+            if k not in best or e < best[k][1]:
+                best[k] = (lam, e)
+    return {k: v[0] for k, v in best.items()}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--work", required=True, help="working folder (cohort, stores, results)")
     ap.add_argument("--episodes", type=int, default=120)
-    ap.add_argument("--frames", default="30,50", help="episode length range, frames")
+    ap.add_argument("--frames", default="60,134", help="episode length range, frames")
     ap.add_argument("--resolution", default="96x54", help="synthetic video WxH")
     ap.add_argument("--image-size", default="48x80", help="pixels backbone HxW")
     ap.add_argument("--patch-size", type=int, default=8)
@@ -47,7 +149,15 @@ def main() -> int:
     ap.add_argument("--sigma", type=float, default=0.05)
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--weight-decay", type=float, default=1e-4)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--coord-scale", type=float, default=1.0)
+    ap.add_argument("--input-dropout", type=float, default=0.0)
+    ap.add_argument("--appearance-dropout", type=float, default=0.0)
+    ap.add_argument("--orientation-head", default="6d", choices=("6d", "quaternion"))
+    ap.add_argument("--frames-per-episode", type=int, default=32, help="per epoch (stage 1)")
+    ap.add_argument("--group-frames", type=int, default=16)
+    ap.add_argument("--per-frame-loss", action="store_true", help="the uncentred loss (ablation)")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads")
+    ap.add_argument("--seed", type=int, default=0, help="cohort and stage-1 seed")
     ap.add_argument("--json", help="write the figures here too")
     args = ap.parse_args()
 
@@ -64,13 +174,14 @@ def main() -> int:
     from openh_kin.synth import make_cohort
     from openh_kin.train.stage1 import Stage1Config, train_stage1
 
-    torch.set_num_threads(max(1, torch.get_num_threads()))
+    torch.set_num_threads(max(1, args.threads))
     work = Path(args.work)
     root = work / "root"
     times: dict[str, float] = {}
+    cpu: dict[str, float] = {}
     w, h = (int(v) for v in args.resolution.split("x"))
     f0, f1 = (int(v) for v in args.frames.split(","))
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     if not (root / "splits" / "main.json").exists():
         make_cohort(
             root,
@@ -84,13 +195,15 @@ def main() -> int:
         )
         make_splits(root, "main").save(root / "splits" / "main.json")
     times["synth_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    cpu["synth_s"] = time.process_time() - c0
+    t0, c0 = time.perf_counter(), time.process_time()
     lm = work / "landmarks.h5"
     if not lm.exists():  # an existing store is reused as it is
         run_landmarks(root, "main", lm, segmenter="gt", depth="gt")
     times["landmarks_s"] = time.perf_counter() - t0
+    cpu["landmarks_s"] = time.process_time() - c0
     ih, iw = (int(v) for v in args.image_size.split("x"))
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     ft = work / "features.h5"
     if not ft.exists():
         extract_features(
@@ -102,15 +215,25 @@ def main() -> int:
             patch_size=args.patch_size,
         )
     times["features_s"] = time.perf_counter() - t0
+    cpu["features_s"] = time.process_time() - c0
     cfg = Stage1Config(
         max_epochs=args.epochs,
         lr=args.lr,
         weight_decay=args.weight_decay,
         batch_size=args.batch_size,
         seed=args.seed,
-        network=VisualConfig(sigma=args.sigma),
+        network=VisualConfig(
+            sigma=args.sigma,
+            coord_scale=args.coord_scale,
+            input_dropout=args.input_dropout,
+            appearance_dropout=args.appearance_dropout,
+            orientation_head=args.orientation_head,
+        ),
+        frames_per_episode=args.frames_per_episode or None,
+        group_frames=args.group_frames,
+        center_loss=not args.per_frame_loss,
     )
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     res = train_stage1(
         root,
         "main",
@@ -122,10 +245,42 @@ def main() -> int:
         force=True,
     )
     times["stage1_s"] = time.perf_counter() - t0
+    cpu["stage1_s"] = time.process_time() - c0
 
-    common: dict[str, Any] = {"stores": [], "stats_cache": False, "progress": False}
+    from openh_kin.io.stores import LandmarkStore
+
+    common: dict[str, Any] = {
+        "stores": [LandmarkStore(lm)],
+        "stats_cache": False,
+        "progress": False,
+    }
     tv = OpenHKinematics(root, "main", args.fold, "trainval", **common)
     test = OpenHKinematics(root, "main", args.fold, "test", stats=tv.stats, **common)
+    t0, c0 = time.perf_counter(), time.process_time()
+    tr_ds = OpenHKinematics(root, "main", args.fold, "train", **common)
+    va_ds = OpenHKinematics(root, "main", args.fold, "val", stats=tr_ds.stats, **common)
+    names = list(tv.feature_names)
+    col_sets = {
+        "ridge (landmarks)": np.array(
+            [i for i, n in enumerate(names) if n.startswith(("landmark.", "available."))]
+        ),
+        "ridge (landmarks + mask + depth)": np.array(
+            [
+                i
+                for i, n in enumerate(names)
+                if n.startswith(("landmark.", "available.", "mask.", "depth."))
+            ]
+        ),
+    }
+    ridges: dict[str, RidgeBaseline] = {}
+    ridge_lams: dict[str, dict[str, float]] = {}
+    tv_rows_all = {k: _rows(tv, c) for k, c in col_sets.items()}
+    for name, cols in col_sets.items():
+        lams = _select_ridge(cols, _rows(tr_ds, cols), _rows(va_ds, cols))
+        ridge_lams[name] = lams
+        ridges[name] = RidgeBaseline(cols, lams).fit(tv_rows_all[name])
+    times["ridge_s"] = time.perf_counter() - t0
+    cpu["ridge_s"] = time.process_time() - c0
 
     def as_metrics(t: Any) -> Trajectory:
         # the dataset returns openh_kin.trajectory.Trajectory; evaluate takes metrics.Trajectory
@@ -153,7 +308,12 @@ def main() -> int:
         ]
     )
     vs = VisualStore(res.store)
+    from scipy.spatial.transform import Rotation
+
+    assert tv.stats is not None
+    std = np.asarray(tv.stats.position_std_m, np.float64)
     refs, vis_pred, mean_pred, groups = [], [], [], []
+    ridge_pred: dict[str, list[Trajectory]] = {k: [] for k in ridges}
     for i in range(len(test)):
         s = test[i]
         ref = as_metrics(test.trajectory(i))
@@ -184,8 +344,26 @@ def main() -> int:
                 valid=np.ones_like(ref.valid),
             )
         )
+        for name, model in ridges.items():
+            feats = s["features"].numpy().astype(np.float64)
+            parts = [model.predict(feats[a][:, model.cols], a) for a in range(2)]
+            ridge_pred[name].append(
+                Trajectory(
+                    key=ref.key,
+                    timestamp_s=ref.timestamp_s,
+                    position_m=np.stack([p["pos"] * std for p in parts]),
+                    quat_xyzw=np.stack([Rotation.from_matrix(p["rot"]).as_quat() for p in parts]),
+                    jaw_rad=np.stack(
+                        [np.asarray(tv.stats.denormalize_jaw(p["jaw"])) for p in parts]
+                    ),
+                    interval_id=ref.interval_id,
+                    valid=np.ones_like(ref.valid),
+                )
+            )
     thr = jaw_threshold_from_trajectories(train_tr)
-    report = evaluate(refs, {"stage-1 visual": vis_pred, "training mean": mean_pred}, thr)
+    report = evaluate(
+        refs, {"stage-1 visual": vis_pred, "training mean": mean_pred, **ridge_pred}, thr
+    )
     out = {
         "episodes": args.episodes,
         "test_episodes": len(refs),
@@ -196,10 +374,22 @@ def main() -> int:
         "grid": [ih // args.patch_size, iw // args.patch_size],
         "lr": args.lr,
         "weight_decay": args.weight_decay,
+        "seed": args.seed,
+        "frames": args.frames,
+        "frames_per_episode": args.frames_per_episode,
+        "group_frames": args.group_frames,
+        "center_loss": not args.per_frame_loss,
+        "coord_scale": args.coord_scale,
+        "input_dropout": args.input_dropout,
+        "appearance_dropout": args.appearance_dropout,
+        "orientation_head": args.orientation_head,
+        "threads": args.threads,
+        "ridge_lambdas": ridge_lams,
         "selected_epochs": res.selected_epochs,
         "train_curve": [round(v, 4) for v in res.train_curve],
         "val_curve": [round(v, 4) for v in res.val_curve],
         "times_s": {k: round(v, 1) for k, v in times.items()},
+        "cpu_s": {k: round(v, 1) for k, v in cpu.items()},
         "methods": {
             name: {
                 m: float(r.summary()[m]) for m in ("calibrated_cm", "orientation_deg", "jaw_deg")

@@ -16,7 +16,9 @@ with their availability ``b_k`` (from the landmark store). Per frame and arm ``a
 4. ``x^app_a = g_a + f_fuse([g_a, h_{a,1..6}, c_a, b_a])``, ``f_fuse`` one 256-unit hidden layer
    (GELU), shared by the arms.
 5. Arm-specific regressors (two 128-unit hidden layers, GELU) map ``x^app_a`` to a centred,
-   standardised position (3), a unit quaternion (4, xyzw) and a standardised jaw angle (1).
+   standardised position (3), an orientation (6 numbers of the continuous 6-D rotation
+   parameterisation, or 4 normalised; returned as a unit quaternion, xyzw) and a
+   standardised jaw angle (1).
 
 Shapes: any leading batch dims ``*B`` (frames, or batch x time of a padded batch):
 ``features (*B, h, w, C)``, ``landmarks (*B, 2, 6, 2)``, ``available (*B, 2, 6)`` and optional
@@ -33,7 +35,19 @@ from typing import Any
 import torch
 from torch import nn
 
-__all__ = ["VisualConfig", "VisualFeatureNet", "VisualOutput", "gaussian_pool", "grid_centres"]
+__all__ = [
+    "ORIENTATION_HEADS",
+    "VisualConfig",
+    "VisualFeatureNet",
+    "VisualOutput",
+    "gaussian_pool",
+    "grid_centres",
+    "matrix_to_quat_xyzw",
+    "rotation_6d_to_matrix",
+]
+
+ORIENTATION_HEADS = ("6d", "quaternion")
+"""Parameterisations of the regressors' orientation output (:class:`VisualConfig`)."""
 
 
 @dataclass(frozen=True)
@@ -49,6 +63,24 @@ class VisualConfig:
         n_landmarks: Landmarks per arm.
         n_arms: Arms.
         sigma: Gaussian pooling scale in normalised image units.
+        coord_scale: Factor on the image-centred landmark coordinates ``c = l - 0.5`` before
+            ``f_fuse`` (an input scaling, not part of the paper, which gives none). The
+            coordinates span about ``[-0.5, 0.5]`` and move by a hundredth within an episode,
+            while ``g`` and ``h`` have unit scale; a larger factor lets the fusion network use
+            them as readily as the appearance vectors.
+        input_dropout: Dropout probability on the stored grid ``F`` during training (a
+            regulariser against memorising scenes; 0 = off; inactive in ``eval()``).
+        appearance_dropout: During training, the probability that an arm-frame's appearance
+            vectors (``g`` and every ``h_k``) are replaced by zeros in ``f_fuse``'s input and
+            in the residual, so that the fusion network must also estimate the state from
+            the landmark coordinates and availability alone (a regulariser against
+            memorising scenes by their texture; 0 = off; inactive in ``eval()``).
+        orientation_head: How the regressors' output parameterises the orientation (the
+            paper does not say): ``"6d"`` (default) outputs two 3-vectors made orthonormal
+            by Gram-Schmidt (:func:`rotation_6d_to_matrix`, a continuous parameterisation
+            of all rotations) and converted to a unit quaternion; ``"quaternion"`` outputs
+            four numbers, normalised. Either way ``quat_xyzw`` is a unit quaternion and the
+            loss is the paper's sign-invariant quaternion loss.
     """
 
     in_dim: int = 128
@@ -59,6 +91,10 @@ class VisualConfig:
     n_landmarks: int = 6
     n_arms: int = 2
     sigma: float = 0.05
+    coord_scale: float = 1.0
+    input_dropout: float = 0.0
+    appearance_dropout: float = 0.0
+    orientation_head: str = "6d"
 
     def to_dict(self) -> dict[str, Any]:
         """Plain values (checkpoints)."""
@@ -119,6 +155,49 @@ def gaussian_pool(
     return alpha @ spatial, alpha
 
 
+def rotation_6d_to_matrix(d6: torch.Tensor) -> torch.Tensor:
+    """``(..., 6)`` -> ``(..., 3, 3)`` rotation matrices (columns: Gram-Schmidt of the halves).
+
+    The first three numbers give the first column (normalised), the last three the second
+    after removing their component along the first; the third column is their cross
+    product (Zhou et al., "On the continuity of rotation representations", CVPR 2019).
+    """
+    a, b = d6[..., :3], d6[..., 3:]
+    x = nn.functional.normalize(a, dim=-1, eps=1e-8)
+    y = nn.functional.normalize(b - (x * b).sum(-1, keepdim=True) * x, dim=-1, eps=1e-8)
+    z = torch.cross(x, y, dim=-1)
+    return torch.stack([x, y, z], dim=-1)
+
+
+def matrix_to_quat_xyzw(m: torch.Tensor) -> torch.Tensor:
+    """``(..., 3, 3)`` rotation matrices -> ``(..., 4)`` unit quaternions, xyzw (sign arbitrary).
+
+    Differentiable (of the four algebraically equal forms, the one with the largest
+    denominator is taken, as in PyTorch3D's ``matrix_to_quaternion``).
+    """
+    m00, m01, m02 = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
+    m10, m11, m12 = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
+    m20, m21, m22 = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
+    sq = torch.stack(
+        [1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22],
+        dim=-1,
+    )
+    q_abs = torch.sqrt(sq.clamp_min(0.0) + 1e-12)  # 2|w|, 2|x|, 2|y|, 2|z|
+    cand = torch.stack(  # rows: (w, x, y, z) * 4 * (w, x, y, z)[row]
+        [
+            torch.stack([q_abs[..., 0] ** 2, m21 - m12, m02 - m20, m10 - m01], dim=-1),
+            torch.stack([m21 - m12, q_abs[..., 1] ** 2, m10 + m01, m02 + m20], dim=-1),
+            torch.stack([m02 - m20, m10 + m01, q_abs[..., 2] ** 2, m12 + m21], dim=-1),
+            torch.stack([m10 - m01, m20 + m02, m21 + m12, q_abs[..., 3] ** 2], dim=-1),
+        ],
+        dim=-2,
+    ) / (2.0 * q_abs[..., None].clamp_min(0.1))
+    pick = q_abs.argmax(dim=-1)
+    wxyz = torch.gather(cand, -2, pick[..., None, None].expand(*pick.shape, 1, 4))[..., 0, :]
+    wxyz = nn.functional.normalize(wxyz, dim=-1, eps=1e-8)
+    return torch.cat([wxyz[..., 1:], wxyz[..., :1]], dim=-1)
+
+
 def _mlp(sizes: list[int]) -> nn.Sequential:
     layers: list[nn.Module] = []
     for i in range(len(sizes) - 1):
@@ -138,19 +217,35 @@ class VisualFeatureNet(nn.Module):
             from openh_kin.errors import ArgumentError
 
             raise ArgumentError(f"sigma={c.sigma} must be positive (normalised image units)")
+        if not 0.0 <= c.input_dropout < 1.0:
+            from openh_kin.errors import ArgumentError
+
+            raise ArgumentError(f"input_dropout={c.input_dropout} must be in [0, 1)")
+        if not 0.0 <= c.appearance_dropout < 1.0:
+            from openh_kin.errors import ArgumentError
+
+            raise ArgumentError(f"appearance_dropout={c.appearance_dropout} must be in [0, 1)")
+        if c.orientation_head not in ORIENTATION_HEADS:
+            from openh_kin.errors import ArgumentError
+
+            raise ArgumentError(
+                f"orientation_head={c.orientation_head!r}: use one of {ORIENTATION_HEADS}"
+            )
         self.config = c
+        self.n_out = 3 + (6 if c.orientation_head == "6d" else 4) + 1
+        self.dropout = nn.Dropout(c.input_dropout)
         self.conv1 = nn.Conv2d(c.in_dim, c.dim, 3, padding=1)
         self.conv2 = nn.Conv2d(c.dim, c.dim, 3, padding=1)
         self.attention = nn.Conv2d(c.dim, c.n_arms, 1)
         k = c.n_landmarks
         self.fuse = _mlp([c.dim * (1 + k) + 2 * k + k, c.fuse_hidden, c.dim])
         self.regressors = nn.ModuleList(
-            _mlp([c.dim] + [c.reg_hidden] * c.reg_layers + [8]) for _ in range(c.n_arms)
+            _mlp([c.dim] + [c.reg_hidden] * c.reg_layers + [self.n_out]) for _ in range(c.n_arms)
         )
 
     def spatial(self, features: torch.Tensor) -> torch.Tensor:
         """``(N, h, w, C)`` grid -> ``(N, dim, h, w)`` vectors ``H`` (the two convolutions)."""
-        x = features.permute(0, 3, 1, 2).to(self.conv1.weight.dtype)
+        x = self.dropout(features.permute(0, 3, 1, 2).to(self.conv1.weight.dtype))
         out: torch.Tensor = self.conv2(nn.functional.gelu(self.conv1(x)))
         return out
 
@@ -186,16 +281,25 @@ class VisualFeatureNet(nn.Module):
         )
         local = pooled.reshape(n, a, k, -1)
         local = torch.where(ok[..., None], local, g[:, :, None, :])
-        coords = torch.where(ok[..., None], lm - 0.5, torch.zeros((), dtype=lm.dtype))
+        coords = torch.where(
+            ok[..., None], (lm - 0.5) * c.coord_scale, torch.zeros((), dtype=lm.dtype)
+        )
+        g_in, local_in = g, local
+        if self.training and c.appearance_dropout > 0:
+            keep = (torch.rand(n, a, 1, device=g.device) >= c.appearance_dropout).to(g.dtype)
+            g_in, local_in = g * keep, local * keep[..., None]
         z = torch.cat(
-            [g, local.flatten(2), coords.flatten(2), ok.to(g.dtype)], dim=-1
+            [g_in, local_in.flatten(2), coords.flatten(2), ok.to(g.dtype)], dim=-1
         )  # (N, A, D(1+K) + 3K)
-        x_app = g + self.fuse(z)
+        x_app = g_in + self.fuse(z)
         out = torch.stack([self.regressors[i](x_app[:, i]) for i in range(a)], dim=1)
         pos = out[..., :3]
-        q = out[..., 3:7]
-        q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-8)
-        jaw = out[..., 7]
+        if c.orientation_head == "6d":
+            q = matrix_to_quat_xyzw(rotation_6d_to_matrix(out[..., 3:9]))
+        else:
+            q = out[..., 3:7]
+            q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+        jaw = out[..., -1]
         if frame_mask is not None:
             r = real[:, None]
             x_app = x_app * r[..., None]

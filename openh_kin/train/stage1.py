@@ -25,6 +25,7 @@ import os
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -66,6 +67,16 @@ class Stage1Config:
         jaw_delta: Huber threshold of the jaw loss (standardised units).
         seed: Seed of the weights and the frame order.
         network: Sizes of the network.
+        group_frames: A batch is made of groups of up to this many frames drawn at random
+            from one episode (an episode's frames are split into near-equal groups each
+            epoch); the position loss is centred within each group. Validation centres
+            within whole episodes.
+        center_loss: Centre predicted and target positions within groups in the loss
+            (:func:`stage1_loss`); ``False`` gives the per-frame loss on episode-centred
+            targets (kept for comparison; it learns no position, see the docs).
+        frames_per_episode: Each epoch draws at most this many frames (at random, anew every
+            epoch) of each training episode; ``None`` uses every frame. Neighbouring frames
+            are nearly equal, so a subset makes an epoch cheaper at little loss.
     """
 
     max_epochs: int = 30
@@ -75,6 +86,9 @@ class Stage1Config:
     jaw_delta: float = 1.0
     seed: int = 0
     network: VisualConfig = field(default_factory=VisualConfig)
+    group_frames: int = 16
+    center_loss: bool = True
+    frames_per_episode: int | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """Plain values (checkpoints)."""
@@ -95,6 +109,10 @@ class FrameSet:
         quat: ``(N, 2, 4)`` float32 recorded quaternions.
         jaw: ``(N, 2)`` float32 standardised jaw.
         valid: ``(N, 2)`` bool recorded state valid.
+        episode: ``(N,)`` int64 index of each frame's episode (``frame_set``: the dataset's
+            sample index). The position loss is centred within episodes; ``None`` treats
+            every frame as an episode of its own for batching and compares positions
+            uncentred (the targets as given).
     """
 
     features: torch.Tensor
@@ -104,6 +122,7 @@ class FrameSet:
     quat: torch.Tensor
     jaw: torch.Tensor
     valid: torch.Tensor
+    episode: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return int(self.features.shape[0])
@@ -121,7 +140,8 @@ def frame_set(ds: Any, features: FeatureStore, *, progress: bool = False) -> Fra
     if ds.stats is None:
         raise ArgumentError("stage 1 needs normalised targets: build the dataset with normalize")
     parts: dict[str, list[NDArray[Any]]] = {
-        k: [] for k in ("features", "landmarks", "available", "position", "quat", "jaw", "valid")
+        k: []
+        for k in ("features", "landmarks", "available", "position", "quat", "jaw", "valid", "ep")
     }
     for i in tqdm(range(len(ds)), desc="frames", disable=None if progress else True):
         s = ds[i]
@@ -147,6 +167,7 @@ def frame_set(ds: Any, features: FeatureStore, *, progress: bool = False) -> Fra
         parts["quat"].append(np.moveaxis(s["quat_xyzw"].numpy(), 0, 1))
         parts["jaw"].append(np.moveaxis(s["jaw_norm"].numpy(), 0, 1))
         parts["valid"].append(np.moveaxis(s["state_valid"].numpy(), 0, 1))
+        parts["ep"].append(np.full(rows.shape[0], i, np.int64))
     cat = {k: np.concatenate(v) for k, v in parts.items()}
     valid = cat["valid"] & np.isfinite(cat["position"]).all(-1) & np.isfinite(cat["quat"]).all(-1)
     valid &= np.isfinite(cat["jaw"])
@@ -158,7 +179,33 @@ def frame_set(ds: Any, features: FeatureStore, *, progress: bool = False) -> Fra
         quat=torch.from_numpy(np.nan_to_num(cat["quat"]).astype(np.float32)),
         jaw=torch.from_numpy(np.nan_to_num(cat["jaw"]).astype(np.float32)),
         valid=torch.from_numpy(valid),
+        episode=torch.from_numpy(cat["ep"]),
     )
+
+
+def center_by_group(values: torch.Tensor, group: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """``values`` minus their mean over the valid frames of the same group, per arm.
+
+    Args:
+        values: ``(*B, A, D)``.
+        group: ``(*B)`` integer group ids (e.g. the episode of each frame).
+        valid: ``(*B, A)`` bool; invalid frames neither enter the means nor are changed
+            meaningfully (their rows are centred with the group mean too).
+
+    Returns:
+        ``(*B, A, D)``; a group with no valid frame for an arm keeps its values.
+    """
+    lead = group.shape
+    a, d = values.shape[-2:]
+    v = values.reshape(-1, a, d)
+    _, inv = torch.unique(group.reshape(-1), return_inverse=True)
+    n_groups = int(inv.max()) + 1 if inv.numel() else 0
+    w = valid.reshape(-1, a).to(v.dtype)
+    sums = torch.zeros((n_groups, a, d), dtype=v.dtype, device=v.device)
+    sums = sums.index_add(0, inv, v * w[..., None])
+    counts = torch.zeros((n_groups, a), dtype=v.dtype, device=v.device).index_add(0, inv, w)
+    means = sums / counts.clamp_min(1.0)[..., None]
+    return (v - means[inv]).reshape(*lead, a, d)
 
 
 def stage1_loss(
@@ -168,12 +215,27 @@ def stage1_loss(
     jaw: torch.Tensor,
     valid: torch.Tensor,
     jaw_delta: float = 1.0,
+    group: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Mean over valid arm-frames of position MSE + sign-invariant quaternion + jaw Huber.
 
-    ``out`` is a :class:`~openh_kin.models.visual.VisualOutput`; targets ``(*B, 2, ...)``.
+    ``out`` is a :class:`~openh_kin.models.visual.VisualOutput` (or anything with its
+    ``position``, ``quat_xyzw`` and ``jaw``); targets ``(*B, 2, ...)``.
+
+    ``group`` ``(*B)`` (integer ids, e.g. the episode of each frame): the predicted and the
+    target positions are both centred within each group (per arm, over valid frames) before
+    the squared error, so the loss compares the motion within an episode and not its
+    unknown offset. Without it the predictions are compared with the targets as given. The
+    centring matters: the targets are centred within *episodes*, which no single frame shows,
+    so a per-frame loss on them is least for a prediction near zero (the episode mean is
+    almost the frame's own position).
     """
-    lp = (out.position - position).square().sum(-1)
+    if group is not None:
+        pred_p = center_by_group(out.position, group, valid)
+        true_p = center_by_group(position, group, valid)
+    else:
+        pred_p, true_p = out.position, position
+    lp = (pred_p - true_p).square().sum(-1)
     lq = torch.minimum(
         (out.quat_xyzw - quat).square().sum(-1), (out.quat_xyzw + quat).square().sum(-1)
     )
@@ -188,6 +250,50 @@ def _batches(n: int, size: int, gen: torch.Generator | None) -> list[torch.Tenso
     return list(torch.split(order, size))
 
 
+def group_batches(
+    episode: torch.Tensor,
+    size: int,
+    group_frames: int,
+    gen: torch.Generator,
+    per_episode: int | None = None,
+) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """One epoch of batches ``(frame indices, group ids)`` of about ``size`` frames.
+
+    Each episode's frames are shuffled and split into ``ceil(n / group_frames)`` near-equal
+    groups; the groups are shuffled and packed into batches (a batch closes once it holds
+    ``size`` frames or more). ``episode`` ``(N,)`` holds each frame's episode index;
+    ``per_episode`` keeps at most that many (random) frames of each episode. Deterministic
+    in ``gen``.
+    """
+    n = int(episode.shape[0])
+    order = torch.randperm(n, generator=gen)
+    ep = episode[order]
+    groups: list[torch.Tensor] = []
+    for e in torch.unique(ep):
+        members = order[ep == e]
+        if per_episode is not None:
+            members = members[: max(1, per_episode)]
+        k = -(-int(members.numel()) // max(1, group_frames))
+        groups.extend(torch.tensor_split(members, k))
+    batches: list[tuple[torch.Tensor, torch.Tensor]] = []
+    cur: list[torch.Tensor] = []
+    filled = 0
+    for gi in torch.randperm(len(groups), generator=gen).tolist():
+        cur.append(groups[gi])
+        filled += int(groups[gi].numel())
+        if filled >= size:
+            batches.append(_pack(cur))
+            cur, filled = [], 0
+    if cur:
+        batches.append(_pack(cur))
+    return batches
+
+
+def _pack(groups: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    ids = [torch.full((int(g.numel()),), i, dtype=torch.int64) for i, g in enumerate(groups)]
+    return torch.cat(groups), torch.cat(ids)
+
+
 def _run(net: VisualFeatureNet, fs: FrameSet, idx: torch.Tensor, device: str) -> Any:
     return net(
         fs.features[idx].to(device, torch.float32),
@@ -199,25 +305,34 @@ def _run(net: VisualFeatureNet, fs: FrameSet, idx: torch.Tensor, device: str) ->
 def evaluate_loss(
     net: VisualFeatureNet, fs: FrameSet, cfg: Stage1Config, device: str = "cpu"
 ) -> float:
-    """Mean loss of ``net`` over the valid arm-frames of ``fs``."""
+    """Mean loss of ``net`` over the valid arm-frames of ``fs``.
+
+    With ``cfg.center_loss`` and episode ids the positions are centred within whole episodes.
+    """
     net.eval()
-    total, weight = 0.0, 0.0
+    pos, quat, jaw = [], [], []
     with torch.no_grad():
         for idx in _batches(len(fs), 512, None):
             out = _run(net, fs, idx, device)
-            v = fs.valid[idx].to(device)
-            loss = stage1_loss(
-                out,
-                fs.position[idx].to(device),
-                fs.quat[idx].to(device),
-                fs.jaw[idx].to(device),
-                v,
-                cfg.jaw_delta,
-            )
-            w = float(v.sum())
-            total += float(loss.detach()) * w
-            weight += w
-    return total / max(weight, 1.0)
+            pos.append(out.position)
+            quat.append(out.quat_xyzw)
+            jaw.append(out.jaw)
+        if not pos:
+            return float("nan")
+        out_all = SimpleNamespace(
+            position=torch.cat(pos), quat_xyzw=torch.cat(quat), jaw=torch.cat(jaw)
+        )
+        group = fs.episode.to(device) if (cfg.center_loss and fs.episode is not None) else None
+        loss = stage1_loss(
+            out_all,
+            fs.position.to(device),
+            fs.quat.to(device),
+            fs.jaw.to(device),
+            fs.valid.to(device),
+            cfg.jaw_delta,
+            group=group,
+        )
+    return float(loss) if bool(fs.valid.any()) else float("nan")
 
 
 def fit_visual(
@@ -252,7 +367,13 @@ def fit_visual(
     ):
         net.train()
         total, weight = 0.0, 0.0
-        for idx in _batches(len(train), cfg.batch_size, gen):
+        if train.episode is None:
+            batches = [(i, i) for i in _batches(len(train), cfg.batch_size, gen)]
+        else:
+            batches = group_batches(
+                train.episode, cfg.batch_size, cfg.group_frames, gen, cfg.frames_per_episode
+            )
+        for idx, grp in batches:
             v = train.valid[idx].to(device)
             if not bool(v.any()):
                 continue
@@ -264,6 +385,7 @@ def fit_visual(
                 train.jaw[idx].to(device),
                 v,
                 cfg.jaw_delta,
+                group=grp.to(device) if (cfg.center_loss and train.episode is not None) else None,
             )
             opt.zero_grad()
             loss.backward()  # type: ignore[no-untyped-call]
@@ -301,7 +423,8 @@ def predict_episode(
 
     Returns:
         ``x_app (T, 2, 128)``, ``quat_xyzw (T, 2, 4)``, ``jaw_rad (T, 2)`` and
-        ``position_centered_m (T, 2, 3)``, float32.
+        ``position_centered_m (T, 2, 3)`` (metres, minus its mean over the ``T`` frames: the
+        centred loss fixes positions only up to a translation per episode), float32.
     """
     net.eval()
     outs: dict[str, list[NDArray[Any]]] = {"x_app": [], "quat_xyzw": [], "jaw": [], "pos": []}
@@ -321,11 +444,14 @@ def predict_episode(
             outs["pos"].append(o.position.cpu().numpy())
     cat = {k: np.concatenate(v) if v else np.zeros((0,)) for k, v in outs.items()}
     std = np.asarray(stats.position_std_m, np.float64)
+    pos = cat["pos"].reshape(t, 2, 3).astype(np.float64)
+    if t:  # the network's positions are defined up to a translation per episode
+        pos = pos - pos.mean(axis=0, keepdims=True)
     return {
         "x_app": cat["x_app"].astype(np.float32).reshape(t, 2, -1),
         "quat_xyzw": cat["quat_xyzw"].astype(np.float32).reshape(t, 2, 4),
         "jaw_rad": np.asarray(stats.denormalize_jaw(cat["jaw"].reshape(t, 2)), np.float32),
-        "position_centered_m": (cat["pos"].reshape(t, 2, 3) * std).astype(np.float32),
+        "position_centered_m": (pos * std).astype(np.float32),
     }
 
 
@@ -377,7 +503,9 @@ def load_checkpoint(
             f"{path}: checkpoint version {ck.get('schema_version')}, this openh-kin reads "
             f"{CHECKPOINT_VERSION}"
         )
-    net = VisualFeatureNet(VisualConfig(**ck["config"]["network"])).to(device)
+    net_cfg = dict(ck["config"]["network"])
+    net_cfg.setdefault("orientation_head", "quaternion")  # checkpoints before the 6-D head
+    net = VisualFeatureNet(VisualConfig(**net_cfg)).to(device)
     net.load_state_dict(ck["state_dict"])
     for p in net.parameters():
         p.requires_grad_(False)

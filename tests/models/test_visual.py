@@ -120,3 +120,87 @@ def test_padded_batch_matches_unpadded_frames() -> None:
     loss = (out.position.square().sum(-1) * mask[..., None]).sum()
     loss.backward()
     assert all(torch.isfinite(p.grad).all() for p in net.parameters() if p.grad is not None)
+
+
+def test_matrix_to_quaternion_matches_scipy() -> None:
+    from scipy.spatial.transform import Rotation
+
+    from openh_kin.models.visual import matrix_to_quat_xyzw
+
+    rot = Rotation.random(500, random_state=0)
+    # include the branch edges: half turns about each axis and the identity
+    extra = Rotation.from_rotvec(np.pi * np.eye(3))
+    mats = np.concatenate([rot.as_matrix(), extra.as_matrix(), np.eye(3)[None]])
+    want = Rotation.from_matrix(mats).as_quat()
+    got = matrix_to_quat_xyzw(torch.from_numpy(mats)).numpy()
+    np.testing.assert_allclose(np.abs((got * want).sum(-1)), 1.0, atol=1e-9)
+
+
+def test_rotation_6d_gives_rotations_and_gram_schmidt() -> None:
+    from openh_kin.models.visual import rotation_6d_to_matrix
+
+    d6 = torch.randn(50, 6, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    m = rotation_6d_to_matrix(d6)
+    torch.testing.assert_close(
+        m.transpose(-1, -2) @ m, torch.eye(3, dtype=torch.float64).expand(50, 3, 3)
+    )
+    torch.testing.assert_close(torch.det(m), torch.ones(50, dtype=torch.float64))
+    a = d6[:, :3].numpy()
+    np.testing.assert_allclose(m[..., 0].numpy(), a / np.linalg.norm(a, axis=-1, keepdims=True))
+    # the second column lies in the plane of the two halves
+    b = d6[:, 3:].numpy()
+    normal = np.cross(a, b)
+    np.testing.assert_allclose((m[..., 1].numpy() * normal).sum(-1), 0.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("head", ["6d", "quaternion"])
+def test_orientation_heads_give_unit_quaternions_with_gradients(head: str) -> None:
+    torch.manual_seed(0)
+    net = VisualFeatureNet(VisualConfig(orientation_head=head))
+    assert net.regressors[0][-1].out_features == (10 if head == "6d" else 8)
+    feats, lm, av = _inputs()
+    out = net(feats, lm, av)
+    torch.testing.assert_close(out.quat_xyzw.norm(dim=-1), torch.ones(5, 2))
+    out.quat_xyzw[..., 0].sum().backward()
+    assert net.regressors[1][-1].weight.grad is not None
+    assert net.regressors[1][-1].weight.grad.abs().sum() > 0
+
+
+def test_coordinate_scale_scales_only_the_fusion_coordinates() -> None:
+    from openh_kin.errors import ArgumentError
+
+    feats, lm, av = _inputs()
+    torch.manual_seed(0)
+    a = VisualFeatureNet(VisualConfig(coord_scale=1.0))
+    torch.manual_seed(0)
+    b = VisualFeatureNet(VisualConfig(coord_scale=4.0))
+    with torch.no_grad():  # fold the factor into b's first fusion weights: same outputs
+        k = 6
+        cols = slice(128 * (1 + k), 128 * (1 + k) + 2 * k)
+        b.fuse[0].weight[:, cols] /= 4.0
+    torch.testing.assert_close(a(feats, lm, av).x_app, b(feats, lm, av).x_app)
+    with pytest.raises(ArgumentError):
+        VisualFeatureNet(VisualConfig(orientation_head="euler"))
+    with pytest.raises(ArgumentError):
+        VisualFeatureNet(VisualConfig(input_dropout=1.0))
+
+
+def test_appearance_dropout_only_acts_in_training() -> None:
+    feats, lm, av = _inputs()
+    torch.manual_seed(0)
+    plain = VisualFeatureNet(VisualConfig())
+    torch.manual_seed(0)
+    drop = VisualFeatureNet(VisualConfig(appearance_dropout=0.5, input_dropout=0.2))
+    drop.eval()
+    torch.testing.assert_close(drop(feats, lm, av).x_app, plain(feats, lm, av).x_app)
+    drop.train()
+    torch.manual_seed(1)
+    out = drop(feats, lm, av)
+    # a dropped arm-frame's x^app is f_fuse of zeros, coordinates and availability only
+    with torch.no_grad():
+        k = 6
+        c = torch.where(av[..., None], lm - 0.5, torch.zeros(()))
+        z = torch.cat([torch.zeros(5, 2, 128 * (1 + k)), c.flatten(2), av.float()], dim=-1)
+        only_landmarks = drop.fuse(z)
+    dropped = torch.isclose(out.x_app, only_landmarks, atol=1e-6).all(-1)
+    assert dropped.any() and not dropped.all()

@@ -13,9 +13,12 @@ from openh_kin.models.visual import VisualConfig
 from openh_kin.train.stage1 import (
     FrameSet,
     Stage1Config,
+    center_by_group,
     fit_visual,
     frame_set,
+    group_batches,
     load_checkpoint,
+    stage1_loss,
     train_stage1,
 )
 
@@ -50,6 +53,111 @@ def test_fit_is_deterministic() -> None:
     assert ca[1] < ca[0]  # it learns
 
 
+def test_center_by_group_matches_numpy() -> None:
+    rng = np.random.default_rng(0)
+    v = rng.standard_normal((30, 2, 3))
+    grp = rng.integers(0, 4, 30)
+    valid = rng.random((30, 2)) > 0.3
+    got = center_by_group(torch.from_numpy(v), torch.from_numpy(grp), torch.from_numpy(valid))
+    want = v.copy()
+    for gi in np.unique(grp):
+        for a in range(2):
+            m = (grp == gi) & valid[:, a]
+            if m.any():
+                want[grp == gi, a] -= v[m, a].mean(0)
+    np.testing.assert_allclose(got.numpy(), want, atol=1e-12)
+
+
+def test_grouped_loss_ignores_an_offset_per_group() -> None:
+    from types import SimpleNamespace
+
+    g = torch.Generator().manual_seed(1)
+    n = 40
+    grp = torch.arange(n) // 10
+    q = torch.nn.functional.normalize(torch.randn(n, 2, 4, generator=g), dim=-1)
+    pos, jaw = torch.randn(n, 2, 3, generator=g), torch.randn(n, 2, generator=g)
+    valid = torch.rand(n, 2, generator=g) > 0.2
+    pred = SimpleNamespace(
+        position=pos + 0.1 * torch.randn(n, 2, 3, generator=g), quat_xyzw=q, jaw=jaw
+    )
+    shifted = SimpleNamespace(
+        position=pred.position + torch.randn(4, 2, 3, generator=g)[grp], quat_xyzw=q, jaw=jaw
+    )
+    base = stage1_loss(pred, pos, q, jaw, valid, group=grp)
+    torch.testing.assert_close(stage1_loss(shifted, pos, q, jaw, valid, group=grp), base)
+    assert stage1_loss(shifted, pos, q, jaw, valid) > 10 * base  # uncentred: the offset counts
+
+
+def test_group_batches_cover_every_frame_once() -> None:
+    episode = torch.repeat_interleave(torch.arange(7), torch.tensor([5, 40, 17, 1, 33, 16, 9]))
+    gen = torch.Generator().manual_seed(0)
+    batches = group_batches(episode, 32, 8, gen)
+    idx = torch.cat([b[0] for b in batches])
+    assert sorted(idx.tolist()) == list(range(episode.numel()))
+    for frames, grp in batches:
+        assert frames.numel() >= 32 or frames is batches[-1][0]
+        for gi in torch.unique(grp):
+            members = frames[grp == gi]
+            assert torch.unique(episode[members]).numel() == 1 and members.numel() <= 8
+    again = group_batches(episode, 32, 8, torch.Generator().manual_seed(0))
+    assert all(torch.equal(a[0], b[0]) for a, b in zip(batches, again, strict=True))
+
+
+def _offset_frames(n_ep: int, seed: int) -> FrameSet:
+    """Episodes whose state is shown by one landmark but whose offset no frame shows.
+
+    Landmark 0 of each arm sits at ``0.5 + 0.1 * p`` (``p`` the absolute position x), the
+    episodes' positions move by a few tenths around an offset drawn with standard deviation 1,
+    and the targets are centred within each episode (as the dataset gives them).
+    """
+    g = torch.Generator().manual_seed(seed)
+    per = 24
+    n = n_ep * per
+    episode = torch.arange(n) // per
+    offset = torch.randn(n_ep, 2, generator=g)[episode]
+    motion = 0.3 * torch.randn(n, 2, generator=g)
+    p_abs = offset + motion
+    lm = torch.rand(n, 2, 6, 2, generator=g)
+    lm[:, :, 0, 0] = 0.5 + 0.1 * p_abs
+    centred = torch.zeros(n, 2, 3)
+    for e in range(n_ep):
+        m = episode == e
+        centred[m, :, 0] = p_abs[m] - p_abs[m].mean(0)
+    q = torch.zeros(n, 2, 4)
+    q[..., 3] = 1.0
+    return FrameSet(
+        features=torch.zeros(n, 2, 3, 128).half(),
+        landmarks=lm,
+        available=torch.ones(n, 2, 6, dtype=torch.bool),
+        position=centred,
+        quat=q,
+        jaw=torch.zeros(n, 2),
+        valid=torch.ones(n, 2, dtype=torch.bool),
+        episode=episode,
+    )
+
+
+@pytest.mark.slow
+def test_centred_loss_learns_the_motion_a_per_frame_loss_misses() -> None:
+    """The diagnosis of the constant stage-1 positions: centred targets need a centred loss."""
+    train, test = _offset_frames(24, 0), _offset_frames(8, 1)
+    cfg = Stage1Config(
+        max_epochs=25, batch_size=96, lr=3e-3, group_frames=12, network=VisualConfig(sigma=0.2)
+    )
+
+    def r2(net: torch.nn.Module) -> float:
+        with torch.no_grad():
+            out = net(test.features.float(), test.landmarks, test.available)
+        pred = center_by_group(out.position, test.episode, test.valid)[..., 0]
+        true = test.position[..., 0]
+        return float(1 - (pred - true).square().sum() / true.square().sum())
+
+    centred, _, _ = fit_visual(train, cfg)
+    per_frame, _, _ = fit_visual(train, Stage1Config(**{**cfg.__dict__, "center_loss": False}))
+    assert r2(centred) > 0.8
+    assert r2(per_frame) < 0.5 * r2(centred)
+
+
 def test_frame_set_reads_the_dataset(stage1_inputs: tuple[Path, Path, Path]) -> None:
     from openh_kin.dataset import OpenHKinematics
 
@@ -63,6 +171,9 @@ def test_frame_set_reads_the_dataset(stage1_inputs: tuple[Path, Path, Path]) -> 
         fs.features[:t].numpy(), FeatureStore(ft).episode(s["key"])["features"][s["video_frame"]]
     )
     torch.testing.assert_close(fs.position[:t], s["position_norm"].transpose(0, 1))
+    assert fs.episode is not None and fs.episode.shape == (len(fs),)
+    assert torch.equal(fs.episode[:t], torch.zeros(t, dtype=torch.int64))
+    assert int(fs.episode[-1]) == len(ds) - 1
 
 
 @pytest.mark.slow
