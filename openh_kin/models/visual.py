@@ -66,8 +66,8 @@ class VisualConfig:
         coord_scale: Factor on the image-centred landmark coordinates ``c = l - 0.5`` before
             ``f_fuse`` (an input scaling, not part of the paper, which gives none). The
             coordinates span about ``[-0.5, 0.5]`` and move by a hundredth within an episode,
-            while ``g`` and ``h`` have unit scale; a larger factor lets the fusion network use
-            them as readily as the appearance vectors.
+            while ``g`` and ``h`` have unit scale; the factor (default 10) lets the fusion
+            network use them as readily as the appearance vectors.
         input_dropout: Dropout probability on the stored grid ``F`` during training (a
             regulariser against memorising scenes; 0 = off; inactive in ``eval()``).
         appearance_dropout: During training, the probability that an arm-frame's appearance
@@ -91,7 +91,7 @@ class VisualConfig:
     n_landmarks: int = 6
     n_arms: int = 2
     sigma: float = 0.05
-    coord_scale: float = 1.0
+    coord_scale: float = 10.0
     input_dropout: float = 0.0
     appearance_dropout: float = 0.0
     orientation_head: str = "6d"

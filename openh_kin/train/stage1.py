@@ -86,7 +86,7 @@ class Stage1Config:
     jaw_delta: float = 1.0
     seed: int = 0
     network: VisualConfig = field(default_factory=VisualConfig)
-    group_frames: int = 16
+    group_frames: int = 4
     center_loss: bool = True
     frames_per_episode: int | None = None
 
@@ -504,7 +504,9 @@ def load_checkpoint(
             f"{CHECKPOINT_VERSION}"
         )
     net_cfg = dict(ck["config"]["network"])
-    net_cfg.setdefault("orientation_head", "quaternion")  # checkpoints before the 6-D head
+    # checkpoints written before these options behave as they did
+    net_cfg.setdefault("orientation_head", "quaternion")
+    net_cfg.setdefault("coord_scale", 1.0)
     net = VisualFeatureNet(VisualConfig(**net_cfg)).to(device)
     net.load_state_dict(ck["state_dict"])
     for p in net.parameters():

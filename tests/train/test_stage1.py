@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -137,7 +138,17 @@ def _offset_frames(n_ep: int, seed: int) -> FrameSet:
     )
 
 
+@pytest.fixture
+def one_thread() -> Iterator[None]:
+    """Run on one torch thread (bit-reproducible training curves whatever the machine)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.mark.slow
+@pytest.mark.usefixtures("one_thread")
 def test_centred_loss_learns_the_motion_a_per_frame_loss_misses() -> None:
     """The diagnosis of the constant stage-1 positions: centred targets need a centred loss."""
     train, test = _offset_frames(24, 0), _offset_frames(8, 1)
