@@ -199,7 +199,7 @@ def test_appearance_dropout_only_acts_in_training() -> None:
     # a dropped arm-frame's x^app is f_fuse of zeros, coordinates and availability only
     with torch.no_grad():
         k = 6
-        c = torch.where(av[..., None], lm - 0.5, torch.zeros(()))
+        c = torch.where(av[..., None], (lm - 0.5) * drop.config.coord_scale, torch.zeros(()))
         z = torch.cat([torch.zeros(5, 2, 128 * (1 + k)), c.flatten(2), av.float()], dim=-1)
         only_landmarks = drop.fuse(z)
     dropped = torch.isclose(out.x_app, only_landmarks, atol=1e-6).all(-1)
