@@ -17,10 +17,13 @@ from openh_kin.dataset._batching import (
     collate,
 )
 from openh_kin.dataset._core import ENV_ROOT, SPLITS, OpenHKinematics, default_cache_dir
+from openh_kin.dataset._disk import CACHE_SCHEMA, ENV_CACHE, default_disk_cache_dir
 from openh_kin.dataset._sources import LandmarkSource, StoreSource
 from openh_kin.dataset._stats import STATS_SCHEMA, STD_FLOOR, NormStats, quat_loss
 
 __all__ = [
+    "CACHE_SCHEMA",
+    "ENV_CACHE",
     "ENV_ROOT",
     "SPLITS",
     "STATS_SCHEMA",
@@ -35,5 +38,6 @@ __all__ = [
     "balanced_shards",
     "collate",
     "default_cache_dir",
+    "default_disk_cache_dir",
     "quat_loss",
 ]

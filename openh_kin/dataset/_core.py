@@ -46,6 +46,7 @@ from ._batching import (
     ShardedIterable,
     collate,
 )
+from ._disk import ENV_CACHE, DiskCache, cache_folder, default_disk_cache_dir, discard
 from ._sources import Pairing, StoreSource, check_unique, open_source, sync_module
 from ._stats import STATS_SCHEMA, NormStats, StatsAccumulator
 
@@ -79,7 +80,7 @@ _FILE_ROWS_CACHED = 2_000_000
 CACHE_AUTO_BYTES = 512 * 2**20
 """``cache=None`` keeps prepared episodes when the split's estimate is at most this (bytes)."""
 
-CACHE_MODES: tuple[str, ...] = ("lazy", "preload")
+CACHE_MODES: tuple[str, ...] = ("lazy", "preload", "disk")
 """String values of ``cache=`` (``True`` is ``"lazy"``)."""
 
 _NO_ANCHOR = np.array([0.0, 0.0, 0.0, 1.0])
@@ -219,6 +220,15 @@ class OpenHKinematics(Dataset[dict[str, Any]]):
             episodes are kept for windows). Each process holds at most the whole split:
             about 127 bytes per frame for the states plus ``2 F (2 s + 1)`` per store of ``F``
             features (``s`` bytes per value: 1.9 kB for the landmark store in float32).
+            ``"disk"``: the prepared episodes of the split are written once to a folder of
+            memory-mappable files under ``cache_dir`` (built at construction when missing,
+            reused by every later process and DataLoader worker; see docs/dataset.md). Any
+            change of an input (leaf files, splits, fold, offsets, retained intervals, stores,
+            statistics, dtype, package version) selects another folder, so it is rebuilt; a
+            damaged cache is rebuilt with a warning naming the file; an unwritable folder
+            falls back to ``"lazy"`` with a warning.
+        cache_dir: Folder of the disk caches; default ``$OPENH_CACHE``, else
+            ``default_cache_dir() / "dataset"``. Only with ``cache="disk"``.
         in_memory: Old name of ``cache="preload"``.
         dtype: Floating dtype of state and feature tensors (timestamps are float64).
         progress: Show progress bars while fitting statistics, indexing windows or
@@ -269,6 +279,7 @@ class OpenHKinematics(Dataset[dict[str, Any]]):
         fit_split: str | None = None,
         stats_cache: str | os.PathLike[str] | bool = True,
         cache: bool | str | None = None,
+        cache_dir: str | os.PathLike[str] | None = None,
         in_memory: bool = False,
         dtype: torch.dtype = torch.float32,
         progress: bool = True,
@@ -292,6 +303,16 @@ class OpenHKinematics(Dataset[dict[str, Any]]):
         self.camera = camera
         self.cache_mode = _check_cache(cache, in_memory)
         self.in_memory = self.cache_mode == "preload"
+        if cache_dir is not None and self.cache_mode != "disk":
+            raise ArgumentError(f"cache_dir={cache_dir!r} needs cache='disk'")
+        self.cache_dir: Path | None = (
+            (Path(cache_dir).expanduser() if cache_dir is not None else default_disk_cache_dir())
+            if self.cache_mode == "disk"
+            else None
+        )
+        self._disk: DiskCache | None = None
+        self.disk_cache_path: Path | None = None
+        self.disk_cache_built = False
         if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
             raise ArgumentError(f"dtype={dtype!r} must be a floating torch dtype")
         self.dtype = dtype
@@ -338,7 +359,9 @@ class OpenHKinematics(Dataset[dict[str, Any]]):
                 )
         elif stats is not None:
             raise ArgumentError("stats= was given with normalize=False; drop one of them")
-        if self.cached:  # the episodes read to fit the statistics are not read twice
+        if self.cache_mode == "disk":
+            self._open_disk_cache()
+        if self.cached and self._disk is None:  # the fit's episodes are not read twice
             for pos, key in enumerate(self.keys):
                 al = self._fitted.get(key)
                 if al is not None:
@@ -672,6 +695,99 @@ class OpenHKinematics(Dataset[dict[str, Any]]):
         self.__dict__.update(state)
         self._proc = _Process()
 
+    # ------------------------------------------------------------------ disk cache
+    def _disk_inputs(self) -> dict[str, Any]:
+        """Everything a prepared episode depends on, hashed (the disk cache's key)."""
+        from openh_kin.files import hash_files
+
+        leaves = sorted({parse_episode_key(k)[0] for k in self.keys})
+        meta = {}
+        for leaf in leaves:
+            r = self._reader(leaf)
+            files = [p for p in (r.path / "meta").rglob("*") if p.is_file()]
+            meta[leaf] = hash_files(files, root=r.path)
+        data = []
+        for key in self.keys:
+            leaf, idx = parse_episode_key(key)
+            f = self._reader(leaf).meta(idx).data_file
+            st = f.stat() if f.exists() else None
+            data.append(
+                f"{key}\t{f.name}\t{st.st_size if st else -1}\t{st.st_mtime_ns if st else -1}"
+            )
+        st_hash = (
+            hash_bytes(dumps_json(self.stats.to_dict()).encode("utf-8")) if self.stats else None
+        )
+        return {
+            "cohort": self.cohort.name,
+            "cohort_definition": self.cohort.definition_hash(),
+            "splits_checksum": self.splits_checksum,
+            "fold": self.fold,
+            "split": self.split,
+            "keys": hash_bytes("\n".join(self.keys).encode("utf-8")),
+            "leaf_meta": meta,
+            "data_files": hash_bytes("\n".join(data).encode("utf-8")),
+            "offsets": self.pairing.offsets_hash,
+            "retained": self.pairing.retained_hash,
+            "stores": {s.kind: s.digest() for s in self.sources},
+            "stats": st_hash,
+            "dtype": str(self.dtype),
+            "strict": self.strict,
+            "openh_kin_version": package_version(),
+        }
+
+    def _open_disk_cache(self) -> None:
+        """Open this split's disk cache, building it when missing, stale or damaged."""
+        assert self.cache_dir is not None
+        inputs = self._disk_inputs()
+        name = f"{self.cohort.name}-fold{self.fold}-{self.split}"
+        folder = cache_folder(self.cache_dir, name, inputs)
+        self.disk_cache_path = folder
+        n = len(self.keys)
+        try:
+            self._disk = DiskCache.open(folder, inputs, n)
+            self._fitted.clear()
+            return
+        except FileNotFoundError:
+            pass
+        except (FormatError, OSError, ValueError) as exc:
+            discard(folder, f"{exc}")
+
+        def episodes() -> Iterable[_Prepared]:
+            for pos in self._iter_progress(range(n), "writing the disk cache"):
+                al = self._fitted.pop(self.keys[pos], None)
+                yield self._prepare(al if al is not None else self._load(self.keys[pos]))
+
+        params = {
+            "cohort": self.cohort.name,
+            "fold": self.fold,
+            "split": self.split,
+            "dtype": str(self.dtype),
+            "normalize": self.normalize,
+            "episodes": n,
+        }
+        try:
+            self._disk = DiskCache.build(
+                folder, episodes(), inputs=inputs, parameters=params, n_episodes=n
+            )
+            self.disk_cache_built = True
+        except OSError as exc:
+            warnings.warn(
+                f"cannot write the dataset disk cache under {self.cache_dir} ({exc}); keeping "
+                "the prepared episodes in memory instead (cache='lazy'); pass a writable "
+                f"cache_dir= or set ${ENV_CACHE}",
+                UserWarning,
+                stacklevel=4,
+            )
+            self.cache_mode = "lazy"
+            self.disk_cache_path = None
+        finally:
+            self._process().files.clear()
+
+    @property
+    def disk_cache_bytes(self) -> int:
+        """Bytes of the disk cache's array files (0 without ``cache="disk"``)."""
+        return self._disk.nbytes if self._disk is not None else 0
+
     def _estimate_bytes(self) -> int:
         """Bytes the cache would hold for every episode of the split (declared lengths)."""
         frames = 0
@@ -688,13 +804,15 @@ class OpenHKinematics(Dataset[dict[str, Any]]):
         hit = self._cache.get(pos)
         if hit is not None:
             return hit
+        if self._disk is not None:
+            return self._disk.prepared(pos)
         proc = self._process()
         hit = proc.episodes.get(pos)
         if hit is not None:
             proc.episodes.move_to_end(pos)
             return hit
         p = self._prepare(self._load(self.keys[pos]))
-        if self.cached:
+        if self.cached and self._disk is None:
             self._cache[pos] = p
             if len(self._cache) == len(self.keys):
                 proc.files.clear()  # every episode is prepared: no file is read again
@@ -1159,7 +1277,7 @@ def _check_cache(cache: bool | str | None, in_memory: bool) -> str:
     if isinstance(cache, str) and cache in CACHE_MODES:
         return cache
     raise ArgumentError(
-        f"cache={cache!r} must be None (automatic), True, False, 'lazy' or 'preload'"
+        f"cache={cache!r} must be None (automatic), True, False, 'lazy', 'preload' or 'disk'"
     )
 
 
