@@ -30,9 +30,11 @@ from __future__ import annotations
 
 import argparse
 import gc
+import json
 import multiprocessing as mp
 import os
 import resource
+import subprocess
 import sys
 import tempfile
 import time
@@ -226,11 +228,84 @@ def loader_pass(ds: OpenHKinematics, workers: int) -> int:
     return n
 
 
-def fresh(root: Path, stats: Any, stores: Sequence[Path], cache: bool | str) -> OpenHKinematics:
+def fresh(
+    root: Path,
+    stats: Any,
+    stores: Sequence[Path],
+    cache: bool | str,
+    cache_dir: Path | None = None,
+) -> OpenHKinematics:
     """A new dataset with the statistics given (nothing read yet: a cold first epoch)."""
     return OpenHKinematics(
-        root, "main", 1, "all", stores=list(stores), stats=stats, cache=cache, progress=False
+        root,
+        "main",
+        1,
+        "all",
+        stores=list(stores),
+        stats=stats,
+        cache=cache,
+        cache_dir=cache_dir,
+        progress=False,
     )
+
+
+def leaf_positions(root: Path, ds: OpenHKinematics, leaf: str) -> list[int]:
+    """Sample positions of ``leaf``'s episodes in ``ds``, in the leaf's order."""
+    reader = LeafReader(root / leaf, root=root)
+    pos = {k: i for i, k in enumerate(ds.keys)}
+    return [pos[reader.episode_key(m.episode_index)] for m in reader.episodes]
+
+
+def disk_child(root: Path, cache_dir: Path, stats_dir: Path, stores: Sequence[Path]) -> None:
+    """In a new process: open a dataset over a built disk cache and run its first epoch."""
+    torch.set_num_threads(1)
+    leaf = get_cohort("main").leaves[0].path
+    c0, t0 = time.process_time(), time.perf_counter()
+    ds = OpenHKinematics(
+        root,
+        "main",
+        1,
+        "all",
+        stores=list(stores),
+        stats_cache=stats_dir,
+        cache="disk",
+        cache_dir=cache_dir,
+        progress=False,
+    )
+    c1, t1 = time.process_time(), time.perf_counter()
+    mine = leaf_positions(root, ds, leaf) if not stores else list(range(len(ds)))
+    c2, t2 = time.process_time(), time.perf_counter()
+    one_pass(ds, mine)
+    c3, t3 = time.process_time(), time.perf_counter()
+    one_pass(ds, mine)
+    c4, t4 = time.process_time(), time.perf_counter()
+    print(
+        json.dumps(
+            {
+                "built": ds.disk_cache_built,
+                "n": len(mine),
+                "open_s": t1 - t0,
+                "open_cpu_s": c1 - c0,
+                "first_s": t3 - t2,
+                "first_cpu_s": c3 - c2,
+                "second_s": t4 - t3,
+                "second_cpu_s": c4 - c3,
+            }
+        )
+    )
+
+
+def run_disk_child(
+    root: Path, cache_dir: Path, stats_dir: Path, stores: Sequence[Path]
+) -> dict[str, Any]:
+    """``disk_child`` in a new interpreter (imports outside its timings); its figures."""
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--disk-child", str(root)]
+    cmd += [str(cache_dir), str(stats_dir), *map(str, stores)]
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+    res: dict[str, Any] = json.loads(out.strip().splitlines()[-1])
+    if res["built"]:
+        raise SystemExit("the new process rebuilt the disk cache: its inputs differ")
+    return res
 
 
 def one_pass(ds: OpenHKinematics, items: Sequence[int] | None = None) -> int:
@@ -264,6 +339,14 @@ def bench_ours_vs_bare(root: Path, repeat: int, version: str) -> None:
         ref = {"observation.state": ref["observation.state"][items[0][2] : items[0][3]]}
     if not np.array_equal(s["position_m"][0].numpy(), ref["observation.state"][:, :3]):
         raise SystemExit("OpenHKinematics and pyarrow disagree on the first episode")
+    disk_dir = Path(tempfile.mkdtemp(prefix="bench_dataset_disk_"))
+    t0 = time.perf_counter()
+    built = fresh(root, stats, [store], "disk", disk_dir)
+    print(
+        f"disk cache (cache='disk') built in {time.perf_counter() - t0:.2f} s: "
+        f"{built.disk_cache_bytes / 2**20:.1f} MiB in {built.disk_cache_path}"
+    )
+    del built
     halves = [items[0::2], items[1::2]]
     ctx = mp.get_context("fork")
 
@@ -277,6 +360,10 @@ def bench_ours_vs_bare(root: Path, repeat: int, version: str) -> None:
             lambda: loader_pass(fresh(root, stats, [store], True), 2),
         ),
         "loader_warm": ("DataLoader b8 w2, warm (preloaded cache)", lambda: loader_pass(warm, 2)),
+        "loader_disk": (
+            "DataLoader b8 w2, new dataset over the disk cache",
+            lambda: loader_pass(fresh(root, stats, [store], "disk", disk_dir), 2),
+        ),
         "bare": ("bare pyarrow + h5py loop, 1 process", lambda: bare_pass(items, str(store), v3)),
         "bare2": ("bare pyarrow + h5py loop, 2 processes", bare2),
         "ours1_off": (
@@ -288,6 +375,10 @@ def bench_ours_vs_bare(root: Path, repeat: int, version: str) -> None:
             lambda: one_pass(fresh(root, stats, [store], True)),
         ),
         "ours1_warm": ("ds[i] 1 process, warm (cache filled)", lambda: one_pass(warm)),
+        "ours1_disk": (
+            "ds[i] 1 process, new dataset over the disk cache",
+            lambda: one_pass(fresh(root, stats, [store], "disk", disk_dir)),
+        ),
     }
     wall = dict.fromkeys(methods, float("inf"))
     cpu = dict.fromkeys(methods, float("inf"))
@@ -300,7 +391,7 @@ def bench_ours_vs_bare(root: Path, repeat: int, version: str) -> None:
     print(f"{head:52}{'episodes/s':>12}{'CPU ms/episode':>16}")
     for name, (label, _) in methods.items():
         print(f"{label:52}{n / wall[name]:12.1f}{1e3 * cpu[name] / n:16.2f}")
-    for kind in ("cold", "warm"):
+    for kind in ("cold", "warm", "disk"):
         lo = f"loader_{kind}"
         print(
             f"ratio DataLoader {kind} / bare 1-process: {wall['bare'] / wall[lo]:.2f}x wall, "
@@ -312,6 +403,9 @@ def bench_ours_vs_bare(root: Path, repeat: int, version: str) -> None:
         "processes), so it moves less with the load; episodes/s is wall clock. Cold rows "
         "include building the dataset (statistics given, so no fitting pass)."
     )
+    import shutil
+
+    shutil.rmtree(disk_dir, ignore_errors=True)
 
 
 def bench_lerobot(root: Path, repeat: int, version: str) -> None:
@@ -329,20 +423,22 @@ def bench_lerobot(root: Path, repeat: int, version: str) -> None:
         return
     leaf = get_cohort("main").leaves[0].path
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    t0 = time.perf_counter()
+    c0, t0 = time.process_time(), time.perf_counter()
     lr = LeRobotDataset(f"bench/{leaf.rsplit('/', 1)[-1]}", root=root / leaf, video_backend="pyav")
     hf = lr.hf_dataset.select_columns(["observation.state", "timestamp"])
-    t_open = time.perf_counter() - t0
+    t_open, c_open = time.perf_counter() - t0, time.process_time() - c0
     reader = LeafReader(root / leaf, root=root)
     bounds = []
     start = 0
     for m in reader.episodes:
         bounds.append((start, start + m.length))
         start += m.length
-    ds0 = OpenHKinematics(root, "main", 1, "all", stats_cache=False, cache=False, progress=False)
+    work = Path(tempfile.mkdtemp(prefix="bench_dataset_disk_"))
+    ds0 = OpenHKinematics(
+        root, "main", 1, "all", stats_cache=work / "stats", cache=False, progress=False
+    )
     stats = ds0.stats
-    pos = {k: i for i, k in enumerate(ds0.keys)}
-    mine = [pos[reader.episode_key(m.episode_index)] for m in reader.episodes]
+    mine = leaf_positions(root, ds0, leaf)
     n = len(mine)
 
     def theirs() -> int:
@@ -363,6 +459,12 @@ def bench_lerobot(root: Path, repeat: int, version: str) -> None:
     warm = fresh(root, stats, [], True)
     t_build = time.perf_counter() - t0
     one_pass(warm, mine)  # fills the cache: later passes are warm
+    t0 = time.perf_counter()
+    built = fresh(root, stats, [], "disk", work / "cache")
+    t_disk = time.perf_counter() - t0
+    n_all, mb = len(built), built.disk_cache_bytes / 2**20
+    del built
+    children = [run_disk_child(root, work / "cache", work / "stats", []) for _ in range(repeat)]
     holder: dict[str, OpenHKinematics] = {}
 
     def cold() -> int:  # a new dataset (built outside the timing), its first pass
@@ -400,10 +502,40 @@ def bench_lerobot(root: Path, repeat: int, version: str) -> None:
             f"{label:52}{n / wall[name]:12.1f}{1e6 * cpu[name] / n:16.1f}"
             f"{wall['theirs'] / wall[name]:11.1f}x{cpu['theirs'] / cpu[name]:10.1f}x"
         )
+    rows = {
+        "disk cold": ("new process, disk cache built: 1st epoch", "first"),
+        "disk second": ("new process, disk cache built: 2nd epoch", "second"),
+    }
+    for label, what in rows.values():
+        w = min(c[f"{what}_s"] for c in children)
+        c = min(c[f"{what}_cpu_s"] for c in children)
+        print(
+            f"{'OpenHKinematics ' + label:52}{n / w:12.1f}{1e6 * c / n:16.1f}"
+            f"{wall['theirs'] / w:11.1f}x{cpu['theirs'] / c:10.1f}x"
+        )
+    ow = min(c["open_s"] + c["first_s"] for c in children)
+    oc = min(c["open_cpu_s"] + c["first_cpu_s"] for c in children)
+    tw, tc = t_open + wall["theirs"], c_open + cpu["theirs"]
+    print(
+        f"opening + 1st epoch, new process over the disk cache: ours {ow:.3f} s ({oc:.3f} s CPU), "
+        f"LeRobotDataset opening + slices {tw:.3f} s ({tc:.3f} s CPU): {tw / ow:.1f}x wall, "
+        f"{tc / oc:.1f}x CPU"
+    )
+    print(
+        f"disk cache build (cache='disk', no cache yet, statistics given): {t_disk:.2f} s for "
+        f"the split's {n_all} episodes ({mb:.1f} MiB); a new process opening it: "
+        f"{min(c['open_s'] for c in children):.3f} s; LeRobotDataset opening {t_open:.2f} s "
+        f"for the leaf's {n} episodes"
+    )
     print(
         "ratio = lerobot's time / ours (target >= 10x). Cold: a new dataset's first pass "
-        "(reads, checks, pairing, alignment, normalisation); warm: later passes (cache)."
+        "(reads, checks, pairing, alignment, normalisation); warm: later passes (cache); "
+        "new process: a fresh interpreter over the disk cache built above (best of "
+        f"{repeat} processes), timed after its imports."
     )
+    import shutil
+
+    shutil.rmtree(work, ignore_errors=True)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -419,7 +551,12 @@ def main(argv: list[str] | None = None) -> int:
         default="all",
         help="run only the DataLoader-vs-bare part or only the lerobot part",
     )
+    p.add_argument("--disk-child", nargs="+", type=Path, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
+    if args.disk_child:
+        root, cache_dir, stats_dir, *stores = args.disk_child
+        disk_child(root, cache_dir, stats_dir, stores)
+        return 0
     if args.quick:
         args.episodes, args.repeat = 120, 1
     torch.set_num_threads(1)

@@ -149,10 +149,11 @@ class DiskCache:
         self.nbytes = int(sum(int(a["bytes"]) for a in self.arrays.values()))
         self._pid = -1
         self._maps: dict[str, NDArray[Any]] = {}
+        self._views: dict[int, _Prepared] = {}
 
     def __getstate__(self) -> dict[str, Any]:
         state = dict(self.__dict__)
-        state["_maps"], state["_pid"] = {}, -1  # each process maps the files itself
+        state["_maps"], state["_views"], state["_pid"] = {}, {}, -1  # each process maps its own
         return state
 
     @property
@@ -167,17 +168,22 @@ class DiskCache:
                 if int(np.prod(shape)) == 0:
                     maps[name] = np.zeros(shape, dtype=spec["dtype"])
                 else:
-                    maps[name] = np.memmap(
-                        self.folder / name, dtype=spec["dtype"], mode="r", shape=shape
-                    )
-            self._maps, self._pid = maps, os.getpid()
+                    mm = np.memmap(self.folder / name, dtype=spec["dtype"], mode="r", shape=shape)
+                    maps[name] = np.asarray(mm)  # a plain read-only view: cheaper slicing
+            self._maps, self._views, self._pid = maps, {}, os.getpid()
         return self._maps
 
     def prepared(self, pos: int) -> _Prepared:
         """Episode ``pos`` as read-only views into the maps (samples copy them)."""
+        m = self._map()
+        hit = self._views.get(pos)
+        if hit is None:
+            hit = self._views[pos] = self._make(m, pos)
+        return hit
+
+    def _make(self, m: Mapping[str, NDArray[Any]], pos: int) -> _Prepared:
         from ._core import _Prepared
 
-        m = self._map()
         a, b = int(self.offsets[pos]), int(self.offsets[pos + 1])
         frame: dict[str, NDArray[Any]] = {}
         arm: dict[str, NDArray[Any]] = {}
