@@ -21,6 +21,7 @@ once per process, so forked and spawned DataLoader workers share the page cache.
 from __future__ import annotations
 
 import hashlib
+import mmap
 import os
 import shutil
 import uuid
@@ -69,6 +70,20 @@ def _probe_hash(path: Path, size: int) -> str:
             fh.seek(max(size - _PROBE, _PROBE))
             h.update(fh.read(_PROBE))
     return "sha256:" + h.hexdigest()
+
+
+def _map_file(path: Path, dtype: str, shape: tuple[int, ...]) -> NDArray[Any]:
+    """A read-only array over a memory map of ``path``, its pages faulted in at once.
+
+    ``MAP_POPULATE`` (Linux) reads the file's pages into the map in one call, instead of one
+    page fault per 4 kB on a first epoch; elsewhere a plain ``numpy.memmap``.
+    """
+    populate = getattr(mmap, "MAP_POPULATE", 0)
+    if not populate:
+        return np.asarray(np.memmap(path, dtype=dtype, mode="r", shape=shape))
+    with open(path, "rb") as fh:
+        m = mmap.mmap(fh.fileno(), 0, flags=mmap.MAP_SHARED | populate, prot=mmap.PROT_READ)
+    return np.frombuffer(m, dtype=dtype).reshape(shape)  # the array keeps the map alive
 
 
 class _Writer:
@@ -168,8 +183,7 @@ class DiskCache:
                 if int(np.prod(shape)) == 0:
                     maps[name] = np.zeros(shape, dtype=spec["dtype"])
                 else:
-                    mm = np.memmap(self.folder / name, dtype=spec["dtype"], mode="r", shape=shape)
-                    maps[name] = np.asarray(mm)  # a plain read-only view: cheaper slicing
+                    maps[name] = _map_file(self.folder / name, spec["dtype"], shape)
             self._maps, self._views, self._pid = maps, {}, os.getpid()
         return self._maps
 
