@@ -33,7 +33,7 @@ Transformer and PatchTST mix frames of two recording intervals (attention spans 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Literal
 
 import torch
@@ -44,6 +44,7 @@ from openh_kin.errors import ArgumentError
 from openh_kin.models.reference import (
     FlatInputs,
     ReferenceStats,
+    check_positive_ints,
     flat_inputs,
     sinusoidal_encoding,
 )
@@ -116,15 +117,7 @@ class BaselineConfig:
     patch_d_ff: int = 256
 
     def __post_init__(self) -> None:
-        ints = [
-            f.name
-            for f in fields(self)
-            if isinstance(getattr(self, f.name), int)
-            and not isinstance(getattr(self, f.name), bool)
-        ]
-        bad = [n for n in ints if getattr(self, n) <= 0]
-        if bad:
-            raise ArgumentError(f"BaselineConfig: {', '.join(bad)} must be > 0, got {self}")
+        check_positive_ints(self)
         if self.d_model % self.n_heads or self.d_model % self.patch_heads:
             raise ArgumentError(
                 f"BaselineConfig: d_model={self.d_model} must be a multiple of n_heads="

@@ -62,6 +62,7 @@ __all__ = [
     "ReferenceStats",
     "TemporalBlock",
     "TemporalConvNet",
+    "check_positive_ints",
     "flat_inputs",
     "interval_ids",
     "sinusoidal_encoding",
@@ -69,6 +70,16 @@ __all__ = [
 
 
 # ---------------------------------------------------------------------------------- config
+
+
+def check_positive_ints(config: Any) -> None:
+    """Raise ``ArgumentError`` naming every integer (not bool) field of a config dataclass <= 0."""
+    values = {f.name: getattr(config, f.name) for f in fields(config)}
+    ints = [n for n, v in values.items() if isinstance(v, int) and not isinstance(v, bool)]
+    bad = [n for n in ints if getattr(config, n) <= 0]
+    if bad:
+        name = type(config).__name__
+        raise ArgumentError(f"{name}: {', '.join(bad)} must be > 0, got {config}")
 
 
 @dataclass(frozen=True)
@@ -140,15 +151,7 @@ class ReferenceConfig:
     reconstruction: bool = True
 
     def __post_init__(self) -> None:
-        positive = [
-            f.name
-            for f in fields(self)
-            if isinstance(getattr(self, f.name), int)
-            and not isinstance(getattr(self, f.name), bool)
-        ]
-        bad = [n for n in positive if getattr(self, n) <= 0]
-        if bad:
-            raise ArgumentError(f"ReferenceConfig: {', '.join(bad)} must be > 0, got {self}")
+        check_positive_ints(self)
         if self.d_model % self.n_heads:
             raise ArgumentError(
                 f"ReferenceConfig: d_model={self.d_model} must be a multiple of "
