@@ -950,6 +950,11 @@ _USE_COMPILED = True
 """Use the compiled CPU passes when numba is importable (tests switch this off for the oracle)."""
 
 
+def _np(t: torch.Tensor) -> np.ndarray[Any, Any]:
+    """A contiguous numpy view of a detached CPU tensor (the compiled passes' input)."""
+    return t.detach().contiguous().numpy()
+
+
 def _u8(mask: torch.Tensor | None, shape: tuple[int, int]) -> np.ndarray[Any, Any]:
     if mask is None:
         return np.ones(shape, dtype=np.uint8)
@@ -984,12 +989,12 @@ class _EuclideanWLSCompiled(torch.autograd.Function):
         kern = _compiled_kernels()
         n, t, k = obs.shape
         np_dtype = np.float64 if obs.dtype == torch.float64 else np.float32
-        w_n = w.detach().contiguous().numpy()
-        v_n = v.detach().contiguous().numpy()
-        lam_n = lam.detach().contiguous().numpy()
-        s_n = inv_s2.detach().contiguous().numpy()
-        obs_n = obs.detach().contiguous().numpy()
-        incr_n = incr.detach().contiguous().numpy()
+        w_n = _np(w)
+        v_n = _np(v)
+        lam_n = _np(lam)
+        s_n = _np(inv_s2)
+        obs_n = _np(obs)
+        incr_n = _np(incr)
         fm_n = _u8(fm, (n, t))
         pm_n = _u8(pm, (n, t - 1))
         bd = (False, 1.0, 1.0, 0.0, 0.0) if bounds is None else (True, *_bound_values(bounds))
@@ -1069,12 +1074,12 @@ class _QuaternionWLSCompiled(torch.autograd.Function):
         kern = _compiled_kernels()
         n, t, _ = obs.shape
         np_dtype = np.float64 if obs.dtype == torch.float64 else np.float32
-        w_n = w.detach().contiguous().numpy()
-        v_n = v.detach().contiguous().numpy()
-        a_n = a.detach().contiguous().numpy()
-        b_n = b.detach().contiguous().numpy()
-        obs_n = obs.detach().contiguous().numpy()
-        incr_n = incr.detach().contiguous().numpy()
+        w_n = _np(w)
+        v_n = _np(v)
+        a_n = _np(a)
+        b_n = _np(b)
+        obs_n = _np(obs)
+        incr_n = _np(incr)
         fm_n = _u8(fm, (n, t))
         pm_n = _u8(pm, (n, t - 1))
         bd = (False, 1.0, 1.0, 0.0, 0.0) if bounds is None else (True, *_bound_values(bounds))
@@ -1116,7 +1121,7 @@ class _QuaternionWLSCompiled(torch.autograd.Function):
         no, nd, c, eps, z, qh, ny = ctx.arrays2
         n, t = ny.shape
         gz = np.empty_like(z)
-        kern.backward_pre(grad.detach().contiguous().numpy(), qh, ny, c, fm_n, gz)
+        kern.backward_pre(_np(grad), qh, ny, c, fm_n, gz)
         lam = _lapack_solve(ctx.factors, torch.from_numpy(gz).permute(1, 2, 0))
         g_wq = np.empty_like(ny)
         g_vq = np.empty_like(nd)
