@@ -60,38 +60,46 @@ def forward_pre(
     vq: np.ndarray[Any, Any],
     fm: np.ndarray[Any, Any],
     pm: np.ndarray[Any, Any],
-    zero_tol: float,
+    zero_tol: Any,
+    tiny: Any,
+    one: Any,
     no: np.ndarray[Any, Any],
     nd: np.ndarray[Any, Any],
     c: np.ndarray[Any, Any],
     eps: np.ndarray[Any, Any],
     rhs_cm: np.ndarray[Any, Any],
     diag: np.ndarray[Any, Any],
+    off: np.ndarray[Any, Any],
 ) -> int:
     """Normalisation, cumulative rotations (reset at every interval start), ``õ = ε o ⊗ C⁻¹``.
 
     Writes ``C`` into ``c``, the right-hand side ``wq·õ`` into ``rhs_cm``, the norms ``no, nd``
-    (clamped below at 1e-12; ``nd = 1`` off pairs), the signs ``eps`` and the matrix diagonal
-    ``diag = wq + vq_{t-1} + vq_t``. Returns the flat index ``n·T + t`` of the first real frame
-    whose observation has norm below ``zero_tol``, or ``-1``.
+    (clamped below at ``tiny``; ``nd = 1`` off pairs), the signs ``eps``, the matrix diagonal
+    ``diag = wq + vq_{t-1} + vq_t`` and ``off (N, T)``: ``-vq_t`` with a zero in the last
+    column (the joined system's coupling, read by LAPACK as ``off.ravel()[:-1]``). ``zero_tol``,
+    ``tiny`` and ``one`` are scalars of the arrays' dtype, so float32 inputs are computed in
+    float32 throughout (no conversions). Returns the flat index ``n·T + t`` of the first real
+    frame whose observation has norm below ``zero_tol``, or ``-1``.
     """
     n_seq, t_len = wq.shape
+    zero = one - one
     bad = -1
     for n in range(n_seq):
-        cx, cy, cz, cw = 0.0, 0.0, 0.0, 1.0
-        rx, ry, rz, rw = 0.0, 0.0, 0.0, 1.0
+        cx, cy, cz, cw = zero, zero, zero, one
+        rx, ry, rz, rw = zero, zero, zero, one
         for t in range(t_len):
             start = t == 0
             if t > 0:
                 p = t - 1
                 if pm[n, p]:
                     dx, dy, dz, dw = incr[n, p, 0], incr[n, p, 1], incr[n, p, 2], incr[n, p, 3]
-                    nrm = max(math.sqrt(dx * dx + dy * dy + dz * dz + dw * dw), 1e-12)
-                    dx, dy, dz, dw = dx / nrm, dy / nrm, dz / nrm, dw / nrm
+                    nrm = max(math.sqrt(dx * dx + dy * dy + dz * dz + dw * dw), tiny)
+                    inv = one / nrm
+                    dx, dy, dz, dw = dx * inv, dy * inv, dz * inv, dw * inv
                     cx, cy, cz, cw = _qmul(cx, cy, cz, cw, dx, dy, dz, dw)
                 else:
-                    nrm = 1.0
-                    cx, cy, cz, cw = 0.0, 0.0, 0.0, 1.0
+                    nrm = one
+                    cx, cy, cz, cw = zero, zero, zero, one
                     start = True
                 nd[n, p] = nrm
             c[n, t, 0], c[n, t, 1], c[n, t, 2], c[n, t, 3] = cx, cy, cz, cw
@@ -101,22 +109,26 @@ def forward_pre(
                 d_t += vq[n, t - 1]
             if t < t_len - 1:
                 d_t += vq[n, t]
+                off[n, t] = -vq[n, t]
+            else:
+                off[n, t] = zero
             diag[n, t] = d_t
             if fm[n, t]:
                 ox, oy, oz, ow = obs[n, t, 0], obs[n, t, 1], obs[n, t, 2], obs[n, t, 3]
                 nrm = math.sqrt(ox * ox + oy * oy + oz * oz + ow * ow)
                 if nrm < zero_tol and bad < 0:
                     bad = n * t_len + t
-                nrm = max(nrm, 1e-12)
-                ox, oy, oz, ow = ox / nrm, oy / nrm, oz / nrm, ow / nrm
+                nrm = max(nrm, tiny)
+                inv = one / nrm
+                ox, oy, oz, ow = ox * inv, oy * inv, oz * inv, ow * inv
             else:
-                nrm = 1e-12
-                ox, oy, oz, ow = 0.0, 0.0, 0.0, 0.0
+                nrm = tiny
+                ox, oy, oz, ow = zero, zero, zero, zero
             no[n, t] = nrm
             ax, ay, az, aw = _qmul(ox, oy, oz, ow, -cx, -cy, -cz, cw)  # o ⊗ C⁻¹
             if start:
                 rx, ry, rz, rw = ax, ay, az, aw
-            e = -1.0 if ax * rx + ay * ry + az * rz + aw * rw < 0.0 else 1.0
+            e = -one if ax * rx + ay * ry + az * rz + aw * rw < zero else one
             eps[n, t] = e
             s = e * w_t
             rhs_cm[0, n, t], rhs_cm[1, n, t] = s * ax, s * ay
@@ -129,23 +141,25 @@ def forward_post(
     z_cm: np.ndarray[Any, Any],
     c: np.ndarray[Any, Any],
     fm: np.ndarray[Any, Any],
+    tiny: Any,
+    one: Any,
     qh: np.ndarray[Any, Any],
     ny: np.ndarray[Any, Any],
 ) -> None:
     """``q̂ = N(Z ⊗ C)`` into ``qh`` (zeros at padding), the norms ``|Z ⊗ C|`` into ``ny``."""
     n_seq, t_len = ny.shape
+    zero = one - one
     for n in range(n_seq):
         for t in range(t_len):
             yx, yy, yz, yw = _qmul(
                 z_cm[0, n, t], z_cm[1, n, t], z_cm[2, n, t], z_cm[3, n, t],
                 c[n, t, 0], c[n, t, 1], c[n, t, 2], c[n, t, 3],
             )  # fmt: skip
-            nrm = max(math.sqrt(yx * yx + yy * yy + yz * yz + yw * yw), 1e-12)
+            nrm = max(math.sqrt(yx * yx + yy * yy + yz * yz + yw * yw), tiny)
             ny[n, t] = nrm
-            if not fm[n, t]:
-                nrm = math.inf
+            inv = one / nrm if fm[n, t] else zero
             qh[n, t, 0], qh[n, t, 1], qh[n, t, 2], qh[n, t, 3] = (
-                yx / nrm, yy / nrm, yz / nrm, yw / nrm
+                yx * inv, yy * inv, yz * inv, yw * inv
             )  # fmt: skip
 
 
@@ -156,25 +170,33 @@ def backward_pre(
     ny: np.ndarray[Any, Any],
     c: np.ndarray[Any, Any],
     fm: np.ndarray[Any, Any],
+    one: Any,
     gz_cm: np.ndarray[Any, Any],
+    rhs_cm: np.ndarray[Any, Any],
 ) -> None:
-    """``∂Z = ((∂q̂ - q̂ <q̂, ∂q̂>) / |y|) ⊗ C⁻¹`` (zero at padding) into ``gz_cm``."""
+    """``∂Z = ((∂q̂ - q̂ <q̂, ∂q̂>) / |y|) ⊗ C⁻¹`` (zero at padding) into ``gz_cm`` and ``rhs_cm``.
+
+    ``rhs_cm`` is the copy the adjoint solve overwrites with ``λ`` (``gz_cm`` is read again
+    after it).
+    """
     n_seq, t_len = ny.shape
+    zero = one - one
     for n in range(n_seq):
         for t in range(t_len):
             if fm[n, t]:
                 gx, gy, gzz, gw = grad[n, t, 0], grad[n, t, 1], grad[n, t, 2], grad[n, t, 3]
                 qx, qy, qz, qw = qh[n, t, 0], qh[n, t, 1], qh[n, t, 2], qh[n, t, 3]
                 dot = qx * gx + qy * gy + qz * gzz + qw * gw
-                inv = 1.0 / ny[n, t]
+                inv = one / ny[n, t]
                 gx, gy = (gx - qx * dot) * inv, (gy - qy * dot) * inv
                 gzz, gw = (gzz - qz * dot) * inv, (gw - qw * dot) * inv
                 ax, ay, az, aw = _qmul(
                     gx, gy, gzz, gw, -c[n, t, 0], -c[n, t, 1], -c[n, t, 2], c[n, t, 3]
                 )
             else:
-                ax, ay, az, aw = 0.0, 0.0, 0.0, 0.0
+                ax, ay, az, aw = zero, zero, zero, zero
             gz_cm[0, n, t], gz_cm[1, n, t], gz_cm[2, n, t], gz_cm[3, n, t] = ax, ay, az, aw
+            rhs_cm[0, n, t], rhs_cm[1, n, t], rhs_cm[2, n, t], rhs_cm[3, n, t] = ax, ay, az, aw
 
 
 @_jit
@@ -188,31 +210,54 @@ def backward_post(
     nd: np.ndarray[Any, Any],
     c: np.ndarray[Any, Any],
     eps: np.ndarray[Any, Any],
+    w: np.ndarray[Any, Any],
+    v: np.ndarray[Any, Any],
+    a: np.ndarray[Any, Any],
+    b: np.ndarray[Any, Any],
     wq: np.ndarray[Any, Any],
+    vq: np.ndarray[Any, Any],
+    mean: np.ndarray[Any, Any],
     fm: np.ndarray[Any, Any],
     pm: np.ndarray[Any, Any],
-    g_wq: np.ndarray[Any, Any],
-    g_vq: np.ndarray[Any, Any],
+    normalize: bool,
+    w_min: Any,
+    w_max: Any,
+    v_min: Any,
+    v_max: Any,
+    one: Any,
+    g_w: np.ndarray[Any, Any],
+    g_v: np.ndarray[Any, Any],
+    g_a: np.ndarray[Any, Any],
+    g_b: np.ndarray[Any, Any],
     g_obs: np.ndarray[Any, Any],
     g_incr: np.ndarray[Any, Any],
 ) -> None:
-    """All input gradients from ``λ = A⁻¹ ∂Z``, in one reverse pass per sequence.
+    """All input gradients from ``λ = A⁻¹ ∂Z``: one reverse pass per sequence, then its weights.
 
     ``∂wq = <λ, õ - Z>``; ``∂vq_t = -<Δλ_t, ΔZ_t>``; ``∂raw = ε wq λ``; ``∂o`` through
     ``raw = o ⊗ C⁻¹`` and the normalisation; ``∂d_t = C_t⁻¹ ⊗ R_{t+1} ⊗ C_{t+1}`` projected
     through the normalisation of ``d_t``, with ``R_t = Σ_{s>=t in t's interval} (Z_s* ⊗ ∂Z_s +
     ∂raw_s* ⊗ raw_s)`` a running sum restarted at every gap (zero off pairs and at padding).
+    ``∂wq`` and ``∂vq`` are held in ``g_w``, ``g_v`` while the sequence is in cache and turned
+    into the gradients of the raw ``w, v, a, b`` there, as :func:`weights_backward` does.
+    Scalars (bounds, ``one``) are of the arrays' dtype; the two per-sequence sums are float64.
     """
     n_seq, t_len = wq.shape
+    zero = one - one
+    share_t = np.empty(1, dtype=g_w.dtype)
     for n in range(n_seq):
-        sx, sy, sz, sw = 0.0, 0.0, 0.0, 0.0
+        sx, sy, sz, sw = zero, zero, zero, zero
+        acc_w = 0.0
+        acc_v = 0.0
+        count = 0
         for t in range(t_len - 1, -1, -1):
             lx, ly, lz, lw = lam_cm[0, n, t], lam_cm[1, n, t], lam_cm[2, n, t], lam_cm[3, n, t]
             zx, zy, zz, zw = z_cm[0, n, t], z_cm[1, n, t], z_cm[2, n, t], z_cm[3, n, t]
             cx, cy, cz, cw = c[n, t, 0], c[n, t, 1], c[n, t, 2], c[n, t, 3]
             e = eps[n, t]
-            if fm[n, t]:
-                inv = 1.0 / no[n, t]
+            real = fm[n, t]
+            if real:
+                inv = one / no[n, t]
                 ox, oy, oz, ow = (
                     obs[n, t, 0] * inv,
                     obs[n, t, 1] * inv,
@@ -220,19 +265,23 @@ def backward_post(
                     obs[n, t, 3] * inv,
                 )
             else:
-                inv = 0.0
-                ox, oy, oz, ow = 0.0, 0.0, 0.0, 0.0
+                inv = zero
+                ox, oy, oz, ow = zero, zero, zero, zero
             ax, ay, az, aw = _qmul(ox, oy, oz, ow, -cx, -cy, -cz, cw)  # raw = o ⊗ C⁻¹
-            g_wq[n, t] = (
-                lx * (e * ax - zx) + ly * (e * ay - zy) + lz * (e * az - zz) + lw * (e * aw - zw)
-            )
+            gwq = lx * (e * ax - zx) + ly * (e * ay - zy) + lz * (e * az - zz) + lw * (e * aw - zw)
+            g_w[n, t] = gwq
+            if real:
+                acc_w += gwq * wq[n, t]
+                count += 1
             if t < t_len - 1:
-                g_vq[n, t] = -(
+                gvq = -(
                     (lam_cm[0, n, t + 1] - lx) * (z_cm[0, n, t + 1] - zx)
                     + (lam_cm[1, n, t + 1] - ly) * (z_cm[1, n, t + 1] - zy)
                     + (lam_cm[2, n, t + 1] - lz) * (z_cm[2, n, t + 1] - zz)
                     + (lam_cm[3, n, t + 1] - lw) * (z_cm[3, n, t + 1] - zw)
                 )
+                g_v[n, t] = gvq
+                acc_v += gvq * vq[n, t]  # vq is zero off pairs
             s = wq[n, t] * e
             rx, ry, rz, rw = lx * s, ly * s, lz * s, lw * s  # ∂raw
             bx, by, bz, bw = _qmul(rx, ry, rz, rw, cx, cy, cz, cw)  # ∂on = ∂raw ⊗ C
@@ -254,13 +303,14 @@ def backward_post(
                 continue
             p = t - 1
             if not pm[n, p]:
-                g_incr[n, p, 0], g_incr[n, p, 1], g_incr[n, p, 2], g_incr[n, p, 3] = 0, 0, 0, 0
+                g_incr[n, p, 0], g_incr[n, p, 1] = zero, zero
+                g_incr[n, p, 2], g_incr[n, p, 3] = zero, zero
                 continue
             ax, ay, az, aw = _qmul(sx, sy, sz, sw, cx, cy, cz, cw)  # R_t ⊗ C_t
             ax, ay, az, aw = _qmul(
                 -c[n, p, 0], -c[n, p, 1], -c[n, p, 2], c[n, p, 3], ax, ay, az, aw
             )  # C_{t-1}⁻¹ ⊗ R_t ⊗ C_t
-            inv = 1.0 / nd[n, p]
+            inv = one / nd[n, p]
             ex, ey, ez, ew = (
                 incr[n, p, 0] * inv,
                 incr[n, p, 1] * inv,
@@ -270,6 +320,23 @@ def backward_post(
             dot = ex * ax + ey * ay + ez * az + ew * aw
             g_incr[n, p, 0], g_incr[n, p, 1] = (ax - ex * dot) * inv, (ay - ey * dot) * inv
             g_incr[n, p, 2], g_incr[n, p, 3] = (az - ez * dot) * inv, (aw - ew * dot) * inv
+        # the weights' adjoint (weights_backward) on this sequence's ∂wq (g_w), ∂vq (g_v)
+        m = mean[n]
+        sa = a[n] / m
+        sb = b[n] / m
+        g_a[n] = acc_w / a[n] if a[n] != 0.0 else 0.0
+        g_b[n] = acc_v / b[n] if b[n] != 0.0 else 0.0
+        g_m = -(acc_w + acc_v) / m if (normalize and count > 0) else 0.0
+        share_t[0] = g_m / count if count > 0 else 0.0
+        share = share_t[0]
+        for t in range(t_len):
+            x = w[n, t]
+            inside = (not normalize) or (w_min <= x <= w_max)
+            g_w[n, t] = sa * g_w[n, t] + share if (fm[n, t] and inside) else zero
+        for t in range(t_len - 1):
+            y = v[n, t]
+            inside = (not normalize) or (v_min <= y <= v_max)
+            g_v[n, t] = sb * g_v[n, t] if (pm[n, t] and inside) else zero
 
 
 @_jit
@@ -292,7 +359,9 @@ def weights_forward(
     """``wq = a w_n``, ``vq = b v_n`` with ``normalize_weights``' bound and real-frame mean.
 
     ``normalize=False``: no bound and ``mean = 1``. Off ``fm`` the value of ``w`` is ignored
-    (``w_n = 1``), off ``pm`` that of ``v`` (``vq = 0``), so NaN there is harmless.
+    (``w_n = 1``), off ``pm`` that of ``v`` (``vq = 0``), so NaN there is harmless. The bounds
+    are scalars of the arrays' dtype (no float64 conversions in float32); the mean's sum is
+    float64.
     """
     n_seq, t_len = w.shape
     for n in range(n_seq):
@@ -305,8 +374,8 @@ def weights_forward(
                     x = min(max(x, w_min), w_max)
                 total += x
                 count += 1
-        m = total / count if (normalize and count > 0) else 1.0
-        mean[n] = m
+        mean[n] = total / count if (normalize and count > 0) else 1.0
+        m = mean[n]  # in the arrays' dtype from here on
         sa = a[n] / m
         sb = b[n] / m
         for t in range(t_len):
@@ -357,6 +426,7 @@ def weights_backward(
     ``∂a = Σ ∂wq wq / a``, ``∂b = Σ ∂vq vq / b`` (sums over real frames and pairs).
     """
     n_seq, t_len = w.shape
+    share_t = np.empty(1, dtype=g_w.dtype)
     for n in range(n_seq):
         m = mean[n]
         sa = a[n] / m
@@ -374,7 +444,8 @@ def weights_backward(
         g_a[n] = acc_w / a[n] if a[n] != 0.0 else 0.0
         g_b[n] = acc_v / b[n] if b[n] != 0.0 else 0.0
         g_m = -(acc_w + acc_v) / m if (normalize and count > 0) else 0.0
-        share = g_m / count if count > 0 else 0.0
+        share_t[0] = g_m / count if count > 0 else 0.0
+        share = share_t[0]  # in the arrays' dtype
         for t in range(t_len):
             if fm[n, t]:
                 x = w[n, t]

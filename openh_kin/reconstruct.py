@@ -100,16 +100,33 @@ def _lapack_factor(
 ) -> _LapackFactors:
     """Factor all N systems as one block-diagonal system of size N*T (zero coupling between)."""
     n, t = diag.shape
-    pttrf, _ = _lapack_funcs(diag.dtype)
     d = diag.detach().cpu().numpy().reshape(-1)
     e_full = np.empty((n, t), dtype=d.dtype)
     e_full[:, : t - 1] = off.detach().cpu().numpy()
     e_full[:, t - 1] = 0.0  # no coupling between consecutive systems of the joined system
+    return _pttrf_joined(d, e_full, batch_shape, diag.dtype, overwrite_d=False)
+
+
+def _pttrf_joined(
+    d: np.ndarray[Any, Any],
+    e_full: np.ndarray[Any, Any],
+    batch_shape: tuple[int, ...],
+    dtype: torch.dtype,
+    *,
+    overwrite_d: bool,
+) -> _LapackFactors:
+    """``?pttrf`` of the joined system: ``d (N*T,)``, ``e_full (N, T)`` (last column zero).
+
+    ``e_full`` is always overwritten by the factor; ``d`` only with ``overwrite_d`` (a buffer
+    the caller owns).
+    """
+    n, t = e_full.shape
+    pttrf, _ = _lapack_funcs(dtype)
     e = e_full.reshape(-1)[:-1]
     if n * t == 1:  # scipy's f2py wrappers reject n = 1 (empty e); add a decoupled unit row
         d = np.concatenate([d, np.ones(1, dtype=d.dtype)])
         e = np.zeros(1, dtype=d.dtype)
-    df, ef, info = pttrf(d, e, overwrite_d=0, overwrite_e=1)
+    df, ef, info = pttrf(d, e, overwrite_d=int(overwrite_d), overwrite_e=1)
     if info > 0:
         k = info - 1
         raise SolverError(
@@ -126,7 +143,7 @@ def _lapack_factor(
         raise SolverError(
             _pivot_error("lapack", k // t, batch_shape, f"non-finite pivot at frame {k % t}")
         )
-    return _LapackFactors(df, ef, (n, t), diag.dtype)
+    return _LapackFactors(df, ef, (n, t), dtype)
 
 
 def _lapack_solve(f: _LapackFactors, rhs: torch.Tensor) -> torch.Tensor:
@@ -143,6 +160,26 @@ def _lapack_solve(f: _LapackFactors, rhs: torch.Tensor) -> torch.Tensor:
     # pttrs returns Fortran order; keep it (a component-major view) rather than copy.
     out = torch.from_numpy(x.reshape(n, t, k))
     return out.to(device=rhs.device, dtype=rhs.dtype)
+
+
+def _lapack_solve_cm(f: _LapackFactors, b_cm: np.ndarray[Any, Any]) -> np.ndarray[Any, Any]:
+    """Solve in place: ``b_cm (K, N, T)`` C-contiguous, a buffer the caller owns; returns it.
+
+    ``b_cm.reshape(K, N*T).T`` is the Fortran-ordered ``(N*T, K)`` right-hand side LAPACK reads
+    and overwrites, so no copy is made (except in the padded ``N*T = 1`` case).
+    """
+    k, n, t = b_cm.shape
+    if f.d.shape[0] != n * t:  # the padded n = 1 case of _pttrf_joined
+        x = _lapack_solve(f, torch.from_numpy(b_cm).permute(1, 2, 0)).numpy()
+        b_cm[...] = x.transpose(2, 0, 1)
+        return b_cm
+    _, pttrs = _lapack_funcs(f.dtype)
+    x, info = pttrs(f.d, f.e, b_cm.reshape(k, n * t).T, overwrite_b=1)
+    if info != 0:  # pragma: no cover - only argument errors are possible here
+        raise SolverError(f"LAPACK pttrs failed with info={info}")
+    if not np.shares_memory(x, b_cm):  # pragma: no cover - f2py copied (unexpected layout)
+        b_cm[...] = x.T.reshape(k, n, t)
+    return b_cm
 
 
 @dataclass
@@ -997,7 +1034,7 @@ class _EuclideanWLSCompiled(torch.autograd.Function):
         incr_n = _np(incr)
         fm_n = _u8(fm, (n, t))
         pm_n = _u8(pm, (n, t - 1))
-        bd = (False, 1.0, 1.0, 0.0, 0.0) if bounds is None else (True, *_bound_values(bounds))
+        bd = _bounds_tuple(bounds, np_dtype)
         ones = np.ones(n, dtype=np_dtype)
         wq = np.empty((n, t), dtype=np_dtype)
         vq = np.empty((n, t - 1), dtype=np_dtype)
@@ -1074,6 +1111,8 @@ class _QuaternionWLSCompiled(torch.autograd.Function):
         kern = _compiled_kernels()
         n, t, _ = obs.shape
         np_dtype = np.float64 if obs.dtype == torch.float64 else np.float32
+        one = np_dtype(1.0)
+        tiny = np_dtype(1e-12)
         w_n = _np(w)
         v_n = _np(v)
         a_n = _np(a)
@@ -1082,7 +1121,7 @@ class _QuaternionWLSCompiled(torch.autograd.Function):
         incr_n = _np(incr)
         fm_n = _u8(fm, (n, t))
         pm_n = _u8(pm, (n, t - 1))
-        bd = (False, 1.0, 1.0, 0.0, 0.0) if bounds is None else (True, *_bound_values(bounds))
+        bd = _bounds_tuple(bounds, np_dtype)
         wq = np.empty((n, t), dtype=np_dtype)
         vq = np.empty((n, t - 1), dtype=np_dtype)
         mean = np.empty(n, dtype=np_dtype)
@@ -1091,23 +1130,24 @@ class _QuaternionWLSCompiled(torch.autograd.Function):
         nd = np.empty((n, t - 1), dtype=np_dtype)
         c = np.empty((n, t, 4), dtype=np_dtype)
         eps = np.empty((n, t), dtype=np_dtype)
-        rhs = np.empty((4, n, t), dtype=np_dtype)
+        z = np.empty((4, n, t), dtype=np_dtype)  # right-hand side, then (in place) Z*
         diag = np.empty((n, t), dtype=np_dtype)
+        off = np.empty((n, t), dtype=np_dtype)
         bad = kern.forward_pre(
-            obs_n, incr_n, wq, vq, fm_n, pm_n, quat.ZERO_NORM_TOL, no, nd, c, eps, rhs, diag
-        )
+            obs_n, incr_n, wq, vq, fm_n, pm_n, np_dtype(quat.ZERO_NORM_TOL), tiny, one,
+            no, nd, c, eps, z, diag, off,
+        )  # fmt: skip
         if bad >= 0:
             raise ValueError(
                 "quaternion_wls: an observed quaternion on a real frame has zero norm "
                 f"(sequence {bad // t}, frame {bad % t}); mark that frame out with frame_mask "
                 "(or give it weight via a valid observation)"
             )
-        factors = _lapack_factor(torch.from_numpy(diag), torch.from_numpy(-vq), batch)
-        z_t = _lapack_solve(factors, torch.from_numpy(rhs).permute(1, 2, 0))
-        z = z_t.permute(2, 0, 1).numpy()  # component-major view of pttrs' Fortran output
+        factors = _pttrf_joined(diag.reshape(-1), off, batch, obs.dtype, overwrite_d=True)
+        _lapack_solve_cm(factors, z)
         qh = np.empty((n, t, 4), dtype=np_dtype)
         ny = np.empty((n, t), dtype=np_dtype)
-        kern.forward_post(z, c, fm_n, qh, ny)
+        kern.forward_post(z, c, fm_n, tiny, one, qh, ny)
         ctx.factors, ctx.bd = factors, bd
         ctx.arrays = (w_n, v_n, a_n, b_n, wq, vq, mean, obs_n, incr_n, fm_n, pm_n)
         ctx.arrays2 = (no, nd, c, eps, z, qh, ny)
@@ -1120,25 +1160,29 @@ class _QuaternionWLSCompiled(torch.autograd.Function):
         w_n, v_n, a_n, b_n, wq, vq, mean, obs_n, incr_n, fm_n, pm_n = ctx.arrays
         no, nd, c, eps, z, qh, ny = ctx.arrays2
         n, t = ny.shape
+        one = qh.dtype.type(1.0)
         gz = np.empty_like(z)
-        kern.backward_pre(_np(grad), qh, ny, c, fm_n, gz)
-        lam = _lapack_solve(ctx.factors, torch.from_numpy(gz).permute(1, 2, 0))
-        g_wq = np.empty_like(ny)
-        g_vq = np.empty_like(nd)
+        lam = np.empty_like(z)  # a copy of ∂Z, then (in place) λ = A⁻¹ ∂Z
+        kern.backward_pre(_np(grad), qh, ny, c, fm_n, one, gz, lam)
+        _lapack_solve_cm(ctx.factors, lam)
+        g_w, g_v = np.empty_like(wq), np.empty_like(vq)
+        g_a, g_b = np.empty_like(mean), np.empty_like(mean)
         g_obs = np.empty_like(qh)
         g_incr = np.empty((n, t - 1, 4), dtype=qh.dtype)
         kern.backward_post(
-            lam.permute(2, 0, 1).numpy(), gz, z, obs_n, incr_n, no, nd, c, eps, wq, fm_n, pm_n,
-            g_wq, g_vq, g_obs, g_incr,
+            lam, gz, z, obs_n, incr_n, no, nd, c, eps, w_n, v_n, a_n, b_n, wq, vq, mean,
+            fm_n, pm_n, *ctx.bd, one, g_w, g_v, g_a, g_b, g_obs, g_incr,
         )  # fmt: skip
-        g_w, g_v = np.empty_like(wq), np.empty_like(vq)
-        g_a, g_b = np.empty_like(mean), np.empty_like(mean)
-        kern.weights_backward(
-            g_wq, g_vq, w_n, v_n, a_n, b_n, wq, vq, mean, fm_n, pm_n, *ctx.bd, g_w, g_v, g_a, g_b
-        )
         need = ctx.needs_input_grad
         out = [torch.from_numpy(g) for g in (g_w, g_v, g_a, g_b, g_obs, g_incr)]
         return tuple(g if need[i] else None for i, g in enumerate(out)) + (None,) * 4
+
+
+def _bounds_tuple(bounds: WeightBounds | None, np_dtype: Any) -> tuple[Any, ...]:
+    """``(normalize, w_min, w_max, v_min, v_max)`` for the compiled passes, in ``np_dtype``."""
+    if bounds is None:
+        return (False, np_dtype(1.0), np_dtype(1.0), np_dtype(0.0), np_dtype(0.0))
+    return (True, *(np_dtype(x) for x in _bound_values(bounds)))
 
 
 def _bound_values(bounds: WeightBounds) -> tuple[float, float, float, float]:
