@@ -63,8 +63,8 @@ def forward_pre(
     zero_tol: Any,
     tiny: Any,
     one: Any,
-    no: np.ndarray[Any, Any],
-    nd: np.ndarray[Any, Any],
+    ino: np.ndarray[Any, Any],
+    ind: np.ndarray[Any, Any],
     c: np.ndarray[Any, Any],
     eps: np.ndarray[Any, Any],
     rhs_cm: np.ndarray[Any, Any],
@@ -73,8 +73,9 @@ def forward_pre(
 ) -> int:
     """Normalisation, cumulative rotations (reset at every interval start), ``õ = ε o ⊗ C⁻¹``.
 
-    Writes ``C`` into ``c``, the right-hand side ``wq·õ`` into ``rhs_cm``, the norms ``no, nd``
-    (clamped below at ``tiny``; ``nd = 1`` off pairs), the signs ``eps``, the matrix diagonal
+    Writes ``C`` into ``c``, the right-hand side ``wq·õ`` into ``rhs_cm``, the inverse norms
+    ``ino = 1 / |o|``, ``ind = 1 / |d|`` (norms clamped below at ``tiny``; ``ino = 0`` at padding,
+    ``ind = 1`` off pairs), the signs ``eps``, the matrix diagonal
     ``diag = wq + vq_{t-1} + vq_t`` and ``off (N, T)``: ``-vq_t`` with a zero in the last
     column (the joined system's coupling, read by LAPACK as ``off.ravel()[:-1]``). ``zero_tol``,
     ``tiny`` and ``one`` are scalars of the arrays' dtype, so float32 inputs are computed in
@@ -98,10 +99,10 @@ def forward_pre(
                     dx, dy, dz, dw = dx * inv, dy * inv, dz * inv, dw * inv
                     cx, cy, cz, cw = _qmul(cx, cy, cz, cw, dx, dy, dz, dw)
                 else:
-                    nrm = one
+                    inv = one
                     cx, cy, cz, cw = zero, zero, zero, one
                     start = True
-                nd[n, p] = nrm
+                ind[n, p] = inv
             c[n, t, 0], c[n, t, 1], c[n, t, 2], c[n, t, 3] = cx, cy, cz, cw
             w_t = wq[n, t]
             d_t = w_t
@@ -118,13 +119,12 @@ def forward_pre(
                 nrm = math.sqrt(ox * ox + oy * oy + oz * oz + ow * ow)
                 if nrm < zero_tol and bad < 0:
                     bad = n * t_len + t
-                nrm = max(nrm, tiny)
-                inv = one / nrm
+                inv = one / max(nrm, tiny)
                 ox, oy, oz, ow = ox * inv, oy * inv, oz * inv, ow * inv
             else:
-                nrm = tiny
+                inv = zero
                 ox, oy, oz, ow = zero, zero, zero, zero
-            no[n, t] = nrm
+            ino[n, t] = inv
             ax, ay, az, aw = _qmul(ox, oy, oz, ow, -cx, -cy, -cz, cw)  # o ⊗ C⁻¹
             if start:
                 rx, ry, rz, rw = ax, ay, az, aw
@@ -144,10 +144,10 @@ def forward_post(
     tiny: Any,
     one: Any,
     qh: np.ndarray[Any, Any],
-    ny: np.ndarray[Any, Any],
+    iny: np.ndarray[Any, Any],
 ) -> None:
-    """``q̂ = N(Z ⊗ C)`` into ``qh`` (zeros at padding), the norms ``|Z ⊗ C|`` into ``ny``."""
-    n_seq, t_len = ny.shape
+    """``q̂ = N(Z ⊗ C)`` into ``qh``, ``1 / |Z ⊗ C|`` into ``iny`` (both zero at padding)."""
+    n_seq, t_len = iny.shape
     zero = one - one
     for n in range(n_seq):
         for t in range(t_len):
@@ -156,8 +156,8 @@ def forward_post(
                 c[n, t, 0], c[n, t, 1], c[n, t, 2], c[n, t, 3],
             )  # fmt: skip
             nrm = max(math.sqrt(yx * yx + yy * yy + yz * yz + yw * yw), tiny)
-            ny[n, t] = nrm
             inv = one / nrm if fm[n, t] else zero
+            iny[n, t] = inv
             qh[n, t, 0], qh[n, t, 1], qh[n, t, 2], qh[n, t, 3] = (
                 yx * inv, yy * inv, yz * inv, yw * inv
             )  # fmt: skip
@@ -167,7 +167,7 @@ def forward_post(
 def backward_pre(
     grad: np.ndarray[Any, Any],
     qh: np.ndarray[Any, Any],
-    ny: np.ndarray[Any, Any],
+    iny: np.ndarray[Any, Any],
     c: np.ndarray[Any, Any],
     fm: np.ndarray[Any, Any],
     one: Any,
@@ -179,7 +179,7 @@ def backward_pre(
     ``rhs_cm`` is the copy the adjoint solve overwrites with ``λ`` (``gz_cm`` is read again
     after it).
     """
-    n_seq, t_len = ny.shape
+    n_seq, t_len = iny.shape
     zero = one - one
     for n in range(n_seq):
         for t in range(t_len):
@@ -187,7 +187,7 @@ def backward_pre(
                 gx, gy, gzz, gw = grad[n, t, 0], grad[n, t, 1], grad[n, t, 2], grad[n, t, 3]
                 qx, qy, qz, qw = qh[n, t, 0], qh[n, t, 1], qh[n, t, 2], qh[n, t, 3]
                 dot = qx * gx + qy * gy + qz * gzz + qw * gw
-                inv = one / ny[n, t]
+                inv = iny[n, t]
                 gx, gy = (gx - qx * dot) * inv, (gy - qy * dot) * inv
                 gzz, gw = (gzz - qz * dot) * inv, (gw - qw * dot) * inv
                 ax, ay, az, aw = _qmul(
@@ -206,8 +206,8 @@ def backward_post(
     z_cm: np.ndarray[Any, Any],
     obs: np.ndarray[Any, Any],
     incr: np.ndarray[Any, Any],
-    no: np.ndarray[Any, Any],
-    nd: np.ndarray[Any, Any],
+    ino: np.ndarray[Any, Any],
+    ind: np.ndarray[Any, Any],
     c: np.ndarray[Any, Any],
     eps: np.ndarray[Any, Any],
     w: np.ndarray[Any, Any],
@@ -257,7 +257,7 @@ def backward_post(
             e = eps[n, t]
             real = fm[n, t]
             if real:
-                inv = one / no[n, t]
+                inv = ino[n, t]
                 ox, oy, oz, ow = (
                     obs[n, t, 0] * inv,
                     obs[n, t, 1] * inv,
@@ -310,7 +310,7 @@ def backward_post(
             ax, ay, az, aw = _qmul(
                 -c[n, p, 0], -c[n, p, 1], -c[n, p, 2], c[n, p, 3], ax, ay, az, aw
             )  # C_{t-1}⁻¹ ⊗ R_t ⊗ C_t
-            inv = one / nd[n, p]
+            inv = ind[n, p]
             ex, ey, ez, ew = (
                 incr[n, p, 0] * inv,
                 incr[n, p, 1] * inv,

@@ -1126,8 +1126,8 @@ class _QuaternionWLSCompiled(torch.autograd.Function):
         vq = np.empty((n, t - 1), dtype=np_dtype)
         mean = np.empty(n, dtype=np_dtype)
         kern.weights_forward(w_n, v_n, a_n, b_n, fm_n, pm_n, *bd, wq, vq, mean)
-        no = np.empty((n, t), dtype=np_dtype)
-        nd = np.empty((n, t - 1), dtype=np_dtype)
+        ino = np.empty((n, t), dtype=np_dtype)
+        ind = np.empty((n, t - 1), dtype=np_dtype)
         c = np.empty((n, t, 4), dtype=np_dtype)
         eps = np.empty((n, t), dtype=np_dtype)
         z = np.empty((4, n, t), dtype=np_dtype)  # right-hand side, then (in place) Z*
@@ -1135,7 +1135,7 @@ class _QuaternionWLSCompiled(torch.autograd.Function):
         off = np.empty((n, t), dtype=np_dtype)
         bad = kern.forward_pre(
             obs_n, incr_n, wq, vq, fm_n, pm_n, np_dtype(quat.ZERO_NORM_TOL), tiny, one,
-            no, nd, c, eps, z, diag, off,
+            ino, ind, c, eps, z, diag, off,
         )  # fmt: skip
         if bad >= 0:
             raise ValueError(
@@ -1146,11 +1146,11 @@ class _QuaternionWLSCompiled(torch.autograd.Function):
         factors = _pttrf_joined(diag.reshape(-1), off, batch, obs.dtype, overwrite_d=True)
         _lapack_solve_cm(factors, z)
         qh = np.empty((n, t, 4), dtype=np_dtype)
-        ny = np.empty((n, t), dtype=np_dtype)
-        kern.forward_post(z, c, fm_n, tiny, one, qh, ny)
+        iny = np.empty((n, t), dtype=np_dtype)
+        kern.forward_post(z, c, fm_n, tiny, one, qh, iny)
         ctx.factors, ctx.bd = factors, bd
         ctx.arrays = (w_n, v_n, a_n, b_n, wq, vq, mean, obs_n, incr_n, fm_n, pm_n)
-        ctx.arrays2 = (no, nd, c, eps, z, qh, ny)
+        ctx.arrays2 = (ino, ind, c, eps, z, qh, iny)
         return torch.from_numpy(qh)
 
     @staticmethod
@@ -1158,19 +1158,19 @@ class _QuaternionWLSCompiled(torch.autograd.Function):
     def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
         kern = _compiled_kernels()
         w_n, v_n, a_n, b_n, wq, vq, mean, obs_n, incr_n, fm_n, pm_n = ctx.arrays
-        no, nd, c, eps, z, qh, ny = ctx.arrays2
-        n, t = ny.shape
+        ino, ind, c, eps, z, qh, iny = ctx.arrays2
+        n, t = iny.shape
         one = qh.dtype.type(1.0)
         gz = np.empty_like(z)
         lam = np.empty_like(z)  # a copy of ∂Z, then (in place) λ = A⁻¹ ∂Z
-        kern.backward_pre(_np(grad), qh, ny, c, fm_n, one, gz, lam)
+        kern.backward_pre(_np(grad), qh, iny, c, fm_n, one, gz, lam)
         _lapack_solve_cm(ctx.factors, lam)
         g_w, g_v = np.empty_like(wq), np.empty_like(vq)
         g_a, g_b = np.empty_like(mean), np.empty_like(mean)
         g_obs = np.empty_like(qh)
         g_incr = np.empty((n, t - 1, 4), dtype=qh.dtype)
         kern.backward_post(
-            lam, gz, z, obs_n, incr_n, no, nd, c, eps, w_n, v_n, a_n, b_n, wq, vq, mean,
+            lam, gz, z, obs_n, incr_n, ino, ind, c, eps, w_n, v_n, a_n, b_n, wq, vq, mean,
             fm_n, pm_n, *ctx.bd, one, g_w, g_v, g_a, g_b, g_obs, g_incr,
         )  # fmt: skip
         need = ctx.needs_input_grad
