@@ -108,6 +108,8 @@ class BenchConfig:
         models: Registry names, in table order.
         seed: Cohort, splits and training seed.
         stage1_epochs: Stage 1's longest duration (selected on validation).
+        stage1_options: Other :class:`~openh_kin.train.stage1.Stage1Config` fields (``network``:
+            a dict of :class:`~openh_kin.models.visual.VisualConfig` fields); ``{}``: defaults.
         max_steps: Selection steps per stage 2-4 (``None``: ``epochs``).
         epochs: Epochs per stage when ``max_steps`` is ``None``.
         eval_every: Steps between validations (candidate durations).
@@ -119,6 +121,9 @@ class BenchConfig:
         plots: Write the paired plots.
         force: Retrain and repredict every model (stores and stage 1 are kept).
         progress: Progress bars.
+        threads: torch intra-op threads of this process (``0``: torch's default). One thread
+            per process is the efficient setting on a shared CPU; run two processes with
+            disjoint ``--models`` for two cores (everything under ``work`` is reused).
     """
 
     work: str
@@ -133,6 +138,7 @@ class BenchConfig:
     models: tuple[str, ...] = ()
     seed: int = 0
     stage1_epochs: int = 8
+    stage1_options: Mapping[str, Any] = field(default_factory=dict)
     max_steps: int | None = 300
     epochs: int = 20
     eval_every: int | None = 50
@@ -144,6 +150,7 @@ class BenchConfig:
     plots: bool = True
     force: bool = False
     progress: bool = True
+    threads: int = 1
 
     def data_key(self) -> dict[str, Any]:
         """What the synthetic cohort and its stores depend on."""
@@ -301,10 +308,20 @@ def prepare_data(cfg: BenchConfig, say: Callable[[str], None]) -> dict[str, Any]
 
 def run_stage1(cfg: BenchConfig, data: Mapping[str, Any], fold: int) -> tuple[Path, float, float]:
     """Stage 1 of ``fold`` once (reused when its store exists); ``(visual.h5, wall s, cpu s)``."""
-    from openh_kin.train.stage1 import Stage1Config, train_stage1
+    from openh_kin.errors import OutputExistsError
+    from openh_kin.files import Schema, read_json
+    from openh_kin.train.stage1 import train_stage1
+    from openh_kin.train.staged import _stage1_config
 
     out = Path(cfg.work) / f"fold{fold}" / "stage1"
     store = out / "visual.h5"
+    stamp = out / "bench_stage1.json"
+    settings = {**cfg.stage1_options, "max_epochs": cfg.stage1_epochs, "seed": cfg.seed}
+    if stamp.is_file() and read_json(stamp).get("parameters") != settings:
+        raise OutputExistsError(
+            f"{out} holds a stage 1 trained with other settings ({stamp}); choose another "
+            "--work or delete that folder"
+        )
     with _Clock() as c:
         if not (store.is_file() and (out / "visual.pt").is_file()):
             train_stage1(
@@ -314,10 +331,13 @@ def run_stage1(cfg: BenchConfig, data: Mapping[str, Any], fold: int) -> tuple[Pa
                 features=data["features"],
                 landmarks=data["landmarks"],
                 out_dir=out,
-                config=Stage1Config(max_epochs=cfg.stage1_epochs, seed=cfg.seed),
+                config=_stage1_config(settings),
                 splits=data["splits"],
                 force=True,
                 progress=cfg.progress,
+            )
+            Schema("openh_kin.bench_paper_stage1", 1).write_json(
+                stamp, {"note": "tools/bench_paper.py stage 1"}, parameters=settings, force=True
             )
     return store, c.wall, c.cpu
 
@@ -488,6 +508,10 @@ def run_bench(cfg: BenchConfig, *, echo: Callable[[str], None] | None = None) ->
     from openh_kin.models.registry import MODEL_NAMES
 
     say = echo or (lambda line: print(line, flush=True))
+    if cfg.threads > 0:
+        import torch
+
+        torch.set_num_threads(cfg.threads)
     models = tuple(cfg.models) or tuple(MODEL_NAMES)
     bad = [m for m in models if m not in MODEL_NAMES]
     if bad:
@@ -598,6 +622,7 @@ def _config_dict(cfg: BenchConfig) -> dict[str, Any]:
     for k in ("frames", "resolution", "image_size", "folds", "models"):
         d[k] = list(d[k])
     d["model_overrides"] = {k: dict(v) for k, v in cfg.model_overrides.items()}
+    d["stage1_options"] = dict(cfg.stage1_options)
     return d
 
 
@@ -609,10 +634,16 @@ def _render(cfg: BenchConfig, models: Sequence[str], res: BenchResult, tables: l
         f"frames, video {cfg.resolution[0]}x{cfg.resolution[1]} H.264, seed {cfg.seed}; "
         f"classical-segmenter landmarks, `pixels` {cfg.image_size[0]}x{cfg.image_size[1]} "
         f"patch {cfg.patch_size}; folds {', '.join(str(k) for k in cfg.folds)}; stage 1 up to "
-        f"{cfg.stage1_epochs} epochs; stages 2-4 up to "
+        f"{cfg.stage1_epochs} epochs"
+        + (
+            f" ({json.dumps(dict(cfg.stage1_options), sort_keys=True)})"
+            if cfg.stage1_options
+            else ""
+        )
+        + "; stages 2-4 up to "
         + (f"{cfg.max_steps} steps" if cfg.max_steps is not None else f"{cfg.epochs} epochs")
         + f" each (validation every {cfg.eval_every or 'epoch'}), batch {cfg.batch_size}, "
-        f"lr {cfg.lr:g}; models: {', '.join(models)}.",
+        f"lr {cfg.lr:g}; torch threads {cfg.threads or 'default'}; models: {', '.join(models)}.",
         "",
         "| phase | wall s | CPU s |",
         "|---|---:|---:|",
@@ -655,6 +686,12 @@ def parse_args(argv: Sequence[str] | None = None) -> BenchConfig:
     ap.add_argument("--models", nargs="+", default=None, help="registry names (default all)")
     ap.add_argument("--seed", type=int, default=d.seed)
     ap.add_argument("--stage1-epochs", type=int, default=d.stage1_epochs)
+    ap.add_argument(
+        "--stage1-options",
+        default=None,
+        help='JSON of other Stage1Config fields, e.g. \'{"frames_per_episode": 48, '
+        '"network": {"coord_scale": 10}}\'',
+    )
     ap.add_argument("--max-steps", type=int, default=d.max_steps, help="0: use --epochs")
     ap.add_argument("--epochs", type=int, default=d.epochs)
     ap.add_argument("--eval-every", type=int, default=d.eval_every, help="0: once an epoch")
@@ -670,6 +707,9 @@ def parse_args(argv: Sequence[str] | None = None) -> BenchConfig:
     ap.add_argument("--no-plots", action="store_true")
     ap.add_argument("--force", action="store_true", help="retrain every model")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
+    ap.add_argument(
+        "--threads", type=int, default=d.threads, help="torch threads (0: torch's default)"
+    )
     a = ap.parse_args(argv)
     return BenchConfig(
         work=a.work,
@@ -684,6 +724,7 @@ def parse_args(argv: Sequence[str] | None = None) -> BenchConfig:
         models=tuple(a.models or ()),
         seed=a.seed,
         stage1_epochs=a.stage1_epochs,
+        stage1_options=json.loads(a.stage1_options) if a.stage1_options else {},
         max_steps=a.max_steps or None,
         epochs=a.epochs,
         eval_every=a.eval_every or None,
@@ -695,6 +736,7 @@ def parse_args(argv: Sequence[str] | None = None) -> BenchConfig:
         plots=not a.no_plots,
         force=a.force,
         progress=not a.quiet,
+        threads=a.threads,
     )
 
 

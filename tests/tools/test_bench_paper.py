@@ -138,3 +138,35 @@ def test_tiny_end_to_end(tmp_path: Path) -> None:
     res2 = bench.run_bench(cfg, echo=lines.append)
     assert all(t.reused for t in res2.timings)
     assert res2.tables["1"]["proposed"] == pytest.approx(vals["proposed"], nan_ok=True)
+
+
+def test_stage1_options_and_threads_parse() -> None:
+    cfg = bench.parse_args(
+        [
+            "--work",
+            "w",
+            "--stage1-options",
+            '{"frames_per_episode": 48, "network": {"coord_scale": 10}}',
+            "--threads",
+            "2",
+        ]
+    )
+    assert cfg.stage1_options == {"frames_per_episode": 48, "network": {"coord_scale": 10}}
+    assert cfg.threads == 2
+    assert bench.parse_args(["--work", "w"]).threads == 1  # one thread per process by default
+    d = bench._config_dict(cfg)
+    assert d["stage1_options"]["frames_per_episode"] == 48 and d["threads"] == 2
+
+
+def test_stage1_of_other_settings_is_refused(tmp_path: Path) -> None:
+    from openh_kin.errors import OutputExistsError
+    from openh_kin.files import Schema
+
+    out = tmp_path / "fold1" / "stage1"
+    out.mkdir(parents=True)
+    Schema("openh_kin.bench_paper_stage1", 1).write_json(
+        out / "bench_stage1.json", {}, parameters={"max_epochs": 3, "seed": 0}
+    )
+    cfg = bench.BenchConfig(work=str(tmp_path), stage1_epochs=5)
+    with pytest.raises(OutputExistsError, match="other settings"):
+        bench.run_stage1(cfg, {}, 1)
