@@ -22,30 +22,30 @@ TINY: dict[str, Any] = {
 """Model overrides that keep a training step in milliseconds."""
 
 
-def make_inputs(root: Path) -> dict[str, Path]:
-    """Cohort (15 episodes of 2-3 s at 10 fps, with gaps), splits, stores and visual store."""
+def make_stores(root: Path, **cohort: Any) -> tuple[Path, Path]:
+    """A 15-episode main cohort under ``root`` (``cohort``: more ``make_cohort`` arguments),
+    its splits, the gt landmark store and the ``pixels`` feature store; ``(landmarks, features)``.
+    """
     from openh_kin.features import extract_features
-    from openh_kin.models.visual import VisualConfig
     from openh_kin.perception import run_landmarks
     from openh_kin.splits import make_splits
     from openh_kin.synth import make_cohort
-    from openh_kin.train.stage1 import Stage1Config, train_stage1
 
-    make_cohort(
-        root,
-        "main",
-        episodes=15,
-        seed=3,
-        resolution=(64, 36),
-        codec="libx264",
-        episode_frames=(20, 30),
-        fps=10.0,
-    )
+    make_cohort(root, "main", episodes=15, seed=3, resolution=(64, 36), codec="libx264", **cohort)
     make_splits(root, "main").save(root / "splits" / "main.json")
     lm = run_landmarks(root, "main", root / "landmarks.h5", segmenter="gt", progress=False)
     ft = extract_features(
         root, "main", root / "features.h5", backbone="pixels", image_size=(32, 64), progress=False
     )
+    return Path(lm), Path(ft)
+
+
+def make_inputs(root: Path) -> dict[str, Path]:
+    """Cohort (15 episodes of 2-3 s at 10 fps, with gaps), splits, stores and visual store."""
+    from openh_kin.models.visual import VisualConfig
+    from openh_kin.train.stage1 import Stage1Config, train_stage1
+
+    lm, ft = make_stores(root, episode_frames=(20, 30), fps=10.0)
     res = train_stage1(
         root,
         "main",
@@ -56,4 +56,4 @@ def make_inputs(root: Path) -> dict[str, Path]:
         config=Stage1Config(max_epochs=2, batch_size=64, network=VisualConfig(sigma=0.1)),
         progress=False,
     )
-    return {"root": root, "landmarks": Path(lm), "features": Path(ft), "visual": res.store}
+    return {"root": root, "landmarks": lm, "features": ft, "visual": res.store}
