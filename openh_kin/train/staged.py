@@ -255,6 +255,12 @@ def train_run(
             chain="refit",
             **kw,
         )
+        if stage == 2:
+            # "No position refinement" restores the λ_p learned before refinement (both chains)
+            for m in (sel, ref):
+                snapshot = getattr(m, "snapshot_lambda_p", None)
+                if callable(snapshot):
+                    snapshot()
         if stage in (2, 3):
             calibration = calibrate(
                 sel, val_ds, batch_size=cfg.batch_size, jaw=cfg.jaw_calibration, device=device

@@ -104,6 +104,12 @@ def test_checkpoints_log_and_protocol(run: Path) -> None:
             and not torch.equal(v, cks[later - 1]["state_refit"][n])
         ]
         assert changed
+    # λ_p before refinement (the position-removal ablation's) is stage 2's, stage 4 trains λ_p
+    for chain in ("state_select", "state_refit"):
+        lam2 = torch.exp(cks[2][chain]["log_lambda_p"])
+        for k in (2, 3, 4):
+            torch.testing.assert_close(cks[k][chain]["lambda_p_before_refinement"], lam2)
+        assert not torch.equal(cks[4][chain]["log_lambda_p"], cks[2][chain]["log_lambda_p"])
     records = [json.loads(line) for line in (run / "train.log.jsonl").read_text().splitlines()]
     assert {r["stage"] for r in records} == {2, 3, 4}
     train_lines = [r for r in records if "losses" in r]
