@@ -12,7 +12,10 @@ a recording gap:
 * ``encoder+obs``: the plain Transformer encoder baseline, the same network's input
   projection, time and state encoding, 4-block encoder and observation head regressing the
   states directly (no motion heads, no TCNs, no WLS), trained by the same stage-2 objective
-  for models without heads.
+  for models without heads;
+* ``transformer``: the registry's Transformer-encoder baseline
+  (:func:`openh_kin.models.registry.build_model` ``("transformer")``, Tables 2 and 3), trained
+  by the same stage-2 objective: the model ``openh-kin train --model transformer`` trains.
 
 The WLS share: every ``euclidean_wls`` / ``quaternion_wls`` call of one stage-2 step (the
 network's three and the stage reconstruction's one) is recorded with its inputs and replayed
@@ -29,8 +32,10 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 import time
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
@@ -38,9 +43,12 @@ import numpy as np
 import torch
 from torch import nn
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # measure this checkout
+
 import openh_kin.models.reference as reference_mod
 import openh_kin.train.objectives as objectives_mod
 from openh_kin.models.reference import ReferenceConfig, ReferenceNetwork, ReferenceStats
+from openh_kin.models.registry import build_model
 from openh_kin.quaternion import normalize
 from openh_kin.train.objectives import model_inputs, prepare_batch, stage_loss
 from openh_kin.train.staged import set_trainable, zero_init
@@ -204,6 +212,8 @@ def main() -> None:
         nets[stage] = net
     base_net = ReferenceNetwork(stats, ReferenceConfig()).to(dev)
     base = EncoderObservation(base_net).to(dev)
+    torch.manual_seed(0)
+    registry_tf = build_model("transformer", stats).to(dev)
     raw = make_batch(args.episodes, args.frames)
 
     def stepper(model: nn.Module, stage: int, train_stage: int) -> Callable[[], None]:
@@ -228,6 +238,7 @@ def main() -> None:
         ("proposed s3", stepper(nets[3], 3, 3)),
         ("proposed s4", stepper(nets[4], 4, 4)),
         ("encoder+obs", stepper(base, 2, 2)),
+        ("transformer", stepper(registry_tf, 2, 2)),
     ]
     # record the WLS calls of one stage-2 step, then time their replay with the others
     rec.recording = True
@@ -252,20 +263,27 @@ def main() -> None:
     b = args.episodes
     n_ref = sum(p.numel() for p in nets[2].parameters())
     n_base = sum(p.numel() for p in base.parameters())
+    n_tf = sum(p.numel() for p in registry_tf.parameters())
     print(
         f"device={dev} torch={torch.__version__} threads={torch.get_num_threads()} "
         f"batch={b} episodes x 2 arms x T={args.frames} frames, float32, best of {args.repeats}"
     )
     print(f"{'step':<12} {'params':>9} {'ms/step':>9} {'cpu ms':>9} {'episodes/s':>11}")
     for (name, _), (w, c) in zip([*methods, ("WLS replay", replay)], secs, strict=True):
-        npar = n_base if name == "encoder+obs" else (0 if name == "WLS replay" else n_ref)
+        npar = {"encoder+obs": n_base, "transformer": n_tf, "WLS replay": 0}.get(name, n_ref)
         print(f"{name:<12} {npar or '-':>9} {1e3 * w:>9.1f} {1e3 * c:>9.1f} {b / w:>11.2f}")
     print(
         f"proposed s2 / encoder+obs step time: {secs[0][0] / secs[3][0]:.2f}x wall, "
         f"{secs[0][1] / secs[3][1]:.2f}x cpu; WLS share of the stage-2 step "
-        f"({len(rec.calls)} calls, fwd+bwd replay): {100 * secs[4][0] / secs[0][0]:.1f}% wall, "
-        f"{100 * secs[4][1] / secs[0][1]:.1f}% cpu; profiler, WLS forward scopes: "
+        f"({len(rec.calls)} calls, fwd+bwd replay): {100 * secs[5][0] / secs[0][0]:.1f}% wall, "
+        f"{100 * secs[5][1] / secs[0][1]:.1f}% cpu; profiler, WLS forward scopes: "
         f"{100 * wls_fwd / max(total_prof, 1):.1f}% of the profiled step's CPU time"
+    )
+    w_tf, c_tf = secs[4]
+    print(
+        f"training throughput, proposed (stage 2) vs the registry's transformer baseline: "
+        f"{b / secs[0][0]:.2f} vs {b / w_tf:.2f} episodes/s wall, "
+        f"{b / secs[0][1]:.2f} vs {b / c_tf:.2f} episodes/s of CPU time"
     )
 
 
