@@ -24,15 +24,15 @@ from openh_kin.train.objectives import (
 
 RTS_GRIDS: dict[str, tuple[tuple[float, ...], tuple[float, ...]]] = {
     "position": (
-        tuple(float(v) for v in np.logspace(-6, 1, 8)),
+        tuple(float(v) for v in np.logspace(-9, 1, 11)),
         tuple(float(v) for v in np.logspace(-10, -4, 7)),
     ),
     "quaternion": (
-        tuple(float(v) for v in np.logspace(-5, 2, 8)),
+        tuple(float(v) for v in np.logspace(-8, 2, 11)),
         tuple(float(v) for v in np.logspace(-8, -1, 8)),
     ),
     "jaw": (
-        tuple(float(v) for v in np.logspace(-4, 3, 8)),
+        tuple(float(v) for v in np.logspace(-7, 3, 11)),
         tuple(float(v) for v in np.logspace(-7, -1, 7)),
     ),
 }
