@@ -49,6 +49,9 @@ import pyarrow.parquet as pq
 import torch
 from torch.utils.data import DataLoader
 
+# Measure this checkout's package, not whichever openh_kin the environment has installed.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
 from openh_kin.cohorts import get_cohort, parse_episode_key
 from openh_kin.dataset import OpenHKinematics
 from openh_kin.episode import ARMS, ArmStates, Episode, Intervals

@@ -21,9 +21,8 @@ Writes synthetic state-only leaves with LeafWriter into a temporary folder:
 
 The load average (``os.getloadavg``) is printed before and after; ``--clock cpu`` times the rates
 by the process's CPU time instead of wall time, which other jobs on a shared machine disturb
-less. Run from the repository root
-(``PYTHONPATH=. python tools/bench_io.py``, so the checkout's ``openh_kin`` is measured;
-``--quick`` for a smaller smoke run).
+less. Run as ``python tools/bench_io.py`` (the script puts its own checkout first on
+``sys.path``, so that checkout's ``openh_kin`` is measured; ``--quick`` for a smaller smoke run).
 """
 
 from __future__ import annotations
@@ -43,6 +42,9 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+
+# Measure this checkout's package, not whichever openh_kin the environment has installed.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from openh_kin.episode import ARMS, ArmStates, Episode, Intervals
 from openh_kin.io.lerobot import LeafReader, LeafWriter

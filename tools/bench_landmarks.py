@@ -23,11 +23,15 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+
+# Measure this checkout's package, not whichever openh_kin the environment has installed.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from openh_kin.io.lerobot import LeafReader
 from openh_kin.perception.depth import GroundTruthDepth

@@ -16,10 +16,15 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
+
+# Measure this checkout's package, not whichever openh_kin the environment has installed.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from openh_kin.metrics import (
     MOTION_CLASSES,

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import tempfile
 import time
 from collections import Counter
@@ -34,6 +35,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+# Measure this checkout's package, not whichever openh_kin the environment has installed.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from openh_kin.cohorts import get_cohort
 from openh_kin.inventory import LeafInventory, build_cohort_table

@@ -35,12 +35,16 @@ import os
 import platform
 import resource
 import shutil
+import sys
 import tempfile
 import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+
+# Measure this checkout's package, not whichever openh_kin the environment has installed.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 STAGES = (
     ("worker", "render", "synthesize_episode (kinematics, render, landmarks, GT compression)"),

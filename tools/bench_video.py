@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import tempfile
 import time
 from fractions import Fraction
@@ -26,6 +27,9 @@ from pathlib import Path
 
 import av
 import numpy as np
+
+# Measure this checkout's package, not whichever openh_kin the environment has installed.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from openh_kin.io.video import VideoReader, VideoWriter, resolve_encoder
 
