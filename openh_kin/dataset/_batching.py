@@ -32,6 +32,7 @@ __all__ = [
     "ARM_TIME_FIELDS",
     "FRAME_TIME_FIELDS",
     "PAIR_TIME_FIELDS",
+    "BatchingMixin",
     "EpisodeSampler",
     "LengthBucketBatchSampler",
     "ShardedIterable",
@@ -460,3 +461,87 @@ class ShardedIterable(IterableDataset[dict[str, Any]]):
 
     def __len__(self) -> int:
         return len(self.sampler)
+
+
+class BatchingMixin:
+    """The samplers of a dataset of ``lengths`` (frames per sample), as dataset methods.
+
+    :class:`~openh_kin.dataset.OpenHKinematics` inherits them; they read only ``lengths``
+    (and hand the dataset itself to :class:`ShardedIterable`).
+    """
+
+    lengths: NDArray[np.int64]
+
+    collate = staticmethod(collate)
+
+    def sampler(
+        self,
+        *,
+        shuffle: bool = True,
+        seed: int = 0,
+        num_replicas: int | None = None,
+        rank: int | None = None,
+        drop_last: bool = False,
+        pad: bool = True,
+    ) -> EpisodeSampler:
+        """A ``DistributedSampler``-compatible sampler sharding samples by frames.
+
+        Ranks (default ``torch.distributed``'s) get disjoint shards whose sizes differ by at
+        most one before padding and whose frames are balanced; see
+        :class:`~openh_kin.dataset.EpisodeSampler`.
+        """
+        return EpisodeSampler(
+            self.lengths,
+            num_replicas=num_replicas,
+            rank=rank,
+            shuffle=shuffle,
+            seed=seed,
+            drop_last=drop_last,
+            pad=pad,
+        )
+
+    def batch_sampler(
+        self,
+        batch_size: int,
+        *,
+        bucket_size: int | None = None,
+        shuffle: bool = True,
+        seed: int = 0,
+        drop_last: bool = False,
+        num_replicas: int | None = None,
+        rank: int | None = None,
+        pad: bool = True,
+    ) -> LengthBucketBatchSampler:
+        """Length-bucketed batches of this rank's shard (``DataLoader(batch_sampler=...)``)."""
+        return LengthBucketBatchSampler(
+            self.lengths,
+            batch_size,
+            bucket_size=bucket_size,
+            shuffle=shuffle,
+            seed=seed,
+            drop_last=drop_last,
+            num_replicas=num_replicas,
+            rank=rank,
+            pad=pad,
+        )
+
+    def iterable(
+        self,
+        *,
+        shuffle: bool = False,
+        seed: int = 0,
+        num_replicas: int | None = None,
+        rank: int | None = None,
+        drop_last: bool = False,
+        pad: bool = True,
+    ) -> ShardedIterable:
+        """An ``IterableDataset`` over this dataset, sharded by rank and DataLoader worker."""
+        return ShardedIterable(
+            self,
+            shuffle=shuffle,
+            seed=seed,
+            num_replicas=num_replicas,
+            rank=rank,
+            drop_last=drop_last,
+            pad=pad,
+        )

@@ -28,7 +28,7 @@ import uuid
 import warnings
 from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -36,8 +36,8 @@ from numpy.typing import NDArray
 from openh_kin.errors import FormatError
 from openh_kin.files import Schema, dumps_json, hash_bytes
 
-if TYPE_CHECKING:
-    from ._core import _Prepared
+from ._episode import PreparedEpisode
+from ._setup import default_cache_dir
 
 __all__ = ["CACHE_SCHEMA", "ENV_CACHE", "DiskCache", "default_disk_cache_dir"]
 
@@ -56,8 +56,6 @@ def default_disk_cache_dir() -> Path:
     env = os.environ.get(ENV_CACHE)
     if env:
         return Path(env).expanduser()
-    from ._core import default_cache_dir
-
     return default_cache_dir() / "dataset"
 
 
@@ -116,7 +114,7 @@ class _Writer:
         self.hashes[name].update(data)
         self.rows[name] += int(a.shape[0])
 
-    def add(self, p: _Prepared) -> None:
+    def add(self, p: PreparedEpisode) -> None:
         for name, a in p.frame.items():
             self._put(f"frame.{name}", a)
         for name, a in p.arm.items():
@@ -164,7 +162,7 @@ class DiskCache:
         self.nbytes = int(sum(int(a["bytes"]) for a in self.arrays.values()))
         self._pid = -1
         self._maps: dict[str, NDArray[Any]] = {}
-        self._views: dict[int, _Prepared] = {}
+        self._views: dict[int, PreparedEpisode] = {}
 
     def __getstate__(self) -> dict[str, Any]:
         state = dict(self.__dict__)
@@ -187,7 +185,7 @@ class DiskCache:
             self._maps, self._views, self._pid = maps, {}, os.getpid()
         return self._maps
 
-    def prepared(self, pos: int) -> _Prepared:
+    def prepared(self, pos: int) -> PreparedEpisode:
         """Episode ``pos`` as read-only views into the maps (samples copy them)."""
         m = self._map()
         hit = self._views.get(pos)
@@ -195,9 +193,7 @@ class DiskCache:
             hit = self._views[pos] = self._make(m, pos)
         return hit
 
-    def _make(self, m: Mapping[str, NDArray[Any]], pos: int) -> _Prepared:
-        from ._core import _Prepared
-
+    def _make(self, m: Mapping[str, NDArray[Any]], pos: int) -> PreparedEpisode:
         a, b = int(self.offsets[pos]), int(self.offsets[pos + 1])
         frame: dict[str, NDArray[Any]] = {}
         arm: dict[str, NDArray[Any]] = {}
@@ -210,7 +206,7 @@ class DiskCache:
                 arm[field] = np.swapaxes(arr[a:b], 0, 1)
             elif group == "static":
                 static[field] = arr[pos]
-        return _Prepared(
+        return PreparedEpisode(
             n_frames=b - a,
             frame=frame,
             arm=arm,
@@ -259,7 +255,7 @@ class DiskCache:
     def build(
         cls,
         folder: Path,
-        episodes: Iterable[_Prepared],
+        episodes: Iterable[PreparedEpisode],
         *,
         inputs: Mapping[str, Any],
         parameters: Mapping[str, Any],

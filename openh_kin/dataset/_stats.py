@@ -29,17 +29,27 @@ its two scales are per arm, because the arms' base frames differ. Standard devia
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from openh_kin.errors import SplitError
+from openh_kin.errors import FormatError, SplitError
 from openh_kin.files import Schema
 
-__all__ = ["STATS_SCHEMA", "STD_FLOOR", "NormStats", "StatsAccumulator", "quat_loss"]
+__all__ = [
+    "STATS_SCHEMA",
+    "STD_FLOOR",
+    "NormStats",
+    "StatsAccumulator",
+    "denormalize_values",
+    "quat_loss",
+    "read_cached_stats",
+]
 
 STATS_SCHEMA = Schema("openh_kin.dataset.stats", 1)
 """The JSON cache of fitted statistics (``<cache>/<cohort>-fold<k>-<split>-<digest>.json``)."""
@@ -418,3 +428,46 @@ class StatsAccumulator:
             fold=fold,
             inputs=dict(inputs),
         )
+
+
+def read_cached_stats(path: Path, inputs: Mapping[str, Any]) -> NormStats | None:
+    """The statistics cached in ``path`` if they were fitted from ``inputs``, else ``None``.
+
+    An unreadable cache file is ignored with a warning (its stack level is the dataset's
+    caller), so the statistics are refitted.
+    """
+    if not path.is_file():
+        return None
+    try:
+        obj = STATS_SCHEMA.read_json(path)
+        if obj.get("inputs") != dict(inputs):
+            return None
+        return NormStats.from_dict(obj["stats"], inputs)
+    except (FormatError, KeyError, TypeError, ValueError) as exc:
+        warnings.warn(
+            f"ignoring the unreadable statistics cache {path} ({exc}); refitting",
+            UserWarning,
+            stacklevel=4,
+        )
+        return None
+
+
+def denormalize_values(
+    st: NormStats, values: Mapping[str, Any], *, center_m: Any = None, clip_jaw: bool = False
+) -> dict[str, Any]:
+    """Physical units from normalised ``values`` (see ``OpenHKinematics.denormalize``)."""
+    out: dict[str, Any] = {}
+    if "position_norm" in values:
+        c = center_m
+        if c is not None:
+            c = c.unsqueeze(-2) if hasattr(c, "unsqueeze") else np.asarray(c)[..., None, :]
+        out["position_m"] = st.denormalize_position(values["position_norm"], c)
+    if "jaw_norm" in values:
+        out["jaw_rad"] = st.denormalize_jaw(values["jaw_norm"], clip=clip_jaw)
+    if "features" in values:
+        out["features_raw"] = st.denormalize_features(values["features"])
+    if "quat_xyzw" in values:
+        from openh_kin.quaternion import normalize
+
+        out["quat_xyzw"] = normalize(values["quat_xyzw"])
+    return out
