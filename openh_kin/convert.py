@@ -29,15 +29,12 @@ Conventions (stated once here, tested in ``tests/test_convert.py``):
 
 from __future__ import annotations
 
-import contextlib
 import os
-import shutil
 import time
 from collections import Counter
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
-from fractions import Fraction
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -53,9 +50,25 @@ from openh_kin.errors import (
 )
 from openh_kin.files import Schema, hash_file
 
+# Re-exported: the names this module held before its helpers moved.
+from ._convert_layout import DEFAULT_COLUMNS as DEFAULT_COLUMNS
+from ._convert_layout import HAMLYN_LEFT as HAMLYN_LEFT
+from ._convert_layout import HAMLYN_RIGHT as HAMLYN_RIGHT
+from ._convert_layout import TASK_COLUMN as TASK_COLUMN
+from ._convert_layout import TOOL_COLUMNS as TOOL_COLUMNS
+from ._convert_layout import (
+    arm_layout,
+    extra_features,
+    gap_frame_index,
+    repair_dict,
+    video_clock_episode,
+    writer_for,
+)
+from ._convert_video import cut_video, place_file
+
 if TYPE_CHECKING:
-    from openh_kin.episode import Episode, Repair
-    from openh_kin.io.lerobot import EncodedVideo, LeafReader, LeafWriter
+    from openh_kin.episode import Episode
+    from openh_kin.io.lerobot import EncodedVideo, LeafReader
 
 __all__ = [
     "CONVERSION_RECORD",
@@ -74,11 +87,6 @@ VERSIONS: tuple[str, ...] = ("v2.1", "v3.0")
 CONVERSION_RECORD = Schema("openh_kin.conversion", 1)
 """Schema of the record each converted leaf carries in ``meta/``."""
 RECORD_PATH = "meta/openh_kin_conversion.json"
-HAMLYN_LEFT = "observation.state.left_arm_cartesian"
-HAMLYN_RIGHT = "observation.state.right_arm_cartesian"
-TOOL_COLUMNS = ("observation.meta.tool.psm1", "observation.meta.tool.psm2")
-TASK_COLUMN = "instruction.text"
-DEFAULT_COLUMNS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
 
 
 @dataclass(frozen=True)
@@ -125,201 +133,7 @@ def read_record(leaf: str | os.PathLike[str]) -> dict[str, Any]:
     return CONVERSION_RECORD.read_json(Path(leaf) / RECORD_PATH)
 
 
-# --------------------------------------------------------------------------------- video
-
-
-def cut_video(
-    path: str | os.PathLike[str],
-    out: str | os.PathLike[str],
-    *,
-    fps: float,
-    from_timestamp_s: float,
-    n_frames: int,
-    force: bool = False,
-) -> Path:
-    """Copy ``n_frames`` frames starting at ``from_timestamp_s`` of ``path`` into ``out``.
-
-    Stream copy, no re-encoding: the packets of the window are copied with their times shifted
-    so the first frame is at 0, the layout of a v2.1 episode file. The window must start with a
-    keyframe (true of every v3.0 file joined from episode files, such as :class:`LeafWriter`'s).
-
-    Raises:
-        VideoError: the window does not start with a keyframe, or holds another number of
-            frames than ``n_frames`` on the ``1 / fps`` grid.
-        OutputExistsError: ``out`` exists and ``force`` is false.
-    """
-    import av
-
-    from openh_kin.files import atomic_path
-    from openh_kin.io.video import VideoReader
-
-    src_path, out_path = Path(path), Path(out)
-    where = f"cut_video({src_path} @ {from_timestamp_s:.6f} s, {n_frames} frames)"
-    rate = Fraction(fps).limit_denominator(1_000_000)
-    with VideoReader(
-        src_path,
-        fps=fps,
-        from_timestamp_s=from_timestamp_s,
-        to_timestamp_s=from_timestamp_s + n_frames / fps,
-    ) as r:
-        if len(r) != n_frames or r.n_found != n_frames or r.missing:
-            raise VideoError(
-                f"{where}: the window holds {r.n_found} of {n_frames} frames on the 1/fps grid"
-            )
-    container = av.open(str(src_path))
-    try:
-        stream = container.streams.video[0]
-        tb = stream.time_base
-        if tb is None:
-            raise VideoError(f"{where}: the stream has no time base")
-        start = Fraction(from_timestamp_s).limit_denominator(1_000_000)
-        start_pts = round(start / Fraction(tb))
-        end_pts = round((start + Fraction(n_frames) / rate) / Fraction(tb))
-        half = max(1, round(Fraction(1, 2) / rate / Fraction(tb)))
-        container.seek(max(start_pts - half, 0), stream=stream, backward=True, any_frame=False)
-        with atomic_path(out_path, force=force) as tmp:
-            dst = av.open(str(tmp), mode="w", format="mp4")
-            try:
-                ostream = dst.add_stream_from_template(stream, opaque=True)
-                ostream.time_base = tb
-                first: int | None = None
-                n = 0
-                for packet in container.demux(stream):
-                    if packet.dts is None or packet.pts is None:
-                        continue
-                    if packet.pts < start_pts - half:
-                        continue
-                    if packet.dts >= end_pts - half and packet.pts >= end_pts - half:
-                        break
-                    if first is None:
-                        if not packet.is_keyframe or abs(packet.pts - start_pts) > half:
-                            raise VideoError(
-                                f"{where}: the episode does not start with a keyframe (first "
-                                f"packet at pts {packet.pts}, keyframe={packet.is_keyframe}); "
-                                "stream copy cannot cut it (re-encode the source)"
-                            )
-                        first = int(packet.pts)
-                    packet.pts -= first
-                    packet.dts -= first
-                    packet.stream = ostream
-                    dst.mux(packet)
-                    n += 1
-                dst.close()
-            except BaseException:
-                with contextlib.suppress(Exception):
-                    dst.close()
-                raise
-            if n != n_frames:
-                raise VideoError(f"{where}: copied {n} packets for {n_frames} frames")
-    finally:
-        container.close()
-    return out_path
-
-
-def _place(src: Path, dst: Path, *, link: bool) -> None:
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    if link:
-        with contextlib.suppress(OSError):
-            os.link(src, dst)
-            return
-    shutil.copyfile(src, dst)
-
-
 # --------------------------------------------------------------------------------- episodes
-
-
-def _layout(reader: LeafReader) -> str:
-    cols = set(reader.arm_map.columns)
-    if cols == {"observation.state"}:
-        return "jhu"
-    if cols == {HAMLYN_LEFT, HAMLYN_RIGHT}:
-        return "hamlyn"
-    raise FormatError(
-        f"{reader.path}: arms are read from {sorted(cols)}; the converter writes the JHU layout "
-        "(observation.state) and the Hamlyn layout (left/right_arm_cartesian) only"
-    )
-
-
-def _quat_order(reader: LeafReader) -> str:
-    orders = set(reader.arm_map.quat_order.values())
-    return orders.pop() if len(orders) == 1 else "xyzw"
-
-
-def _own_columns(layout: str) -> set[str]:
-    if layout == "jhu":
-        return {"observation.state", "action", *TOOL_COLUMNS, TASK_COLUMN}
-    return {HAMLYN_LEFT, HAMLYN_RIGHT, "action", TASK_COLUMN}
-
-
-def _extra_features(reader: LeafReader, layout: str) -> tuple[list[str], list[str]]:
-    """``(copied extra columns, dropped features with a reason)``."""
-    own = _own_columns(layout) | set(DEFAULT_COLUMNS)
-    keep, dropped = [], []
-    for name, spec in reader.info.features.items():
-        if name in own or spec.is_video:
-            continue
-        if spec.dtype in ("image", "video") or len(spec.shape) > 1:
-            dropped.append(f"{name} ({spec.dtype} {list(spec.shape)}): not copied")
-            continue
-        keep.append(name)
-    return keep, dropped
-
-
-def gap_frame_index(episode: Episode) -> NDArray[np.int64]:
-    """``(T,)`` frame indices that step by one inside intervals and jump at every gap.
-
-    At a gap between rows ``t`` and ``t + 1`` the step is the largest of 2, the source's step
-    and ``round((timestamp[t+1] - timestamp[t]) * fps)``; equal to the source's frame indices
-    whenever those already mark every gap with such a jump.
-    """
-    fi: NDArray[np.int64] = np.array(episode.frame_index, dtype=np.int64)
-    if fi.size < 2:
-        return fi
-    joined = episode.intervals.pair_mask
-    src = np.diff(fi)
-    clock = np.rint(np.diff(episode.timestamp_s) * episode.fps).astype(np.int64)
-    step = np.where(joined, 1, np.maximum(2, np.maximum(src, clock)))
-    out: NDArray[np.int64] = np.concatenate([fi[:1], fi[0] + np.cumsum(step)]).astype(np.int64)
-    return out
-
-
-def _video_clock_episode(episode: Episode) -> tuple[Episode, list[dict[str, Any]]]:
-    """The episode with ``timestamp = row / fps`` and gap-marking frame indices; notes."""
-    t = episode.n_frames
-    ts = np.arange(t, dtype=np.float64) / float(episode.fps)
-    fi = gap_frame_index(episode)
-    notes: list[dict[str, Any]] = []
-    dev = float(np.max(np.abs(episode.timestamp_s - ts))) if t else 0.0
-    if dev > 0.5e-4:
-        notes.append(
-            {
-                "kind": "timestamp_on_video_clock",
-                "detail": (
-                    f"timestamp written as row/fps (the video clock lerobot serves frames by); "
-                    f"the repaired recording clock differed by up to {dev:.6g} s "
-                    f"({episode.intervals.n_gaps} recording gaps)"
-                ),
-                "count": int(np.count_nonzero(np.abs(episode.timestamp_s - ts) > 0.5e-4)),
-            }
-        )
-    changed = int(np.count_nonzero(fi != episode.frame_index))
-    if changed:
-        notes.append(
-            {
-                "kind": "frame_index_marks_gaps",
-                "detail": (
-                    f"frame_index rewritten so that each of the {episode.intervals.n_gaps} "
-                    "recording gaps shows as a jump (the source marked them only in timestamps)"
-                ),
-                "count": changed,
-            }
-        )
-    out = replace(episode, timestamp_s=ts, frame_index=fi)
-    return out, notes
-
-
-def _repair_dict(r: Repair) -> dict[str, Any]:
-    return {"kind": r.kind, "detail": r.detail, "count": int(r.count)}
 
 
 @dataclass
@@ -437,7 +251,7 @@ def _prepare(job: _Job) -> _Prepared:
             part = job.parts[key]
             whole = ref.to_timestamp_s is None and ref.from_timestamp_s == 0.0
             if whole:
-                _place(ref.path, part, link=v3_out)
+                place_file(ref.path, part, link=v3_out)
             else:
                 cut_video(
                     ref.path,
@@ -470,7 +284,7 @@ def _prepare(job: _Job) -> _Prepared:
             action = None
     out.action = action
     out.extra = {k: np.asarray(v) for k, v in values.items()}
-    ep2, notes = _video_clock_episode(ep)
+    ep2, notes = video_clock_episode(ep)
     out.episode = ep2
     out.notes.extend(notes)
     return out
@@ -522,8 +336,6 @@ def _encode_images(
     videos are joined by stream copy; otherwise the episode is rejected with the reason.
     Returns ``None`` with ``out.reason`` set when the episode cannot be kept.
     """
-    from dataclasses import replace
-
     src = job.image_sources.get(key)
     codec = src.codec if src is not None else "av1"
     spec = job.specs[key]
@@ -570,40 +382,6 @@ def _encode_images(
 
 
 # --------------------------------------------------------------------------------- a leaf
-
-
-def _writer_for(
-    reader: LeafReader,
-    target: Path,
-    *,
-    to: str,
-    layout: str,
-    cameras: Sequence[str],
-    force: bool,
-) -> LeafWriter:
-    from openh_kin.io.lerobot import LeafWriter
-
-    cams = {}
-    for key in cameras:
-        shape = reader.info.features[key].shape
-        cams[key] = (int(shape[0]), int(shape[1]))
-    info = reader.info
-    kwargs: dict[str, Any] = {}
-    if to == "v2.1" and not info.is_v3:
-        kwargs["chunks_size"] = info.chunks_size
-    return LeafWriter(
-        target,
-        fps=info.fps,
-        version=to,
-        robot_type=info.robot_type or "dvrk",
-        layout=layout,
-        cameras=cams or None,
-        codec="copy",
-        force=force,
-        with_modality=reader.modality is not None,
-        quat_order=_quat_order(reader),
-        **kwargs,
-    )
 
 
 def convert_leaf(
@@ -654,7 +432,7 @@ def convert_leaf(
         raise ArgumentError(f"{dst}: the output must not be the source leaf")
     base = Path(root).expanduser() if root is not None else None
     reader = LeafReader(src, root=base)
-    layout = _layout(reader)
+    layout = arm_layout(reader)
     keys = tuple(reader.info.video_keys) if cameras is None else tuple(cameras)
     unknown = [k for k in keys if k not in reader.info.video_keys]
     if unknown:
@@ -662,8 +440,8 @@ def convert_leaf(
             f"{src}: cameras {unknown} are not video features of the leaf; it has "
             f"{list(reader.info.video_keys)}"
         )
-    extras, dropped = _extra_features(reader, layout)
-    writer = _writer_for(reader, dst, to=to, layout=layout, cameras=keys, force=force)
+    extras, dropped = extra_features(reader, layout)
+    writer = writer_for(reader, dst, to=to, layout=layout, cameras=keys, force=force)
     rejected: dict[int, str] = {}
     image_sources: dict[str, _ImageSource] = {}
     episode_map: list[dict[str, Any]] = []
@@ -703,7 +481,7 @@ def convert_leaf(
                 extra_columns=prep.extra or None,
             )
             frames += ep.n_frames
-            reps = [_repair_dict(r) for r in ep.repairs] + prep.notes
+            reps = [repair_dict(r) for r in ep.repairs] + prep.notes
             if prep.missing_videos:
                 reps.append(
                     {"kind": "missing_video", "count": len(prep.missing_videos),
@@ -747,7 +525,7 @@ def convert_leaf(
         "target": {"codebase_version": to, "episodes": len(episode_map), "frames": frames},
         "cameras": list(keys),
         "layout": layout,
-        "leaf_repairs": [_repair_dict(r) for r in reader.repairs],
+        "leaf_repairs": [repair_dict(r) for r in reader.repairs],
         "leaf_notes": list(reader.notes),
         "dropped_features": dropped,
         "repair_counts": dict(sorted(counts.items())),
