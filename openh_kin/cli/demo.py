@@ -14,7 +14,7 @@ The work folder is ``--out DIR`` (everything is kept there) or
 (leaves), ``synth/main.manifest.json`` (ground truth), ``landmarks/main.h5``,
 ``sync/offsets.json``, ``sync/retained.json``, ``splits/main.json``, ``stats/`` and
 ``demo.json`` (the settings it was made with). A second run with the same settings reuses every
-stage.
+stage. The ridge baseline is in ``_demo_baseline`` and the report in ``_demo_report``.
 """
 
 from __future__ import annotations
@@ -22,22 +22,20 @@ from __future__ import annotations
 import argparse
 import contextlib
 import importlib
-import math
 import shutil
 import sys
 import time
 from collections import Counter
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from openh_kin.cli._common import Formatter
+from openh_kin.cli._demo_baseline import ridge_baseline
+from openh_kin.cli._demo_report import STAGES as STAGES
+from openh_kin.cli._demo_report import render_report, sample_rows, split_rows
 from openh_kin.errors import ArgumentError, OutputExistsError
-
-if TYPE_CHECKING:
-    from openh_kin.dataset import OpenHKinematics
-    from openh_kin.trajectory import Trajectory
 
 __all__ = ["DemoConfig", "DemoResult", "demo_dir", "register", "run", "run_demo"]
 
@@ -52,15 +50,6 @@ The report goes to stdout (and to <out>/report.md with --out); progress bars go 
 """
 
 COHORT = "main"
-STAGES = (
-    "synthetic cohort",
-    "landmarks",
-    "sync estimate",
-    "sync review",
-    "splits",
-    "dataset",
-    "ridge baseline",
-)
 
 
 @dataclass(frozen=True)
@@ -294,188 +283,6 @@ def _offsets_vs_truth(work: Path, offsets_path: Path) -> dict[str, Any]:
     }
 
 
-# ---------------------------------------------------------------------- ridge baseline
-def _design(ds: OpenHKinematics, i: int) -> tuple[Any, Any, Any]:
-    """``X (2, T, F+1)``, ``Y (2, T, 8)`` and ``valid (2, T)`` of sample ``i`` (float64)."""
-    import numpy as np
-
-    s = ds[i]
-    x = s["features"].double().numpy()
-    ones = np.ones((*x.shape[:2], 1))
-    y = np.concatenate(
-        [
-            s["position_norm"].double().numpy(),
-            s["quat_xyzw"].double().numpy(),
-            s["jaw_norm"].double().numpy()[..., None],
-        ],
-        axis=-1,
-    )
-    return np.concatenate([x, ones], axis=-1), y, s["state_valid"].numpy()
-
-
-def _designs(ds: OpenHKinematics) -> list[tuple[Any, Any, Any]]:
-    """:func:`_design` of every sample (one read of the split)."""
-    return [_design(ds, i) for i in range(len(ds))]
-
-
-def _stacked(designs: list[tuple[Any, Any, Any]], a: int) -> tuple[Any, Any]:
-    """Valid rows of arm ``a`` over all samples: ``X (N, F+1)``, ``Y (N, 8)``."""
-    import numpy as np
-
-    xs = [x[a][v[a]] for x, _, v in designs]
-    ys = [y[a][v[a]] for _, y, v in designs]
-    return np.concatenate(xs), np.concatenate(ys)
-
-
-def _fit_ridge(designs: list[tuple[Any, Any, Any]], lams: tuple[float, ...]) -> list[Any]:
-    """Per-arm ridge weights ``(2, F+1, 8)`` for each ``λ``; the intercept is not penalised."""
-    import numpy as np
-
-    grams = []
-    for a in range(2):
-        x, y = _stacked(designs, a)
-        grams.append((x.T @ x, x.T @ y))
-    f = grams[0][0].shape[0]
-    out = []
-    for lam in lams:
-        pen = lam * np.eye(f)
-        pen[-1, -1] = 0.0
-        out.append(np.stack([np.linalg.solve(g + pen, b) for g, b in grams]))
-    return out
-
-
-def _predict(design: tuple[Any, Any, Any], w: Any) -> Any:
-    import numpy as np
-
-    return np.einsum("atf,afk->atk", design[0], w)
-
-
-def _val_error(designs: list[tuple[Any, Any, Any]], w: Any) -> float:
-    """Mean squared error of the normalised state over valid frames."""
-    import numpy as np
-
-    err, n = 0.0, 0
-    for a in range(2):
-        x, y = _stacked(designs, a)
-        err += float(np.sum((x @ w[a] - y) ** 2))
-        n += y.shape[0]
-    return err / max(n, 1)
-
-
-def _as_trajectory(ds: OpenHKinematics, i: int, y: Any, ref: Trajectory) -> Trajectory:
-    """A prediction ``y (2, T, 8)`` in normalised units as a physical-unit Trajectory."""
-    import numpy as np
-
-    from openh_kin.trajectory import Trajectory
-
-    phys = ds.denormalize(
-        {"position_norm": y[..., :3], "jaw_norm": y[..., 7], "quat_xyzw": y[..., 3:7]},
-        clip_jaw=True,
-    )
-    return Trajectory(
-        key=ref.key,
-        timestamp_s=ref.timestamp_s,
-        position_m=np.asarray(phys["position_m"], np.float64),
-        quat_xyzw=np.asarray(phys["quat_xyzw"], np.float64),
-        jaw_rad=np.asarray(phys["jaw_rad"], np.float64),
-        interval_id=ref.interval_id,
-    )
-
-
-def _baseline(
-    root: Path,
-    fold: int,
-    pairing: Mapping[str, Any],
-    store: Path,
-    stats_dir: Path,
-    work: Path,
-    plots: bool,
-    progress: bool,
-) -> tuple[str, dict[str, Any], list[Path]]:
-    """Select λ on val (statistics of train), refit on train + val, score on test."""
-    import numpy as np
-
-    from openh_kin.dataset import OpenHKinematics
-    from openh_kin.evaluate import evaluate, plot_paired_errors, plot_trajectory, render_markdown
-
-    def ds(split: str, **kw: Any) -> OpenHKinematics:
-        return OpenHKinematics(
-            root,
-            COHORT,
-            fold,
-            split,
-            stores=[store],
-            stats_cache=stats_dir,
-            progress=progress,
-            **pairing,
-            **kw,
-        )
-
-    train = ds("train")
-    val = ds("val", stats=train.stats)
-    grid = (0.1, 1.0, 10.0, 100.0, 1e3, 1e4, 1e5, 1e6)
-    scores: dict[float, float] = {}
-    if len(val):
-        val_d = _designs(val)
-        for lam, w_l in zip(grid, _fit_ridge(_designs(train), grid), strict=True):
-            scores[lam] = _val_error(val_d, w_l)
-    lam = min(scores, key=lambda k: scores[k]) if scores else 1.0
-    trainval = ds("trainval")
-    test = ds("test", stats=trainval.stats)
-    st = trainval.stats
-    assert st is not None
-    w = _fit_ridge(_designs(trainval), (lam,))[0]
-    test_d = _designs(test)
-    refs = [test.trajectory(i) for i in range(len(test))]
-    ridge, mean = [], []
-    for i, ref in enumerate(refs):
-        y = _predict(test_d[i], w)
-        ridge.append(_as_trajectory(test, i, y, ref))
-        c = np.zeros_like(y)
-        c[..., 3:7] = st.q_anchor_xyzw[:, None, :]
-        mean.append(_as_trajectory(test, i, c, ref))
-    names = ("training mean state", "ridge (landmark features)")
-    # openh_kin.trajectory.Trajectory is the one two-arm type the metrics read (Any: the
-    # metrics module still annotates its own twin of it)
-    methods: dict[str, Any] = {names[0]: mean, names[1]: ridge}
-    references: Any = refs
-    report = evaluate(
-        references,
-        methods,
-        st.jaw_threshold_rad,
-        groups=[test.splits.stratum_of(r.key) for r in refs],
-    )
-    md = render_markdown(report)
-    figures: list[Path] = []
-    if plots:
-        fig = work / "figures"
-        for metric in ("calibrated_cm", "orientation_deg", "jaw_deg"):
-            figures.append(
-                plot_paired_errors(
-                    report, metric, names[0], names[1], fig / f"paired_{metric}.png", force=True
-                )
-            )
-        best = int(np.argmax([r.n_frames for r in refs]))
-        figures.append(
-            plot_trajectory(
-                references[best],
-                {names[1]: methods[names[1]][best]},
-                fig / "trajectory_psm1.png",
-                force=True,
-            )
-        )
-    for d in (train, val, trainval, test):
-        d.close()  # no HDF5 handle stays open after the demo (a later run may write the store)
-    summary = {
-        "lambda": lam,
-        "val_mse": {str(k): v for k, v in scores.items()},
-        "train_episodes": len(trainval.keys),
-        "test_episodes": len(refs),
-        "methods": {n: report.methods[n].summary() for n in names},
-    }
-    return md, summary, figures
-
-
 # ---------------------------------------------------------------------- the run
 def run_demo(
     out: str | Path | None = None,
@@ -613,8 +420,8 @@ def run_demo(
         if not have_store:
             res.stages["ridge baseline"] = "skipped (no landmark store: landmarks not available)"
         else:
-            md_metrics, base, figs = _baseline(
-                work, cfg.fold, pairing, store, stats_dir, work, want_plots, progress
+            md_metrics, base, figs = ridge_baseline(
+                work, COHORT, cfg.fold, pairing, store, stats_dir, work, want_plots, progress
             )
             res.summary["baseline"] = base
             res.figures += figs
@@ -628,7 +435,7 @@ def run_demo(
         from openh_kin.sync import read_retained
 
         kept = read_retained(retained).retained
-    res.summary["splits"] = _split_rows(splits, cfg.fold, kept)
+    res.summary["splits"] = split_rows(splits, cfg.fold, kept)
     res.summary["reader"] = _reader_summary(work)
     if offsets.is_file():
         res.summary["offsets"] = _offsets_vs_truth(work, offsets)
@@ -640,9 +447,9 @@ def run_demo(
         (i for i, k in enumerate(train.keys) if train.pairing.offset_of(k)[1] == "estimated"), 0
     )
     res.summary["sample_index"] = shown
-    res.summary["sample"] = _sample_rows(train, shown)
+    res.summary["sample"] = sample_rows(train, shown)
     train.close()
-    res.report = _render(res, cfg, md_metrics)
+    res.report = render_report(res, cfg, md_metrics)
     if out is not None:
         from openh_kin.files import atomic_write_text
 
@@ -650,163 +457,6 @@ def run_demo(
     for line in res.report.splitlines():
         say(line)
     return res
-
-
-def _split_rows(
-    splits: Any, fold: int, kept: Mapping[str, Any] | None = None
-) -> list[dict[str, Any]]:
-    """Episodes, frames and settings per split; with the review's ``kept`` rows, what it keeps."""
-    rows = []
-    for split in ("train", "val", "test", "trainval"):
-        keys = splits.keys(fold, split)
-        per = Counter(splits.stratum_of(k) for k in keys)
-        row: dict[str, Any] = {
-            "split": split,
-            "episodes": len(keys),
-            "frames": sum(splits.episodes[k].n_frames for k in keys),
-            "strata": dict(sorted(per.items())),
-        }
-        if kept is not None:
-            runs = {k: kept.get(k) or () for k in keys}
-            row["retained_episodes"] = sum(1 for r in runs.values() if r)
-            row["retained_frames"] = sum(b - a for r in runs.values() for a, b in r)
-        rows.append(row)
-    return rows
-
-
-def _sample_rows(ds: OpenHKinematics, i: int) -> list[dict[str, str]]:
-    import torch
-
-    s = ds[i]
-    rows = []
-    for name, v in s.items():
-        if isinstance(v, torch.Tensor):
-            rows.append({"field": name, "shape": str(tuple(v.shape)), "dtype": str(v.dtype)})
-        else:
-            shown = repr(v)
-            rows.append({"field": name, "shape": "", "dtype": type(v).__name__, "value": shown})
-    return rows
-
-
-def _fmt_share(x: float) -> str:
-    return "n/a" if not math.isfinite(x) else f"{100 * x:.1f} %"
-
-
-def _render(res: DemoResult, cfg: DemoConfig, metrics_md: str) -> str:
-    total = sum(res.seconds.values())
-    out = [
-        "# openh-kin demo",
-        "",
-        f"Work folder: `{res.workdir}` (synthetic main cohort, {cfg.episodes} episodes, seed "
-        f"{cfg.seed}, {cfg.resolution[0]}x{cfg.resolution[1]}); fold {cfg.fold}; "
-        f"{total:.1f} s in all.",
-        "",
-        "## Stages",
-        "",
-        "| stage | status | seconds |",
-        "|---|---|---:|",
-    ]
-    for stage in STAGES:
-        out.append(
-            f"| {stage} | {res.stages.get(stage, 'not run')} | {res.seconds.get(stage, 0.0):.1f} |"
-        )
-    out += ["", f"## Episodes per split (fold {cfg.fold})", ""]
-    rows = res.summary["splits"]
-    with_review = bool(rows) and "retained_frames" in rows[0]
-    if with_review:
-        note = "used" if cfg.apply_review else "not used: --no-review"
-        out += [
-            f"| split | episodes | frames | retained episodes ({note}) | retained frames | "
-            "per setting |",
-            "|---|---:|---:|---:|---:|---|",
-        ]
-    else:
-        out += ["| split | episodes | frames | per setting |", "|---|---:|---:|---|"]
-    for r in rows:
-        per = ", ".join(f"{k} {v}" for k, v in r["strata"].items())
-        kept = f" {r['retained_episodes']} | {r['retained_frames']} |" if with_review else ""
-        out.append(f"| {r['split']} | {r['episodes']} | {r['frames']} |{kept} {per} |")
-    out += ["", "## Offsets recovered vs true", ""]
-    off = res.summary.get("offsets")
-    if off is None:
-        out.append(
-            f"- {res.stages.get('sync estimate', 'skipped (not available)')}: the released "
-            "pairing (offset 0) is used for every episode."
-        )
-    else:
-        st = ", ".join(f"{k} {v}" for k, v in sorted(off["status"].items()))
-        out += [
-            f"- {off['episodes']} episodes ({st}); {off['true_nonzero']} have a non-zero true "
-            "offset.",
-            f"- estimated offsets within one frame of the truth: {off['within_one_frame']} of "
-            f"{off['estimated']} ({_fmt_share(off['share_within_one_frame'])}); median absolute "
-            f"error {off['median_abs_error_frames']:.2f} frames.",
-        ]
-    rd = res.summary["reader"]
-    reps = ", ".join(f"{k} {v}" for k, v in sorted(rd["repairs"].items())) or "none"
-    out += [
-        "",
-        "## Repairs and rejections",
-        "",
-        f"- reader: {rd['rejected']} episodes rejected, {rd['gaps']} recording gaps found, "
-        f"repairs: {reps}.",
-    ]
-    exc = res.summary["excluded"]
-    if exc:
-        why = Counter(v.split(":", 1)[0] for v in exc.values())
-        out.append(
-            f"- dataset: {len(exc)} training episodes left out: "
-            + ", ".join(f"{k} ({n})" for k, n in why.items())
-            + "."
-        )
-    else:
-        out.append("- dataset: no training episode left out.")
-    rv = res.summary.get("review")
-    if rv is None:
-        out.append(f"- review: {res.stages.get('sync review', 'skipped (not available)')}.")
-    else:
-        drops = ", ".join(f"{k} {v}" for k, v in rv["frames_dropped"].items()) or "none"
-        used = (
-            "applied to the dataset (--no-review builds it on every paired frame)"
-            if cfg.apply_review
-            else "reported, not applied to the dataset (--no-review)"
-        )
-        out.append(
-            f"- review: {rv['episodes_retained']} of {rv['episodes']} episodes keep frames, "
-            f"{rv['frames_retained']} frames retained; frames dropped by reason: {drops}; "
-            f"the retained intervals are {used}."
-        )
-    out += [
-        "",
-        f"## One sample (`OpenHKinematics(work, 'main', {cfg.fold}, 'train', ...)"
-        f"[{res.summary['sample_index']}]`)",
-        "",
-    ]
-    out += ["| field | shape | dtype |", "|---|---|---|"]
-    for r in res.summary["sample"]:
-        shape = r["shape"] or f"value {r['value']}"
-        out.append(f"| `{r['field']}` | {shape} | {r['dtype']} |")
-    out += ["", "## Landmark-to-state ridge baseline", ""]
-    if metrics_md:
-        b = res.summary["baseline"]
-        out += [
-            f"Per-arm ridge regression from the 105 normalised landmark features to the "
-            f"normalised state (λ = {b['lambda']:g} chosen on validation), refitted on "
-            f"train + val ({b['train_episodes']} episodes) and scored on the "
-            f"{b['test_episodes']} test episodes with the paper's metrics "
-            "(`openh_kin.evaluate`). Its per-frame estimates are not smoothed, so path length, "
-            "speed and closure counts include their frame-to-frame jitter.",
-            "",
-            metrics_md.strip(),
-        ]
-        if res.figures:
-            out += [
-                "",
-                "Figures: " + ", ".join(f"`{p.relative_to(res.workdir)}`" for p in res.figures),
-            ]
-    else:
-        out.append(f"- {res.stages.get('ridge baseline', 'skipped')}.")
-    return "\n".join(out) + "\n"
 
 
 # ---------------------------------------------------------------------- CLI
