@@ -29,23 +29,30 @@ import torch
 from torch.utils.data import Dataset
 
 from openh_kin.cohorts import Cohort, parse_episode_key, resolve_cohort
-from openh_kin.episode import Episode, find_runs
-from openh_kin.errors import ArgumentError, FormatError, SplitError
+from openh_kin.episode import Episode
+from openh_kin.errors import ArgumentError, SplitError
 from openh_kin.files import dumps_json, hash_bytes, package_version
 
 from ._batching import BatchingMixin
-from ._disk import ENV_CACHE, DiskCache, cache_folder, default_disk_cache_dir, discard
+from ._disk import ENV_CACHE, DiskCache, cache_folder, default_disk_cache_dir, open_or_build
 from ._episode import (
-    STATE_BYTES_PER_FRAME,
-    STATE_FLOATS_PER_FRAME,
     AlignedEpisode,
     PreparedEpisode,
     cut_sample,
+    estimate_bytes,
     own,
     prepare_episode,
+    windows,
 )
 from ._episode import align_quats as _align_quats
-from ._reading import data_file_line, file_table, pair_episode, read_episode_rows
+from ._reading import (
+    data_file_line,
+    file_table,
+    lru_get,
+    lru_put,
+    pair_episode,
+    read_episode_rows,
+)
 from ._setup import (
     CACHE_MODES,
     ENV_ROOT,
@@ -447,14 +454,9 @@ class OpenHKinematics(BatchingMixin, Dataset[dict[str, Any]]):
             return index, lengths
         assert self.stride_s is not None
         for pos in self._iter_progress(range(len(self.keys)), "indexing windows"):
-            p = self._prepared(pos)
-            fps = float(p.meta["fps"])
-            w = max(round(self.window_s * fps), 1)
-            step = max(round(self.stride_s * fps), 1)
-            for a, b in find_runs(p.frame["interval_id"]).tolist():
-                for s in range(a, b - w + 1, step):
-                    index.append((pos, s, s + w))
-                    lengths.append(w)
+            for s, e in windows(self._prepared(pos), self.window_s, self.stride_s):
+                index.append((pos, s, e))
+                lengths.append(e - s)
         return index, lengths
 
     # ------------------------------------------------------------------ loading
@@ -534,14 +536,6 @@ class OpenHKinematics(BatchingMixin, Dataset[dict[str, Any]]):
         folder = cache_folder(self.cache_dir, name, inputs)
         self.disk_cache_path = folder
         n = len(self.keys)
-        try:
-            self._disk = DiskCache.open(folder, inputs, n)
-            self._fitted.clear()
-            return
-        except FileNotFoundError:
-            pass
-        except (FormatError, OSError, ValueError) as exc:
-            discard(folder, f"{exc}")
 
         def episodes() -> Iterable[PreparedEpisode]:
             for pos in self._iter_progress(range(n), "writing the disk cache"):
@@ -557,10 +551,9 @@ class OpenHKinematics(BatchingMixin, Dataset[dict[str, Any]]):
             "episodes": n,
         }
         try:
-            self._disk = DiskCache.build(
-                folder, episodes(), inputs=inputs, parameters=params, n_episodes=n
+            self._disk, self.disk_cache_built = open_or_build(
+                folder, episodes, inputs=inputs, parameters=params, n_episodes=n
             )
-            self.disk_cache_built = True
         except OSError as exc:
             warnings.warn(
                 f"cannot write the dataset disk cache under {self.cache_dir} ({exc}); keeping "
@@ -585,10 +578,7 @@ class OpenHKinematics(BatchingMixin, Dataset[dict[str, Any]]):
         for key in self.keys:
             leaf, idx = parse_episode_key(key)
             frames += int(self._reader(leaf).meta(idx).length)
-        item = torch.empty(0, dtype=self.dtype).element_size()
-        per = STATE_BYTES_PER_FRAME + STATE_FLOATS_PER_FRAME * item
-        per += sum(2 * len(s.feature_names) * (2 * item + 1) for s in self.sources)
-        return int(frames * per)
+        return estimate_bytes(frames, self.dtype, [len(s.feature_names) for s in self.sources])
 
     def _prepared(self, pos: int) -> PreparedEpisode:
         """Episode ``pos`` ready to slice: from the cache, else read, paired and prepared."""
@@ -598,9 +588,8 @@ class OpenHKinematics(BatchingMixin, Dataset[dict[str, Any]]):
         if self._disk is not None:
             return self._disk.prepared(pos)
         proc = self._process()
-        hit = proc.episodes.get(pos)
+        hit = lru_get(proc.episodes, pos)
         if hit is not None:
-            proc.episodes.move_to_end(pos)
             return hit
         p = self._prepare(self._load(self.keys[pos]))
         if self.cached and self._disk is None:
@@ -608,22 +597,17 @@ class OpenHKinematics(BatchingMixin, Dataset[dict[str, Any]]):
             if len(self._cache) == len(self.keys):
                 proc.files.clear()  # every episode is prepared: no file is read again
         else:
-            proc.episodes[pos] = p
-            while len(proc.episodes) > _LRU:
-                proc.episodes.popitem(last=False)
+            lru_put(proc.episodes, pos, p, _LRU)
         return p
 
     def _aligned(self, pos: int) -> AlignedEpisode:
         """Episode ``pos`` paired, in float64 (a few kept per process; for :meth:`trajectory`)."""
         proc = self._process()
-        hit = proc.aligned.get(pos)
+        hit = lru_get(proc.aligned, pos)
         if hit is not None:
-            proc.aligned.move_to_end(pos)
             return hit
         al = self._load(self.keys[pos])
-        proc.aligned[pos] = al
-        while len(proc.aligned) > _LRU:
-            proc.aligned.popitem(last=False)
+        lru_put(proc.aligned, pos, al, _LRU)
         return al
 
     def _prepare(self, al: AlignedEpisode) -> PreparedEpisode:
@@ -663,10 +647,8 @@ class OpenHKinematics(BatchingMixin, Dataset[dict[str, Any]]):
             return proc.files[path]
         most = _FILE_ROWS_CACHED if self.cached else _FILE_ROWS_UNCACHED
         tbl = file_table(path, reader, max_rows=most)
-        proc.files[path] = tbl
-        if not self.cached:  # cached: kept until every episode of the split is (_prepared)
-            while len(proc.files) > _FILE_LRU:
-                proc.files.popitem(last=False)
+        # cached: kept until every episode of the split is (_prepared)
+        lru_put(proc.files, path, tbl, None if self.cached else _FILE_LRU)
         return tbl
 
     def _load(self, key: str) -> AlignedEpisode:
@@ -677,9 +659,8 @@ class OpenHKinematics(BatchingMixin, Dataset[dict[str, Any]]):
 
     def _video(self, key: str) -> VideoReader:
         proc = self._process()
-        v = proc.videos.get(key)
+        v = lru_get(proc.videos, key)
         if v is not None:
-            proc.videos.move_to_end(key)
             return v
         leaf, idx = parse_episode_key(key)
         reader = self._reader(leaf)
@@ -687,9 +668,7 @@ class OpenHKinematics(BatchingMixin, Dataset[dict[str, Any]]):
         v = reader.open_video(idx, cam)
         if torch.utils.data.get_worker_info() is not None:
             v.threads = 1  # keep the cores for the other workers
-        proc.videos[key] = v
-        while len(proc.videos) > 2:
-            _, old = proc.videos.popitem(last=False)
+        for old in lru_put(proc.videos, key, v, 2):
             old.close()
         return v
 

@@ -26,7 +26,7 @@ import os
 import shutil
 import uuid
 import warnings
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -39,7 +39,15 @@ from openh_kin.files import Schema, dumps_json, hash_bytes
 from ._episode import PreparedEpisode
 from ._setup import default_cache_dir
 
-__all__ = ["CACHE_SCHEMA", "ENV_CACHE", "DiskCache", "default_disk_cache_dir"]
+__all__ = [
+    "CACHE_SCHEMA",
+    "ENV_CACHE",
+    "DiskCache",
+    "cache_folder",
+    "default_disk_cache_dir",
+    "discard",
+    "open_or_build",
+]
 
 CACHE_SCHEMA = Schema("openh_kin.dataset.cache", 1)
 """The index of a prepared-episode disk cache (``index.json``)."""
@@ -288,15 +296,48 @@ class DiskCache:
         return cls(folder, payload)
 
 
+def open_or_build(
+    folder: Path,
+    episodes: Callable[[], Iterable[PreparedEpisode]],
+    *,
+    inputs: Mapping[str, Any],
+    parameters: Mapping[str, Any],
+    n_episodes: int,
+) -> tuple[DiskCache, bool]:
+    """The cache in ``folder`` and whether it was built now.
+
+    An intact cache of ``inputs`` is opened; a missing one is built from ``episodes()``; a
+    stale or damaged one is discarded with a warning (stack level: the dataset's user, two
+    frames above the dataset method calling this) and built again.
+
+    Raises:
+        OSError: the cache cannot be written.
+    """
+    try:
+        return DiskCache.open(folder, inputs, n_episodes), False
+    except FileNotFoundError:
+        pass
+    except (FormatError, OSError, ValueError) as exc:
+        discard(folder, f"{exc}", stacklevel=5)
+    cache = DiskCache.build(
+        folder, episodes(), inputs=inputs, parameters=parameters, n_episodes=n_episodes
+    )
+    return cache, True
+
+
 def cache_folder(base: Path, name: str, inputs: Mapping[str, Any]) -> Path:
     """``<base>/<name>-<16 hex digits of the inputs' hash>``."""
     digest = hash_bytes(dumps_json(dict(inputs)).encode("utf-8")).split(":", 1)[1][:16]
     return base / f"{name}-{digest}"
 
 
-def discard(folder: Path, why: str) -> None:
-    """Move a damaged or stale cache aside and delete it, with a warning naming it."""
-    warnings.warn(f"rebuilding the dataset disk cache: {why}", UserWarning, stacklevel=4)
+def discard(folder: Path, why: str, *, stacklevel: int = 4) -> None:
+    """Move a damaged or stale cache aside and delete it, with a warning naming it.
+
+    ``stacklevel`` is the warning's, counted from this function (default: the caller of the
+    caller of the dataset method that calls it, i.e. the dataset's user).
+    """
+    warnings.warn(f"rebuilding the dataset disk cache: {why}", UserWarning, stacklevel=stacklevel)
     aside = folder.parent / f".{folder.name}.stale-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     try:
         os.rename(folder, aside)

@@ -7,12 +7,15 @@ sign-aligned and fields normalised, so that a sample is a slice and a copy of ea
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 from numpy.typing import NDArray
+
+from openh_kin.episode import find_runs
 
 if TYPE_CHECKING:
     from ._stats import NormStats
@@ -26,8 +29,10 @@ __all__ = [
     "PreparedEpisode",
     "align_quats",
     "cut_sample",
+    "estimate_bytes",
     "own",
     "prepare_episode",
+    "windows",
 ]
 
 NO_ANCHOR = np.array([0.0, 0.0, 0.0, 1.0])
@@ -161,6 +166,30 @@ def prepare_episode(
         quat_neg=np.ascontiguousarray(neg),
         meta=meta,
     )
+
+
+def estimate_bytes(frames: int, dtype: torch.dtype, store_features: Sequence[int]) -> int:
+    """Bytes of ``frames`` prepared frames in ``dtype`` with stores of these feature counts."""
+    item = torch.empty(0, dtype=dtype).element_size()
+    per = STATE_BYTES_PER_FRAME + STATE_FLOATS_PER_FRAME * item
+    per += sum(2 * n * (2 * item + 1) for n in store_features)
+    return int(frames * per)
+
+
+def windows(p: PreparedEpisode, window_s: float, stride_s: float) -> list[tuple[int, int]]:
+    """``[start, stop)`` frames of the windows of ``p``, none crossing an interval boundary.
+
+    ``window_s`` and ``stride_s`` (seconds) are rounded to frames at the episode's fps (at
+    least one frame each); a window starts every stride inside each interval long enough.
+    """
+    fps = float(p.meta["fps"])
+    w = max(round(window_s * fps), 1)
+    step = max(round(stride_s * fps), 1)
+    out = []
+    for a, b in find_runs(p.frame["interval_id"]).tolist():
+        for s in range(a, b - w + 1, step):
+            out.append((s, s + w))
+    return out
 
 
 def cut_sample(p: PreparedEpisode, s: int, e: int, dtype: torch.dtype) -> dict[str, Any]:

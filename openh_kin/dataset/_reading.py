@@ -9,9 +9,10 @@ else) and joined with its store rows.
 from __future__ import annotations
 
 import os
+from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 import pyarrow as pa
@@ -26,7 +27,38 @@ from ._sources import Pairing, StoreSource, sync_module
 if TYPE_CHECKING:
     from openh_kin.io.lerobot import LeafReader
 
-__all__ = ["data_file_line", "file_table", "pair_episode", "read_episode_rows"]
+__all__ = [
+    "data_file_line",
+    "file_table",
+    "lru_get",
+    "lru_put",
+    "pair_episode",
+    "read_episode_rows",
+]
+
+K = TypeVar("K")
+V = TypeVar("V")
+
+
+def lru_get(cache: OrderedDict[K, V], key: K) -> V | None:
+    """``cache[key]``, marked as the most recently used, or ``None`` when absent."""
+    hit = cache.get(key)
+    if hit is not None:
+        cache.move_to_end(key)
+    return hit
+
+
+def lru_put(cache: OrderedDict[K, V], key: K, value: V, most: int | None) -> list[V]:
+    """Store ``value`` as the most recent entry, keep at most ``most`` (``None``: all).
+
+    Returns:
+        The values evicted, oldest first (for the caller to close).
+    """
+    cache[key] = value
+    evicted = []
+    while most is not None and len(cache) > most:
+        evicted.append(cache.popitem(last=False)[1])
+    return evicted
 
 
 def data_file_line(key: str, path: Path) -> str:
