@@ -81,6 +81,21 @@ def timed_encode(path: Path, frames: list[np.ndarray], **kw: object) -> tuple[fl
     return len(frames) / (time.perf_counter() - t), writer
 
 
+def ours_vs_seek(r: VideoReader, queries: list[np.ndarray]) -> tuple[float, float]:
+    """Frames/s reading each query as one batch, then with one seek per frame (same frames)."""
+    total = sum(len(q) for q in queries)
+    t = time.perf_counter()
+    for q in queries:
+        r.read(q)
+    ours = total / (time.perf_counter() - t)
+    t = time.perf_counter()
+    for q in queries:
+        for i in q:
+            r.read([int(i)])
+            r._cursor = None  # force the per-frame seek of a per-query decoder
+    return ours, total / (time.perf_counter() - t)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=600)
@@ -134,31 +149,13 @@ def main() -> None:
 
             # random batches of 16 vs one seek per frame
             batches = [rng.integers(0, n, 16) for _ in range(20)]
-            t = time.perf_counter()
-            for b in batches:
-                r.read(b)
-            ours_b = 16 * len(batches) / (time.perf_counter() - t)
-            t = time.perf_counter()
-            for b in batches:
-                for i in b:
-                    r.read([int(i)])
-                    r._cursor = None  # force the per-frame seek of a per-query decoder
-            per_frame = 16 * len(batches) / (time.perf_counter() - t)
+            ours_b, per_frame = ours_vs_seek(r, batches)
             print(
                 f"  random batch 16   ours {ours_b:8.0f} fr/s  seek/frame {per_frame:8.0f} fr/s"
                 f"  ratio {ours_b / per_frame:5.2f}"
             )
             starts = rng.integers(0, n - 16, 20)
-            t = time.perf_counter()
-            for a in starts:
-                r.read(np.arange(a, a + 16))
-            ours_w = 16 * len(starts) / (time.perf_counter() - t)
-            t = time.perf_counter()
-            for a in starts:
-                for i in range(a, a + 16):
-                    r.read([int(i)])
-                    r._cursor = None  # force the per-frame seek of a per-query decoder
-            per_frame_w = 16 * len(starts) / (time.perf_counter() - t)
+            ours_w, per_frame_w = ours_vs_seek(r, [np.arange(a, a + 16) for a in starts])
             print(
                 f"  window of 16      ours {ours_w:8.0f} fr/s  seek/frame {per_frame_w:8.0f} fr/s"
                 f"  ratio {ours_w / per_frame_w:5.2f}"
