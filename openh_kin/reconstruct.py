@@ -1090,8 +1090,9 @@ class _QuaternionWLSCompiled(torch.autograd.Function):
     :func:`_scaled_weights` followed by :class:`_QuaternionWLS`; the bound and mean of the
     weights, the change of variables before the solve, ``N(Z ⊗ C)`` after it and the adjoint
     on both sides of the backward solve are single passes over the data
-    (:mod:`openh_kin._wls_kernels`), so forward+backward costs the factorisation, two
-    four-column ``?pttrs`` solves and six streaming passes.
+    (:mod:`openh_kin._wls_kernels`; the weights' adjoint is fused into the reverse pass), so
+    forward+backward costs the factorisation, two four-column ``?pttrs`` solves (in place, in
+    the passes' buffers) and five streaming passes, computed in the inputs' dtype.
     """
 
     @staticmethod
