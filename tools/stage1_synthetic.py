@@ -144,17 +144,21 @@ def main() -> int:
     ap.add_argument("--image-size", default="48x80", help="pixels backbone HxW")
     ap.add_argument("--patch-size", type=int, default=8)
     ap.add_argument("--fold", type=int, default=1)
-    ap.add_argument("--epochs", type=int, default=20)
-    ap.add_argument("--batch-size", type=int, default=128)
-    ap.add_argument("--sigma", type=float, default=0.05)
-    ap.add_argument("--lr", type=float, default=1e-3)
-    ap.add_argument("--weight-decay", type=float, default=1e-4)
-    ap.add_argument("--coord-scale", type=float, default=10.0)
-    ap.add_argument("--input-dropout", type=float, default=0.0)
-    ap.add_argument("--appearance-dropout", type=float, default=0.0)
-    ap.add_argument("--orientation-head", default="6d", choices=("6d", "quaternion"))
-    ap.add_argument("--frames-per-episode", type=int, default=48, help="per epoch (stage 1)")
-    ap.add_argument("--group-frames", type=int, default=4)
+    # stage-1 options: None = the library's default (Stage1Config / VisualConfig)
+    ap.add_argument("--epochs", type=int, default=None, help="max_epochs")
+    ap.add_argument("--batch-size", type=int, default=None)
+    ap.add_argument("--sigma", type=float, default=None)
+    ap.add_argument("--lr", type=float, default=None)
+    ap.add_argument("--weight-decay", type=float, default=None)
+    ap.add_argument("--coord-scale", type=float, default=None)
+    ap.add_argument("--input-dropout", type=float, default=None)
+    ap.add_argument("--appearance-dropout", type=float, default=None)
+    ap.add_argument("--orientation-head", default=None, choices=("6d", "quaternion"))
+    ap.add_argument("--orientation-weight", type=float, default=None)
+    ap.add_argument(
+        "--frames-per-episode", type=int, default=None, help="per epoch (stage 1); 0 = all"
+    )
+    ap.add_argument("--group-frames", type=int, default=None)
     ap.add_argument("--per-frame-loss", action="store_true", help="the uncentred loss (ablation)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
     ap.add_argument("--seed", type=int, default=0, help="cohort and stage-1 seed")
@@ -216,23 +220,36 @@ def main() -> int:
         )
     times["features_s"] = time.perf_counter() - t0
     cpu["features_s"] = time.process_time() - c0
-    cfg = Stage1Config(
-        max_epochs=args.epochs,
-        lr=args.lr,
-        weight_decay=args.weight_decay,
-        batch_size=args.batch_size,
-        seed=args.seed,
-        network=VisualConfig(
+
+    def given(**kw: Any) -> dict[str, Any]:
+        return {k: v for k, v in kw.items() if v is not None}
+
+    net_cfg = VisualConfig(
+        **given(
             sigma=args.sigma,
             coord_scale=args.coord_scale,
             input_dropout=args.input_dropout,
             appearance_dropout=args.appearance_dropout,
             orientation_head=args.orientation_head,
+        )
+    )
+    cfg = Stage1Config(
+        **given(
+            max_epochs=args.epochs,
+            lr=args.lr,
+            weight_decay=args.weight_decay,
+            batch_size=args.batch_size,
+            orientation_weight=args.orientation_weight,
+            group_frames=args.group_frames,
         ),
-        frames_per_episode=args.frames_per_episode or None,
-        group_frames=args.group_frames,
+        seed=args.seed,
+        network=net_cfg,
         center_loss=not args.per_frame_loss,
     )
+    if args.frames_per_episode is not None:
+        cfg = Stage1Config(
+            **{**cfg.__dict__, "frames_per_episode": args.frames_per_episode or None}
+        )
     t0, c0 = time.perf_counter(), time.process_time()
     res = train_stage1(
         root,
@@ -372,17 +389,10 @@ def main() -> int:
         "image_size": args.image_size,
         "patch_size": args.patch_size,
         "grid": [ih // args.patch_size, iw // args.patch_size],
-        "lr": args.lr,
-        "weight_decay": args.weight_decay,
         "seed": args.seed,
         "frames": args.frames,
-        "frames_per_episode": args.frames_per_episode,
-        "group_frames": args.group_frames,
-        "center_loss": not args.per_frame_loss,
-        "coord_scale": args.coord_scale,
-        "input_dropout": args.input_dropout,
-        "appearance_dropout": args.appearance_dropout,
-        "orientation_head": args.orientation_head,
+        "stage1_config": cfg.to_dict(),
+        "stage1_cpu_s": {k: round(v, 1) for k, v in res.cpu_s.items()},
         "threads": args.threads,
         "ridge_lambdas": ridge_lams,
         "selected_epochs": res.selected_epochs,

@@ -74,7 +74,8 @@ class VisualConfig:
             vectors (``g`` and every ``h_k``) are replaced by zeros in ``f_fuse``'s input and
             in the residual, so that the fusion network must also estimate the state from
             the landmark coordinates and availability alone (a regulariser against
-            memorising scenes by their texture; 0 = off; inactive in ``eval()``).
+            memorising scenes by their texture; default 0.5; 0 = off; inactive in
+            ``eval()``).
         orientation_head: How the regressors' output parameterises the orientation (the
             paper does not say): ``"6d"`` (default) outputs two 3-vectors made orthonormal
             by Gram-Schmidt (:func:`rotation_6d_to_matrix`, a continuous parameterisation
@@ -93,7 +94,7 @@ class VisualConfig:
     sigma: float = 0.05
     coord_scale: float = 10.0
     input_dropout: float = 0.0
-    appearance_dropout: float = 0.0
+    appearance_dropout: float = 0.5
     orientation_head: str = "6d"
 
     def to_dict(self) -> dict[str, Any]:

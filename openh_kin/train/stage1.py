@@ -22,6 +22,7 @@ refit all come from ``seed``.
 from __future__ import annotations
 
 import os
+import time
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -75,8 +76,23 @@ class Stage1Config:
             (:func:`stage1_loss`); ``False`` gives the per-frame loss on episode-centred
             targets (kept for comparison; it learns no position, see the docs).
         frames_per_episode: Each epoch draws at most this many frames (at random, anew every
-            epoch) of each training episode; ``None`` uses every frame. Neighbouring frames
-            are nearly equal, so a subset makes an epoch cheaper at little loss.
+            epoch) of each training episode (default 48); ``None`` uses every frame.
+            Neighbouring frames are nearly equal, so a subset makes an epoch cheaper at
+            little loss.
+        orientation_weight: Weight of the sign-invariant quaternion term in the loss (the
+            paper names the three terms, not their weights; default 8). The quaternion term is
+            ``2 - 2|<q, q^>|``, about ``theta^2 / 4`` for an error of ``theta`` radians, so at
+            weight 1 a 60-degree error costs 0.27 next to a position term of order 1 per
+            frame; the network then learns orientation last and slowly (docs/features.md).
+        position_weight: Weight of the centred position term.
+        jaw_weight: Weight of the jaw Huber term.
+        scene_swap: During training, the probability that a group's stored grid has its
+            episode's mean grid replaced by that of another training episode drawn at random
+            (``F + mean(F_other) - mean(F_own)``, means over the episode's frames per cell
+            and channel): the part of the grid that is constant within an episode (the
+            scene: most of the variance of the ``pixels`` grid) then tells nothing about the
+            state, the part that moves with the instruments is kept. A data augmentation
+            against memorising the training scenes; 0 = off, default 1 (every group).
     """
 
     max_epochs: int = 30
@@ -88,7 +104,11 @@ class Stage1Config:
     network: VisualConfig = field(default_factory=VisualConfig)
     group_frames: int = 4
     center_loss: bool = True
-    frames_per_episode: int | None = None
+    frames_per_episode: int | None = 48
+    orientation_weight: float = 8.0
+    position_weight: float = 1.0
+    jaw_weight: float = 1.0
+    scene_swap: float = 1.0
 
     def to_dict(self) -> dict[str, Any]:
         """Plain values (checkpoints)."""
@@ -216,6 +236,7 @@ def stage1_loss(
     valid: torch.Tensor,
     jaw_delta: float = 1.0,
     group: torch.Tensor | None = None,
+    weights: tuple[float, float, float] = (1.0, 1.0, 1.0),
 ) -> torch.Tensor:
     """Mean over valid arm-frames of position MSE + sign-invariant quaternion + jaw Huber.
 
@@ -229,6 +250,9 @@ def stage1_loss(
     centring matters: the targets are centred within *episodes*, which no single frame shows,
     so a per-frame loss on them is least for a prediction near zero (the episode mean is
     almost the frame's own position).
+
+    ``weights`` ``(position, orientation, jaw)`` multiply the three terms
+    (:class:`Stage1Config`'s ``*_weight``).
     """
     if group is not None:
         pred_p = center_by_group(out.position, group, valid)
@@ -241,8 +265,13 @@ def stage1_loss(
     )
     lj = torch.nn.functional.huber_loss(out.jaw, jaw, reduction="none", delta=jaw_delta)
     w = valid.to(lp.dtype)
-    loss: torch.Tensor = ((lp + lq + lj) * w).sum() / w.sum().clamp_min(1.0)
+    wp, wq, wj = (float(x) for x in weights)
+    loss: torch.Tensor = ((wp * lp + wq * lq + wj * lj) * w).sum() / w.sum().clamp_min(1.0)
     return loss
+
+
+def _weights(cfg: Stage1Config) -> tuple[float, float, float]:
+    return (cfg.position_weight, cfg.orientation_weight, cfg.jaw_weight)
 
 
 def _batches(n: int, size: int, gen: torch.Generator | None) -> list[torch.Tensor]:
@@ -294,12 +323,54 @@ def _pack(groups: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
     return torch.cat(groups), torch.cat(ids)
 
 
-def _run(net: VisualFeatureNet, fs: FrameSet, idx: torch.Tensor, device: str) -> Any:
-    return net(
-        fs.features[idx].to(device, torch.float32),
-        fs.landmarks[idx].to(device),
-        fs.available[idx].to(device),
-    )
+def _run(
+    net: VisualFeatureNet,
+    fs: FrameSet,
+    idx: torch.Tensor,
+    device: str,
+    shift: torch.Tensor | None = None,
+) -> Any:
+    f = fs.features[idx].to(device, torch.float32)
+    if shift is not None:
+        f = f + shift.to(device)
+    return net(f, fs.landmarks[idx].to(device), fs.available[idx].to(device))
+
+
+def episode_means(features: torch.Tensor, episode: torch.Tensor) -> torch.Tensor:
+    """``(E, h, w, C)`` float32 mean grid of each episode id ``0..E-1`` (``features (N, h, w, C)``).
+
+    Ids without frames get zeros.
+    """
+    n_ep = int(episode.max()) + 1 if episode.numel() else 0
+    sums = torch.zeros((n_ep, *features.shape[1:]), dtype=torch.float32)
+    for s in range(0, int(features.shape[0]), 4096):
+        sums.index_add_(0, episode[s : s + 4096], features[s : s + 4096].float())
+    counts = torch.bincount(episode, minlength=n_ep).clamp_min(1).to(torch.float32)
+    return sums / counts[:, None, None, None]
+
+
+def _scene_shift(
+    means: torch.Tensor,
+    episode: torch.Tensor,
+    group: torch.Tensor,
+    p: float,
+    gen: torch.Generator,
+) -> torch.Tensor:
+    """``(n, h, w, C)`` per-frame shifts ``mean(other) - mean(own)`` (``Stage1Config.scene_swap``).
+
+    One draw per group: with probability ``p`` another episode (uniform over the ids with
+    a mean, itself excluded where there is another), else no shift.
+    """
+    _, inv = torch.unique(group, return_inverse=True)
+    n_groups = int(inv.max()) + 1
+    swap = torch.rand(n_groups, generator=gen) < p
+    n_ep = int(means.shape[0])
+    other = torch.randint(0, max(1, n_ep - 1), (n_groups,), generator=gen)
+    own = torch.zeros(n_groups, dtype=torch.int64).index_copy(0, inv, episode)
+    other = torch.where((other >= own) & (n_ep > 1), other + 1, other)  # skip its own
+    delta = means[other] - means[own]
+    delta = delta * swap[:, None, None, None].to(delta.dtype)
+    return delta[inv]
 
 
 def evaluate_loss(
@@ -331,6 +402,7 @@ def evaluate_loss(
             fs.valid.to(device),
             cfg.jaw_delta,
             group=group,
+            weights=_weights(cfg),
         )
     return float(loss) if bool(fs.valid.any()) else float("nan")
 
@@ -356,10 +428,22 @@ def fit_visual(
         raise ArgumentError(f"epochs={n_epochs} must be >= 1")
     if len(train) == 0 or not bool(train.valid.any()):
         raise ArgumentError("stage 1 has no valid training frames")
+    if not 0.0 <= cfg.scene_swap <= 1.0:
+        raise ArgumentError(f"scene_swap={cfg.scene_swap} must be a probability in [0, 1]")
+    weights = _weights(cfg)
+    if min(weights) < 0 or max(weights) <= 0:
+        raise ArgumentError(
+            f"loss weights (position, orientation, jaw)={weights} must be >= 0, one positive"
+        )
     torch.manual_seed(cfg.seed)
     net = VisualFeatureNet(cfg.network).to(device)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
+    ep_means = (
+        episode_means(train.features, train.episode)
+        if cfg.scene_swap > 0 and train.episode is not None
+        else None
+    )
     train_curve: list[float] = []
     val_curve: list[float] = []
     for _ in tqdm(
@@ -377,7 +461,10 @@ def fit_visual(
             v = train.valid[idx].to(device)
             if not bool(v.any()):
                 continue
-            out = _run(net, train, idx, device)
+            shift = None
+            if ep_means is not None and train.episode is not None:
+                shift = _scene_shift(ep_means, train.episode[idx], grp, cfg.scene_swap, gen)
+            out = _run(net, train, idx, device, shift)
             loss = stage1_loss(
                 out,
                 train.position[idx].to(device),
@@ -386,6 +473,7 @@ def fit_visual(
                 v,
                 cfg.jaw_delta,
                 group=grp.to(device) if (cfg.center_loss and train.episode is not None) else None,
+                weights=_weights(cfg),
             )
             opt.zero_grad()
             loss.backward()  # type: ignore[no-untyped-call]
@@ -468,6 +556,9 @@ class Stage1Result:
         refit_curve: Training loss per epoch of the train+val refit.
         network: The refitted, frozen network.
         stats: Statistics of the refit (train+val).
+        cpu_s: Process CPU seconds (``time.process_time``, all threads) of each phase:
+            ``frames`` (reading the train and val frames), ``select`` (the selection
+            run, validation included), ``refit_frames``, ``refit`` and ``store``.
     """
 
     checkpoint: Path
@@ -478,6 +569,7 @@ class Stage1Result:
     refit_curve: list[float]
     network: VisualFeatureNet
     stats: Any
+    cpu_s: dict[str, float] = field(default_factory=dict)
 
 
 def _save_checkpoint(path: Path, payload: Mapping[str, Any], force: bool) -> None:
@@ -609,18 +701,31 @@ def train_stage1(
         "stats_cache": False,
         "progress": progress,
     }
+    cpu_s: dict[str, float] = {}
+    clock = time.process_time()
+
+    def lap(name: str) -> None:
+        nonlocal clock
+        now = time.process_time()
+        cpu_s[name] = now - clock
+        clock = now
+
     train_ds = OpenHKinematics(root, cohort, fold, "train", **common)
     val_ds = OpenHKinematics(root, cohort, fold, "val", stats=train_ds.stats, **common)
     train_fs = frame_set(train_ds, fstore, progress=progress)
     val_fs = frame_set(val_ds, fstore, progress=progress)
+    lap("frames")
     _, train_curve, val_curve = fit_visual(
         train_fs, cfg, val=val_fs, device=device, progress=progress
     )
+    lap("select")
     selected = int(np.argmin(val_curve)) + 1
     del train_fs, val_fs
     tv_ds = OpenHKinematics(root, cohort, fold, "trainval", **common)
     tv_fs = frame_set(tv_ds, fstore, progress=progress)
+    lap("refit_frames")
     net, refit_curve, _ = fit_visual(tv_fs, cfg, epochs=selected, device=device, progress=progress)
+    lap("refit")
     del tv_fs
     for param in net.parameters():
         param.requires_grad_(False)
@@ -673,6 +778,7 @@ def train_stage1(
         force=force,
         progress=progress,
     )
+    lap("store")
     return Stage1Result(
         checkpoint=ck_path,
         store=store_path,
@@ -682,4 +788,5 @@ def train_stage1(
         refit_curve=refit_curve,
         network=net,
         stats=stats,
+        cpu_s=cpu_s,
     )

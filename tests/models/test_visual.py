@@ -63,7 +63,7 @@ def test_missing_landmarks_give_g_and_attention_sums_to_one() -> None:
 
 def test_missing_landmark_coordinates_do_not_matter() -> None:
     torch.manual_seed(1)
-    net = VisualFeatureNet(VisualConfig(sigma=0.1))
+    net = VisualFeatureNet(VisualConfig(sigma=0.1)).eval()  # no appearance dropout
     feats, lm, av = _inputs(seed=2)
     other = torch.where(av[..., None], lm, torch.tensor(0.7))
     a = net(feats, lm, av)
@@ -102,7 +102,7 @@ def test_gradients_reach_the_convolutions_not_the_frozen_backbone() -> None:
 
 def test_padded_batch_matches_unpadded_frames() -> None:
     torch.manual_seed(3)
-    net = VisualFeatureNet()
+    net = VisualFeatureNet().eval()  # no appearance dropout
     feats, lm, av = _inputs(n=6, seed=4)
     # batch of 2 sequences, lengths 4 and 2, padded to 4
     fb = torch.zeros(2, 4, 4, 6, 128)
@@ -171,9 +171,9 @@ def test_coordinate_scale_scales_only_the_fusion_coordinates() -> None:
 
     feats, lm, av = _inputs()
     torch.manual_seed(0)
-    a = VisualFeatureNet(VisualConfig(coord_scale=1.0))
+    a = VisualFeatureNet(VisualConfig(coord_scale=1.0)).eval()
     torch.manual_seed(0)
-    b = VisualFeatureNet(VisualConfig(coord_scale=4.0))
+    b = VisualFeatureNet(VisualConfig(coord_scale=4.0)).eval()
     with torch.no_grad():  # fold the factor into b's first fusion weights: same outputs
         k = 6
         cols = slice(128 * (1 + k), 128 * (1 + k) + 2 * k)
@@ -188,7 +188,7 @@ def test_coordinate_scale_scales_only_the_fusion_coordinates() -> None:
 def test_appearance_dropout_only_acts_in_training() -> None:
     feats, lm, av = _inputs()
     torch.manual_seed(0)
-    plain = VisualFeatureNet(VisualConfig())
+    plain = VisualFeatureNet(VisualConfig(appearance_dropout=0.0))
     torch.manual_seed(0)
     drop = VisualFeatureNet(VisualConfig(appearance_dropout=0.5, input_dropout=0.2))
     drop.eval()

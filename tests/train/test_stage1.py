@@ -15,6 +15,7 @@ from openh_kin.train.stage1 import (
     FrameSet,
     Stage1Config,
     center_by_group,
+    episode_means,
     fit_visual,
     frame_set,
     group_batches,
@@ -87,6 +88,56 @@ def test_grouped_loss_ignores_an_offset_per_group() -> None:
     base = stage1_loss(pred, pos, q, jaw, valid, group=grp)
     torch.testing.assert_close(stage1_loss(shifted, pos, q, jaw, valid, group=grp), base)
     assert stage1_loss(shifted, pos, q, jaw, valid) > 10 * base  # uncentred: the offset counts
+
+
+def test_loss_weights_scale_each_term() -> None:
+    """Each weight multiplies its own term only (terms computed directly here)."""
+    from types import SimpleNamespace
+
+    g = torch.Generator().manual_seed(2)
+    n = 30
+    q = torch.nn.functional.normalize(torch.randn(n, 2, 4, generator=g), dim=-1)
+    qh = torch.nn.functional.normalize(torch.randn(n, 2, 4, generator=g), dim=-1)
+    pos, ph = torch.randn(n, 2, 3, generator=g), torch.randn(n, 2, 3, generator=g)
+    jaw, jh = torch.randn(n, 2, generator=g), 3 * torch.randn(n, 2, generator=g)
+    valid = torch.rand(n, 2, generator=g) > 0.2
+    pred = SimpleNamespace(position=ph, quat_xyzw=qh, jaw=jh)
+    w = valid.double()
+    lp = ((ph - pos).double() ** 2).sum(-1)
+    dot = (q * qh).sum(-1).double().abs()
+    lq = 2 - 2 * dot  # min(|q - q^|^2, |q + q^|^2) for unit quaternions
+    d = (jh - jaw).double().abs()
+    lj = torch.where(d <= 1, 0.5 * d**2, d - 0.5)
+    for wts in ((1.0, 1.0, 1.0), (2.0, 8.0, 0.5), (0.0, 1.0, 0.0)):
+        want = ((wts[0] * lp + wts[1] * lq + wts[2] * lj) * w).sum() / w.sum()
+        got = stage1_loss(pred, pos, q, jaw, valid, weights=wts)
+        torch.testing.assert_close(got.double(), want, rtol=1e-5, atol=1e-6)
+
+
+def test_episode_means_and_scene_swap_shift() -> None:
+    from openh_kin.train.stage1 import _scene_shift
+
+    g = torch.Generator().manual_seed(3)
+    episode = torch.repeat_interleave(torch.arange(4), torch.tensor([5, 7, 3, 9]))
+    f = torch.randn(24, 2, 3, 5, generator=g).half()
+    means = episode_means(f, episode)
+    for e in range(4):
+        want = f[episode == e].double().mean(0)
+        torch.testing.assert_close(means[e].double(), want, rtol=1e-5, atol=1e-5)
+    idx = torch.tensor([0, 1, 2, 5, 6, 12, 13, 14])
+    grp = torch.tensor([0, 0, 0, 1, 1, 2, 2, 2])
+    assert not _scene_shift(means, episode[idx], grp, 0.0, g).any()
+    shift = _scene_shift(means, episode[idx], grp, 1.0, g)
+    assert shift.shape == (8, 2, 3, 5)
+    for gi in range(3):
+        rows = shift[grp == gi]
+        assert torch.equal(rows, rows[:1].expand_as(rows))  # one draw per group
+        own = int(episode[idx][grp == gi][0])
+        hits = [e for e in range(4) if torch.allclose(rows[0], means[e] - means[own])]
+        assert hits and own not in hits  # another episode's scene, never its own
+    again = _scene_shift(means, episode[idx], grp, 1.0, torch.Generator().manual_seed(3))
+    first = _scene_shift(means, episode[idx], grp, 0.0, torch.Generator().manual_seed(3))
+    assert not first.any() and again.shape == shift.shape
 
 
 def test_group_batches_cover_every_frame_once() -> None:
