@@ -190,6 +190,9 @@ class SyncParams:
             than the best.
         boundary_margin: ``boundary_minimum`` within this many frames of the edge.
         ambiguity_exclusion: Minima within this many frames of the best are the same minimum.
+        retest_ambiguous: Compare an ambiguous argmin with each rival minimum again on the
+            frames pairable for just those two (:func:`_retest`); ``confident`` when it beats
+            them all.
     """
 
     max_offset_s: float = 1.0
@@ -227,6 +230,7 @@ class SyncParams:
     flat_share: float = 0.5
     boundary_margin: int = 1
     ambiguity_exclusion: int = 3
+    retest_ambiguous: bool = False
 
     def __post_init__(self) -> None:
         checks = [
@@ -643,11 +647,54 @@ def _decide(curve: Curve, params: SyncParams) -> str:
     r = int(np.max(np.abs(curve.offsets)))
     if abs(int(curve.offsets[i])) >= r - params.boundary_margin:
         return "boundary_minimum"
-    far = np.abs(curve.offsets - curve.offsets[i]) > params.ambiguity_exclusion
-    for j, _ in _minima_prominence(e):
-        if far[j] and z[j] < params.significance:
-            return "ambiguous_minimum"
+    if _competitors(curve, params, z):
+        return "ambiguous_minimum"
     return "confident"
+
+
+def _competitors(curve: Curve, params: SyncParams, z: FloatArray | None = None) -> list[int]:
+    """Offsets of the local minima of ``curve`` that make it ambiguous.
+
+    Those more than ``ambiguity_exclusion`` frames from the argmin whose jackknife z-score
+    (:meth:`Curve.z_scores`) is below ``significance``.
+    """
+    z = curve.z_scores() if z is None else z
+    i = curve.argmin
+    far = np.abs(curve.offsets - curve.offsets[i]) > params.ambiguity_exclusion
+    return [
+        int(curve.offsets[j])
+        for j, _ in _minima_prominence(curve.error)
+        if far[j] and z[j] < params.significance
+    ]
+
+
+def _retest(
+    pr: _Problem, best: int, rivals: list[int], k_max: int, params: SyncParams, weights: FloatArray
+) -> bool:
+    """Whether the argmin ``best`` of an ambiguous coarse curve beats every rival minimum.
+
+    Each rival ``j`` is compared with ``best`` on a curve over ``best +- 1`` and ``j +- 1``
+    only, scored on the frames pairable for those six candidates: many more than the coarse
+    curve's frames (pairable over the whole range), so the comparison has more power. The
+    rival is dismissed when that curve's argmin lies in ``best``'s window and every candidate
+    of the rival's window is clearly worse (jackknife z of at least ``significance``).
+    """
+    for j in rivals:
+        wins = [
+            np.arange(max(-k_max, c - 1), min(k_max, c + 1) + 1, dtype=np.int64) for c in (best, j)
+        ]
+        cand = np.unique(np.concatenate(wins))
+        frames = np.flatnonzero(_pairable(pr, cand)).astype(np.int64)
+        cur = _curve(pr, cand, frames, params, int(np.flatnonzero(cand == best)[0]), weights)
+        if cur is None:
+            return False
+        if not np.isin(cur.offsets[cur.argmin], wins[0]):
+            return False
+        z = cur.z_scores()
+        rival = np.isin(cur.offsets, wins[1]) & ~np.isin(cur.offsets, wins[0])
+        if np.any(z[rival] < params.significance):
+            return False
+    return True
 
 
 @dataclass(frozen=True, eq=False)
@@ -865,6 +912,9 @@ def estimate_offset(
         coarse = again if again is not None else coarse
     reason = _decide(coarse, p)
     best = int(coarse.offsets[coarse.argmin])
+    if reason == "ambiguous_minimum" and p.retest_ambiguous:
+        if _retest(pr, best, _competitors(coarse, p), k_max, p, coarse.weights):
+            reason = "confident"
     base = ClipEstimate(
         _released(reason, int(coarse.frames.size), coarse),
         coarse=coarse,
