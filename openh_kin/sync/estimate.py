@@ -144,6 +144,10 @@ class SyncParams:
         local_frames: The vertex is taken on a curve over ``argmin +- local_frames`` scored on
             the frames pairable over that narrow range (0: on the refined curve).
         subframe_steps: Gauss-Newton steps of the sub-frame offset (:func:`subframe_step`).
+        rerefine: When the refined argmin is on the edge of its window or more than
+            ``max_refine_shift`` from the window's centre, but within ``ambiguity_exclusion``
+            of the coarse argmin (the same minimum), centre a new refined curve on it, at most
+            this many times (0: release as ``unstable_minimum`` at once).
         refine_margin_frames: The refined curve scores the frames that have a partner for every
             offset within this many frames of the coarse argmin (>= ``refine_frames``; a
             margin keeps out the frames nearest the clip's ends, whose held-out blocks
@@ -230,7 +234,8 @@ class SyncParams:
     flat_share: float = 0.5
     boundary_margin: int = 1
     ambiguity_exclusion: int = 3
-    retest_ambiguous: bool = False
+    retest_ambiguous: bool = True
+    rerefine: int = 1
 
     def __post_init__(self) -> None:
         checks = [
@@ -238,6 +243,7 @@ class SyncParams:
             (0 < self.min_range_s <= self.max_offset_s, "min_range_s", "in (0, max_offset_s]"),
             (self.refine_frames >= 1, "refine_frames", ">= 1"),
             (self.max_refine_shift >= 0, "max_refine_shift", ">= 0"),
+            (self.rerefine >= 0, "rerefine", ">= 0"),
             (self.vertex_frames >= 1, "vertex_frames", ">= 1"),
             (self.local_frames >= 0, "local_frames", ">= 0"),
             (self.subframe_steps >= 0, "subframe_steps", ">= 0"),
@@ -912,9 +918,12 @@ def estimate_offset(
         coarse = again if again is not None else coarse
     reason = _decide(coarse, p)
     best = int(coarse.offsets[coarse.argmin])
-    if reason == "ambiguous_minimum" and p.retest_ambiguous:
-        if _retest(pr, best, _competitors(coarse, p), k_max, p, coarse.weights):
-            reason = "confident"
+    if (
+        reason == "ambiguous_minimum"
+        and p.retest_ambiguous
+        and _retest(pr, best, _competitors(coarse, p), k_max, p, coarse.weights)
+    ):
+        reason = "confident"
     base = ClipEstimate(
         _released(reason, int(coarse.frames.size), coarse),
         coarse=coarse,
@@ -926,34 +935,34 @@ def estimate_offset(
     refined: Curve | None = None
     final = coarse
     if p.refine:
-        lo, hi = max(-k_max, best - p.refine_frames), min(k_max, best + p.refine_frames)
-        cand2 = np.arange(lo, hi + 1, dtype=np.int64)
-        pad = p.refine_margin_frames
-        frames2 = np.flatnonzero(
-            _pairable(pr, np.arange(max(-k_max, best - pad), min(k_max, best + pad) + 1))
-        ).astype(np.int64)
-        refined = _curve(pr, cand2, frames2, p, select_at=int(best - lo), weights=coarse.weights)
-        if refined is None:  # cannot happen (a superset of the coarse frames), kept for safety
-            refined = coarse
-        i = refined.argmin
-        edge = (i == 0 and lo > -k_max) or (i == refined.error.size - 1 and hi < k_max)
-        if edge:
-            return ClipEstimate(
-                _released("unstable_minimum", int(coarse.frames.size), coarse),
-                coarse=coarse,
-                refined=refined,
-                best_offset_frames=int(refined.offsets[i]),
-                search_range_frames=r_use,
+        centre = best
+        for attempt in range(1 + p.rerefine):
+            lo, hi = max(-k_max, centre - p.refine_frames), min(k_max, centre + p.refine_frames)
+            cand2 = np.arange(lo, hi + 1, dtype=np.int64)
+            pad = p.refine_margin_frames
+            frames2 = np.flatnonzero(
+                _pairable(pr, np.arange(max(-k_max, centre - pad), min(k_max, centre + pad) + 1))
+            ).astype(np.int64)
+            refined = (
+                _curve(pr, cand2, frames2, p, select_at=int(centre - lo), weights=coarse.weights)
+                or coarse  # None cannot happen (a superset of the coarse frames); for safety
             )
-        if abs(int(refined.offsets[i]) - best) > p.max_refine_shift:
-            return ClipEstimate(
-                _released("unstable_minimum", int(coarse.frames.size), coarse),
-                coarse=coarse,
-                refined=refined,
-                best_offset_frames=int(refined.offsets[i]),
-                search_range_frames=r_use,
-            )
-        final = refined
+            i = refined.argmin
+            k2 = int(refined.offsets[i])
+            edge = (i == 0 and lo > -k_max) or (i == refined.error.size - 1 and hi < k_max)
+            if not edge and abs(k2 - centre) <= p.max_refine_shift:
+                break
+            far = abs(k2 - best) > p.ambiguity_exclusion  # not the coarse curve's minimum
+            if attempt == p.rerefine or far or not -k_max < k2 < k_max:
+                return ClipEstimate(
+                    _released("unstable_minimum", int(coarse.frames.size), coarse),
+                    coarse=coarse,
+                    refined=refined,
+                    best_offset_frames=k2,
+                    search_range_frames=r_use,
+                )
+            centre = k2
+        final = refined or coarse  # set by the loop (refine_frames >= 1)
     i = final.argmin
     v = curve_vertex(final.offsets, final.error, i, p.vertex_frames)
     if p.local_frames > 0:  # the vertex on a narrow curve around the argmin (more frames)

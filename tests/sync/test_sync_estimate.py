@@ -12,7 +12,13 @@ from sync_factories import make_clip
 from openh_kin.episode import ArmStates, Episode
 from openh_kin.errors import ArgumentError, SyncError
 from openh_kin.sync import SyncParams, apply_offsets, estimate_offset
-from openh_kin.sync.estimate import _minima_prominence, subframe_vertex
+from openh_kin.sync.estimate import (
+    _competitors,
+    _minima_prominence,
+    _problem,
+    _retest,
+    subframe_vertex,
+)
 from openh_kin.sync.ridge import cv_curve, cv_curve_naive, merge_masks
 
 
@@ -313,3 +319,42 @@ def test_subframe_steps_converge_on_exact_landmarks(offset: float, seed: int) ->
     rec = estimate_offset(ep, lm, SyncParams(subframe_steps=0, local_frames=0)).record
     rec3 = estimate_offset(ep, lm).record
     assert abs(rec3.offset_subframe - offset) <= abs(rec.offset_subframe - offset) + 0.05
+
+
+def test_retest_confirms_the_true_minimum_against_a_rival_and_not_the_reverse() -> None:
+    ep, lm = make_clip(n=100, offset=3, seed=16, noise_px=6.0)
+    p = SyncParams()
+    pr = _problem(ep, lm, p)
+    assert not isinstance(pr, str)
+    w = np.ones(pr.y.shape[1])
+    assert _retest(pr, 3, [14], 30, p, w)  # the truth beats a rival 11 frames away
+    assert not _retest(pr, 14, [3], 30, p, w)  # a wrong argmin is not confirmed
+    # this clip's coarse curve is ambiguous; the retest on more frames resolves it
+    off = estimate_offset(ep, lm, SyncParams(retest_ambiguous=False)).record
+    on = estimate_offset(ep, lm, p).record
+    assert (off.status, off.reason) == ("released", "ambiguous_minimum")
+    assert (on.status, on.offset_frames) == ("estimated", 3)
+
+
+def test_competitors_are_far_minima_not_clearly_worse() -> None:
+    ep, lm = make_clip(n=100, offset=3, seed=16, noise_px=6.0)
+    ce = estimate_offset(ep, lm, SyncParams(retest_ambiguous=False))
+    assert ce.coarse is not None
+    rivals = _competitors(ce.coarse, SyncParams())
+    best = int(ce.coarse.offsets[ce.coarse.argmin])
+    assert rivals and all(abs(r - best) > 3 for r in rivals)
+    z = ce.coarse.z_scores()
+    assert all(z[int(np.flatnonzero(ce.coarse.offsets == r)[0])] < 2.0 for r in rivals)
+
+
+@pytest.mark.parametrize("seed", [6, 19])
+def test_rerefine_recentres_a_refined_minimum_on_the_window_edge(seed: int) -> None:
+    ep, lm = make_clip(n=100, offset=3, seed=seed, noise_px=6.0)
+    kw = {"refine_frames": 1, "max_refine_shift": 0}
+    once = estimate_offset(ep, lm, SyncParams(rerefine=0, **kw))  # type: ignore[arg-type]
+    again = estimate_offset(ep, lm, SyncParams(rerefine=1, **kw))  # type: ignore[arg-type]
+    assert (once.record.status, once.record.reason) == ("released", "unstable_minimum")
+    assert (again.record.status, again.record.offset_frames) == ("estimated", 3)
+    assert again.refined is not None and again.refined.offsets.size == 3
+    with pytest.raises(ArgumentError, match="rerefine"):
+        SyncParams(rerefine=-1)
