@@ -19,8 +19,11 @@ every candidate) are dropped; the test favours no candidate.
 
 **Search.** A coarse curve spans ``-max_offset_s .. +max_offset_s``; its argmin ``k1`` is refined
 on a second curve over ``k1 - refine_frames .. k1 + refine_frames``, whose common frame set is
-larger (fewer frames lose a partner at the ends and next to gaps); a refined argmin more than
-``max_refine_shift`` frames from ``k1`` is ``unstable_minimum``. The sub-frame offset is the
+larger (fewer frames lose a partner at the ends and next to gaps). A refined argmin on the
+edge of its window or more than ``max_refine_shift`` frames from its centre gets one new refined
+curve centred on it (``rerefine``) when it lies within ``ambiguity_exclusion`` frames of ``k1``
+(the same minimum), else the clip is ``unstable_minimum``, as it is when the recentred curve
+does not settle either. The sub-frame offset is the
 vertex of the parabola through the argmin and its neighbours on a narrow curve
 (``k +- local_frames``, scoring nearly every frame), then ``subframe_steps`` Gauss-Newton steps
 (:func:`subframe_step`) on the interpolated pairing; the integer offset is its rounding. Inner CV
@@ -49,12 +52,17 @@ behind the default.
   next to gaps, or beyond the ends); ``too_few_frames``: fewer than ``min_frames``;
 * ``poor_fit``: even the best candidate leaves more than ``max_unexplained`` of the landmark
   variance unexplained;
-* ``flat_curve``: the coarse curve's depth ``(median - min) / median`` is below ``flat_depth``;
+* ``flat_curve``: fewer than ``flat_share`` of the candidates are clearly worse than the best
+  (jackknife z of at least ``significance``, :meth:`Curve.z_scores`);
 * ``boundary_minimum``: the argmin is within ``boundary_margin`` frames of the search edge;
-* ``ambiguous_minimum``: another minimum of the coarse curve, separated from the best by a rise
-  of at least ``ambiguity`` of the curve depth, is within ``ambiguity`` of the depth of the best;
-* ``unstable_minimum``: the refined argmin lies on the edge of its window, or more than
-  ``max_refine_shift`` frames from the coarse one;
+* ``ambiguous_minimum``: another local minimum of the coarse curve more than
+  ``ambiguity_exclusion`` frames from the best is not clearly worse (jackknife z below
+  ``significance``), and the best does not beat it on a retest (``retest_ambiguous``,
+  :func:`_retest`: the two minima's neighbourhoods only, scored on the many more frames
+  pairable for those few candidates);
+* ``unstable_minimum``: the refined argmin lies on the edge of its window or more than
+  ``max_refine_shift`` frames from its centre, and recentring (see **Search**) does not settle
+  it within ``ambiguity_exclusion`` frames of the coarse argmin;
 * otherwise ``estimated`` with reason ``confident``.
 
 When gaps or a short clip leave fewer than ``min_frames`` pairable frames over the whole range,
