@@ -26,9 +26,9 @@ import os
 import shutil
 import uuid
 import warnings
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -36,10 +36,18 @@ from numpy.typing import NDArray
 from openh_kin.errors import FormatError
 from openh_kin.files import Schema, dumps_json, hash_bytes
 
-if TYPE_CHECKING:
-    from ._core import _Prepared
+from ._episode import PreparedEpisode
+from ._setup import default_cache_dir
 
-__all__ = ["CACHE_SCHEMA", "ENV_CACHE", "DiskCache", "default_disk_cache_dir"]
+__all__ = [
+    "CACHE_SCHEMA",
+    "ENV_CACHE",
+    "DiskCache",
+    "cache_folder",
+    "default_disk_cache_dir",
+    "discard",
+    "open_or_build",
+]
 
 CACHE_SCHEMA = Schema("openh_kin.dataset.cache", 1)
 """The index of a prepared-episode disk cache (``index.json``)."""
@@ -56,8 +64,6 @@ def default_disk_cache_dir() -> Path:
     env = os.environ.get(ENV_CACHE)
     if env:
         return Path(env).expanduser()
-    from ._core import default_cache_dir
-
     return default_cache_dir() / "dataset"
 
 
@@ -116,7 +122,7 @@ class _Writer:
         self.hashes[name].update(data)
         self.rows[name] += int(a.shape[0])
 
-    def add(self, p: _Prepared) -> None:
+    def add(self, p: PreparedEpisode) -> None:
         for name, a in p.frame.items():
             self._put(f"frame.{name}", a)
         for name, a in p.arm.items():
@@ -164,7 +170,7 @@ class DiskCache:
         self.nbytes = int(sum(int(a["bytes"]) for a in self.arrays.values()))
         self._pid = -1
         self._maps: dict[str, NDArray[Any]] = {}
-        self._views: dict[int, _Prepared] = {}
+        self._views: dict[int, PreparedEpisode] = {}
 
     def __getstate__(self) -> dict[str, Any]:
         state = dict(self.__dict__)
@@ -187,7 +193,7 @@ class DiskCache:
             self._maps, self._views, self._pid = maps, {}, os.getpid()
         return self._maps
 
-    def prepared(self, pos: int) -> _Prepared:
+    def prepared(self, pos: int) -> PreparedEpisode:
         """Episode ``pos`` as read-only views into the maps (samples copy them)."""
         m = self._map()
         hit = self._views.get(pos)
@@ -195,9 +201,7 @@ class DiskCache:
             hit = self._views[pos] = self._make(m, pos)
         return hit
 
-    def _make(self, m: Mapping[str, NDArray[Any]], pos: int) -> _Prepared:
-        from ._core import _Prepared
-
+    def _make(self, m: Mapping[str, NDArray[Any]], pos: int) -> PreparedEpisode:
         a, b = int(self.offsets[pos]), int(self.offsets[pos + 1])
         frame: dict[str, NDArray[Any]] = {}
         arm: dict[str, NDArray[Any]] = {}
@@ -210,7 +214,7 @@ class DiskCache:
                 arm[field] = np.swapaxes(arr[a:b], 0, 1)
             elif group == "static":
                 static[field] = arr[pos]
-        return _Prepared(
+        return PreparedEpisode(
             n_frames=b - a,
             frame=frame,
             arm=arm,
@@ -259,7 +263,7 @@ class DiskCache:
     def build(
         cls,
         folder: Path,
-        episodes: Iterable[_Prepared],
+        episodes: Iterable[PreparedEpisode],
         *,
         inputs: Mapping[str, Any],
         parameters: Mapping[str, Any],
@@ -292,15 +296,48 @@ class DiskCache:
         return cls(folder, payload)
 
 
+def open_or_build(
+    folder: Path,
+    episodes: Callable[[], Iterable[PreparedEpisode]],
+    *,
+    inputs: Mapping[str, Any],
+    parameters: Mapping[str, Any],
+    n_episodes: int,
+) -> tuple[DiskCache, bool]:
+    """The cache in ``folder`` and whether it was built now.
+
+    An intact cache of ``inputs`` is opened; a missing one is built from ``episodes()``; a
+    stale or damaged one is discarded with a warning (stack level: the dataset's user, two
+    frames above the dataset method calling this) and built again.
+
+    Raises:
+        OSError: the cache cannot be written.
+    """
+    try:
+        return DiskCache.open(folder, inputs, n_episodes), False
+    except FileNotFoundError:
+        pass
+    except (FormatError, OSError, ValueError) as exc:
+        discard(folder, f"{exc}", stacklevel=5)
+    cache = DiskCache.build(
+        folder, episodes(), inputs=inputs, parameters=parameters, n_episodes=n_episodes
+    )
+    return cache, True
+
+
 def cache_folder(base: Path, name: str, inputs: Mapping[str, Any]) -> Path:
     """``<base>/<name>-<16 hex digits of the inputs' hash>``."""
     digest = hash_bytes(dumps_json(dict(inputs)).encode("utf-8")).split(":", 1)[1][:16]
     return base / f"{name}-{digest}"
 
 
-def discard(folder: Path, why: str) -> None:
-    """Move a damaged or stale cache aside and delete it, with a warning naming it."""
-    warnings.warn(f"rebuilding the dataset disk cache: {why}", UserWarning, stacklevel=4)
+def discard(folder: Path, why: str, *, stacklevel: int = 4) -> None:
+    """Move a damaged or stale cache aside and delete it, with a warning naming it.
+
+    ``stacklevel`` is the warning's, counted from this function (default: the caller of the
+    caller of the dataset method that calls it, i.e. the dataset's user).
+    """
+    warnings.warn(f"rebuilding the dataset disk cache: {why}", UserWarning, stacklevel=stacklevel)
     aside = folder.parent / f".{folder.name}.stale-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     try:
         os.rename(folder, aside)
