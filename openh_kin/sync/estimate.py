@@ -19,8 +19,11 @@ every candidate) are dropped; the test favours no candidate.
 
 **Search.** A coarse curve spans ``-max_offset_s .. +max_offset_s``; its argmin ``k1`` is refined
 on a second curve over ``k1 - refine_frames .. k1 + refine_frames``, whose common frame set is
-larger (fewer frames lose a partner at the ends and next to gaps); a refined argmin more than
-``max_refine_shift`` frames from ``k1`` is ``unstable_minimum``. The sub-frame offset is the
+larger (fewer frames lose a partner at the ends and next to gaps). A refined argmin on the
+edge of its window or more than ``max_refine_shift`` frames from its centre gets one new refined
+curve centred on it (``rerefine``) when it lies within ``ambiguity_exclusion`` frames of ``k1``
+(the same minimum), else the clip is ``unstable_minimum``, as it is when the recentred curve
+does not settle either. The sub-frame offset is the
 vertex of the parabola through the argmin and its neighbours on a narrow curve
 (``k +- local_frames``, scoring nearly every frame), then ``subframe_steps`` Gauss-Newton steps
 (:func:`subframe_step`) on the interpolated pairing; the integer offset is its rounding. Inner CV
@@ -49,12 +52,17 @@ behind the default.
   next to gaps, or beyond the ends); ``too_few_frames``: fewer than ``min_frames``;
 * ``poor_fit``: even the best candidate leaves more than ``max_unexplained`` of the landmark
   variance unexplained;
-* ``flat_curve``: the coarse curve's depth ``(median - min) / median`` is below ``flat_depth``;
+* ``flat_curve``: fewer than ``flat_share`` of the candidates are clearly worse than the best
+  (jackknife z of at least ``significance``, :meth:`Curve.z_scores`);
 * ``boundary_minimum``: the argmin is within ``boundary_margin`` frames of the search edge;
-* ``ambiguous_minimum``: another minimum of the coarse curve, separated from the best by a rise
-  of at least ``ambiguity`` of the curve depth, is within ``ambiguity`` of the depth of the best;
-* ``unstable_minimum``: the refined argmin lies on the edge of its window, or more than
-  ``max_refine_shift`` frames from the coarse one;
+* ``ambiguous_minimum``: another local minimum of the coarse curve more than
+  ``ambiguity_exclusion`` frames from the best is not clearly worse (jackknife z below
+  ``significance``), and the best does not beat it on a retest (``retest_ambiguous``,
+  :func:`_retest`: the two minima's neighbourhoods only, scored on the many more frames
+  pairable for those few candidates);
+* ``unstable_minimum``: the refined argmin lies on the edge of its window or more than
+  ``max_refine_shift`` frames from its centre, and recentring (see **Search**) does not settle
+  it within ``ambiguity_exclusion`` frames of the coarse argmin;
 * otherwise ``estimated`` with reason ``confident``.
 
 When gaps or a short clip leave fewer than ``min_frames`` pairable frames over the whole range,
@@ -144,6 +152,10 @@ class SyncParams:
         local_frames: The vertex is taken on a curve over ``argmin +- local_frames`` scored on
             the frames pairable over that narrow range (0: on the refined curve).
         subframe_steps: Gauss-Newton steps of the sub-frame offset (:func:`subframe_step`).
+        rerefine: When the refined argmin is on the edge of its window or more than
+            ``max_refine_shift`` from the window's centre, but within ``ambiguity_exclusion``
+            of the coarse argmin (the same minimum), centre a new refined curve on it, at most
+            this many times (0: release as ``unstable_minimum`` at once).
         refine_margin_frames: The refined curve scores the frames that have a partner for every
             offset within this many frames of the coarse argmin (>= ``refine_frames``; a
             margin keeps out the frames nearest the clip's ends, whose held-out blocks
@@ -190,6 +202,9 @@ class SyncParams:
             than the best.
         boundary_margin: ``boundary_minimum`` within this many frames of the edge.
         ambiguity_exclusion: Minima within this many frames of the best are the same minimum.
+        retest_ambiguous: Compare an ambiguous argmin with each rival minimum again on the
+            frames pairable for just those two (:func:`_retest`); ``confident`` when it beats
+            them all.
     """
 
     max_offset_s: float = 1.0
@@ -227,6 +242,8 @@ class SyncParams:
     flat_share: float = 0.5
     boundary_margin: int = 1
     ambiguity_exclusion: int = 3
+    retest_ambiguous: bool = True
+    rerefine: int = 1
 
     def __post_init__(self) -> None:
         checks = [
@@ -234,6 +251,7 @@ class SyncParams:
             (0 < self.min_range_s <= self.max_offset_s, "min_range_s", "in (0, max_offset_s]"),
             (self.refine_frames >= 1, "refine_frames", ">= 1"),
             (self.max_refine_shift >= 0, "max_refine_shift", ">= 0"),
+            (self.rerefine >= 0, "rerefine", ">= 0"),
             (self.vertex_frames >= 1, "vertex_frames", ">= 1"),
             (self.local_frames >= 0, "local_frames", ">= 0"),
             (self.subframe_steps >= 0, "subframe_steps", ">= 0"),
@@ -643,11 +661,54 @@ def _decide(curve: Curve, params: SyncParams) -> str:
     r = int(np.max(np.abs(curve.offsets)))
     if abs(int(curve.offsets[i])) >= r - params.boundary_margin:
         return "boundary_minimum"
-    far = np.abs(curve.offsets - curve.offsets[i]) > params.ambiguity_exclusion
-    for j, _ in _minima_prominence(e):
-        if far[j] and z[j] < params.significance:
-            return "ambiguous_minimum"
+    if _competitors(curve, params, z):
+        return "ambiguous_minimum"
     return "confident"
+
+
+def _competitors(curve: Curve, params: SyncParams, z: FloatArray | None = None) -> list[int]:
+    """Offsets of the local minima of ``curve`` that make it ambiguous.
+
+    Those more than ``ambiguity_exclusion`` frames from the argmin whose jackknife z-score
+    (:meth:`Curve.z_scores`) is below ``significance``.
+    """
+    z = curve.z_scores() if z is None else z
+    i = curve.argmin
+    far = np.abs(curve.offsets - curve.offsets[i]) > params.ambiguity_exclusion
+    return [
+        int(curve.offsets[j])
+        for j, _ in _minima_prominence(curve.error)
+        if far[j] and z[j] < params.significance
+    ]
+
+
+def _retest(
+    pr: _Problem, best: int, rivals: list[int], k_max: int, params: SyncParams, weights: FloatArray
+) -> bool:
+    """Whether the argmin ``best`` of an ambiguous coarse curve beats every rival minimum.
+
+    Each rival ``j`` is compared with ``best`` on a curve over ``best +- 1`` and ``j +- 1``
+    only, scored on the frames pairable for those six candidates: many more than the coarse
+    curve's frames (pairable over the whole range), so the comparison has more power. The
+    rival is dismissed when that curve's argmin lies in ``best``'s window and every candidate
+    of the rival's window is clearly worse (jackknife z of at least ``significance``).
+    """
+    for j in rivals:
+        wins = [
+            np.arange(max(-k_max, c - 1), min(k_max, c + 1) + 1, dtype=np.int64) for c in (best, j)
+        ]
+        cand = np.unique(np.concatenate(wins))
+        frames = np.flatnonzero(_pairable(pr, cand)).astype(np.int64)
+        cur = _curve(pr, cand, frames, params, int(np.flatnonzero(cand == best)[0]), weights)
+        if cur is None:
+            return False
+        if not np.isin(cur.offsets[cur.argmin], wins[0]):
+            return False
+        z = cur.z_scores()
+        rival = np.isin(cur.offsets, wins[1]) & ~np.isin(cur.offsets, wins[0])
+        if np.any(z[rival] < params.significance):
+            return False
+    return True
 
 
 @dataclass(frozen=True, eq=False)
@@ -865,6 +926,12 @@ def estimate_offset(
         coarse = again if again is not None else coarse
     reason = _decide(coarse, p)
     best = int(coarse.offsets[coarse.argmin])
+    if (
+        reason == "ambiguous_minimum"
+        and p.retest_ambiguous
+        and _retest(pr, best, _competitors(coarse, p), k_max, p, coarse.weights)
+    ):
+        reason = "confident"
     base = ClipEstimate(
         _released(reason, int(coarse.frames.size), coarse),
         coarse=coarse,
@@ -876,34 +943,34 @@ def estimate_offset(
     refined: Curve | None = None
     final = coarse
     if p.refine:
-        lo, hi = max(-k_max, best - p.refine_frames), min(k_max, best + p.refine_frames)
-        cand2 = np.arange(lo, hi + 1, dtype=np.int64)
-        pad = p.refine_margin_frames
-        frames2 = np.flatnonzero(
-            _pairable(pr, np.arange(max(-k_max, best - pad), min(k_max, best + pad) + 1))
-        ).astype(np.int64)
-        refined = _curve(pr, cand2, frames2, p, select_at=int(best - lo), weights=coarse.weights)
-        if refined is None:  # cannot happen (a superset of the coarse frames), kept for safety
-            refined = coarse
-        i = refined.argmin
-        edge = (i == 0 and lo > -k_max) or (i == refined.error.size - 1 and hi < k_max)
-        if edge:
-            return ClipEstimate(
-                _released("unstable_minimum", int(coarse.frames.size), coarse),
-                coarse=coarse,
-                refined=refined,
-                best_offset_frames=int(refined.offsets[i]),
-                search_range_frames=r_use,
+        centre = best
+        for attempt in range(1 + p.rerefine):
+            lo, hi = max(-k_max, centre - p.refine_frames), min(k_max, centre + p.refine_frames)
+            cand2 = np.arange(lo, hi + 1, dtype=np.int64)
+            pad = p.refine_margin_frames
+            frames2 = np.flatnonzero(
+                _pairable(pr, np.arange(max(-k_max, centre - pad), min(k_max, centre + pad) + 1))
+            ).astype(np.int64)
+            refined = (
+                _curve(pr, cand2, frames2, p, select_at=int(centre - lo), weights=coarse.weights)
+                or coarse  # None cannot happen (a superset of the coarse frames); for safety
             )
-        if abs(int(refined.offsets[i]) - best) > p.max_refine_shift:
-            return ClipEstimate(
-                _released("unstable_minimum", int(coarse.frames.size), coarse),
-                coarse=coarse,
-                refined=refined,
-                best_offset_frames=int(refined.offsets[i]),
-                search_range_frames=r_use,
-            )
-        final = refined
+            i = refined.argmin
+            k2 = int(refined.offsets[i])
+            edge = (i == 0 and lo > -k_max) or (i == refined.error.size - 1 and hi < k_max)
+            if not edge and abs(k2 - centre) <= p.max_refine_shift:
+                break
+            far = abs(k2 - best) > p.ambiguity_exclusion  # not the coarse curve's minimum
+            if attempt == p.rerefine or far or not -k_max < k2 < k_max:
+                return ClipEstimate(
+                    _released("unstable_minimum", int(coarse.frames.size), coarse),
+                    coarse=coarse,
+                    refined=refined,
+                    best_offset_frames=k2,
+                    search_range_frames=r_use,
+                )
+            centre = k2
+        final = refined or coarse  # set by the loop (refine_frames >= 1)
     i = final.argmin
     v = curve_vertex(final.offsets, final.error, i, p.vertex_frames)
     if p.local_frames > 0:  # the vertex on a narrow curve around the argmin (more frames)
