@@ -278,16 +278,25 @@ def prepare_data(cfg: BenchConfig, say: Callable[[str], None]) -> dict[str, Any]
             say(f"cohort: reused {root}")
     phases["cohort"] = (c.wall, c.cpu)
     lm = work / "landmarks.h5"
+    lm_done = work / "bench_landmarks.json"
     with _Clock() as c:
-        run_landmarks(
-            root,
-            COHORT,
-            lm,
-            segmenter="classical",
-            depth="gt",
-            resume=True,
-            progress=cfg.progress,
-        )
+        # a complete store is not reopened for writing: other bench processes may be reading it
+        if not (lm.is_file() and lm_done.is_file()):
+            run_landmarks(
+                root,
+                COHORT,
+                lm,
+                segmenter="classical",
+                depth="gt",
+                resume=True,
+                progress=cfg.progress,
+            )
+            Schema("openh_kin.bench_paper_landmarks", 1).write_json(
+                lm_done,
+                {"note": "tools/bench_paper.py landmark store complete"},
+                parameters=cfg.data_key(),
+                force=True,
+            )
     phases["landmarks"] = (c.wall, c.cpu)
     ft = work / "features.h5"
     with _Clock() as c:
