@@ -17,7 +17,9 @@ with ``openh_kin.evaluate`` for
   jaw: the standardised angle. The penalty of each target is chosen on the fold's
   validation episodes from 10^-1..10^4, then refitted on train+val (stage 1's protocol).
 
-    python tools/stage1_synthetic.py --work stage1-work --episodes 120 --frames 60,134 --seed 1
+    python tools/stage1_synthetic.py --work stage1-work --episodes 120 --frames 60,134 --seed 2
+
+Stage-1 options left out take the library's defaults (``Stage1Config``, ``VisualConfig``).
 
 Prints a Markdown table (calibrated position MAE in cm, orientation error in degrees, jaw
 error in degrees), the stage-1 curves and each phase's wall and CPU time.
@@ -155,6 +157,8 @@ def main() -> int:
     ap.add_argument("--appearance-dropout", type=float, default=None)
     ap.add_argument("--orientation-head", default=None, choices=("6d", "quaternion"))
     ap.add_argument("--orientation-weight", type=float, default=None)
+    ap.add_argument("--scene-swap", type=float, default=None, help="probability per group")
+    ap.add_argument("--lr-schedule", default=None, choices=("constant", "cosine"))
     ap.add_argument(
         "--frames-per-episode", type=int, default=None, help="per epoch (stage 1); 0 = all"
     )
@@ -240,6 +244,8 @@ def main() -> int:
             weight_decay=args.weight_decay,
             batch_size=args.batch_size,
             orientation_weight=args.orientation_weight,
+            scene_swap=args.scene_swap,
+            lr_schedule=args.lr_schedule,
             group_frames=args.group_frames,
         ),
         seed=args.seed,

@@ -21,6 +21,7 @@ refit all come from ``seed``.
 
 from __future__ import annotations
 
+import math
 import os
 import time
 from collections.abc import Mapping, Sequence
@@ -50,6 +51,9 @@ __all__ = [
     "train_stage1",
     "write_visual_store",
 ]
+
+LR_SCHEDULES = ("constant", "cosine")
+"""Learning-rate schedules of :class:`Stage1Config`."""
 
 CHECKPOINT_SCHEMA = "openh_kin.checkpoints.visual"
 CHECKPOINT_VERSION = 1
@@ -93,6 +97,10 @@ class Stage1Config:
             scene: most of the variance of the ``pixels`` grid) then tells nothing about the
             state, the part that moves with the instruments is kept. A data augmentation
             against memorising the training scenes; 0 = off, default 1 (every group).
+        lr_schedule: ``"constant"`` or ``"cosine"`` (the rate falls from ``lr`` as
+            ``0.5 (1 + cos(pi s))`` with ``s`` the fraction of ``max_epochs`` done, per step).
+            The schedule is over ``max_epochs`` in the selection run and in the refit alike,
+            so the refit for the selected duration repeats the selection run's rates.
     """
 
     max_epochs: int = 30
@@ -109,6 +117,7 @@ class Stage1Config:
     position_weight: float = 1.0
     jaw_weight: float = 1.0
     scene_swap: float = 1.0
+    lr_schedule: str = "constant"
 
     def to_dict(self) -> dict[str, Any]:
         """Plain values (checkpoints)."""
@@ -430,6 +439,8 @@ def fit_visual(
         raise ArgumentError("stage 1 has no valid training frames")
     if not 0.0 <= cfg.scene_swap <= 1.0:
         raise ArgumentError(f"scene_swap={cfg.scene_swap} must be a probability in [0, 1]")
+    if cfg.lr_schedule not in LR_SCHEDULES:
+        raise ArgumentError(f"lr_schedule={cfg.lr_schedule!r}: use one of {LR_SCHEDULES}")
     weights = _weights(cfg)
     if min(weights) < 0 or max(weights) <= 0:
         raise ArgumentError(
@@ -446,7 +457,7 @@ def fit_visual(
     )
     train_curve: list[float] = []
     val_curve: list[float] = []
-    for _ in tqdm(
+    for epoch in tqdm(
         range(n_epochs), desc="stage 1", unit="epoch", disable=None if progress else True
     ):
         net.train()
@@ -457,7 +468,11 @@ def fit_visual(
             batches = group_batches(
                 train.episode, cfg.batch_size, cfg.group_frames, gen, cfg.frames_per_episode
             )
-        for idx, grp in batches:
+        for step, (idx, grp) in enumerate(batches):
+            if cfg.lr_schedule == "cosine":
+                done = (epoch + step / max(1, len(batches))) / max(1, cfg.max_epochs)
+                for pg in opt.param_groups:
+                    pg["lr"] = cfg.lr * 0.5 * (1.0 + math.cos(math.pi * min(1.0, done)))
             v = train.valid[idx].to(device)
             if not bool(v.any()):
                 continue

@@ -55,6 +55,21 @@ def test_fit_is_deterministic() -> None:
     assert ca[1] < ca[0]  # it learns
 
 
+def test_cosine_schedule_is_over_max_epochs() -> None:
+    """A refit for fewer epochs repeats the selection run's first epochs (same rates)."""
+    fs = _random_frames()
+    cos = Stage1Config(**{**SMALL.__dict__, "lr_schedule": "cosine", "max_epochs": 4})
+    _, short, _ = fit_visual(fs, cos, epochs=2)
+    _, full, _ = fit_visual(fs, cos)
+    assert len(full) == 4 and short == full[:2]
+    _, const, _ = fit_visual(fs, SMALL, epochs=2)
+    assert const[0] == short[0] and const[1] != short[1]  # epoch 1 already at a lower rate
+    from openh_kin.errors import ArgumentError
+
+    with pytest.raises(ArgumentError):
+        fit_visual(fs, Stage1Config(**{**SMALL.__dict__, "lr_schedule": "step"}), epochs=1)
+
+
 def test_center_by_group_matches_numpy() -> None:
     rng = np.random.default_rng(0)
     v = rng.standard_normal((30, 2, 3))
