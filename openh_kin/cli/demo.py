@@ -13,8 +13,10 @@ The work folder is ``--out DIR`` (everything is kept there) or
 ``${XDG_CACHE_HOME:-~/.cache}/openh-kin/demo``. It is an Open-H-style root: ``Surgical/...``
 (leaves), ``synth/main.manifest.json`` (ground truth), ``landmarks/main.h5``,
 ``sync/offsets.json``, ``sync/retained.json``, ``splits/main.json``, ``stats/`` and
-``demo.json`` (the settings it was made with). A second run with the same settings reuses every
-stage. The ridge baseline is in ``_demo_baseline`` and the report in ``_demo_report``.
+``demo.json`` (the settings and the openh-kin version it was made with). A second run with the
+same settings and version reuses every stage; another version regenerates the default folder
+and refuses an explicit ``--out`` without ``--force`` (stale outputs are never reused). The
+ridge baseline is in ``_demo_baseline`` and the report in ``_demo_report``.
 """
 
 from __future__ import annotations
@@ -162,21 +164,25 @@ class _Timer:
 # ---------------------------------------------------------------------- stages
 def _prepare(work: Path, config: DemoConfig, *, explicit: bool, force: bool) -> bool:
     """Whether the synthetic data must be (re)generated; clears stale outputs when so."""
+    from openh_kin._version import __version__
     from openh_kin.files import Schema, read_json
 
     stamp = work / "demo.json"
     schema = Schema("openh_kin.demo", 1)
     if stamp.is_file() and not force:
+        made_by: object = None
         try:
             old = read_json(stamp)
-            same = old.get("parameters") == config.data_key()
+            made_by = old.get("openh_kin_version")
+            same = old.get("parameters") == config.data_key() and made_by == __version__
         except Exception:  # an unreadable stamp: treat as different settings
             same = False
         if same and (work / "synth" / f"{COHORT}.manifest.json").is_file():
             return False
         if explicit:
             raise OutputExistsError(
-                f"{work} holds a demo made with other settings ({stamp}); pass --force to "
+                f"{work} holds a demo made with other settings or by another openh-kin version "
+                f"({stamp}: made by {made_by!r}, this is {__version__!r}); pass --force to "
                 "replace it or choose another --out"
             )
     elif work.exists() and any(work.iterdir()) and explicit and not force and not stamp.is_file():

@@ -176,6 +176,23 @@ def test_demo_refuses_other_settings_in_an_explicit_folder(first_run):  # type: 
         run_demo(out, config=DemoConfig(episodes=3), progress=False, echo=None)
 
 
+def test_demo_never_reuses_outputs_of_another_version():
+    run_demo(None, config=TINY, progress=False, plots=False, echo=None)
+    cache = demo_dir(None)
+    stamp = cache / "demo.json"
+    data = json.loads(stamp.read_text())
+    data["openh_kin_version"] = "0.0.1"
+    stamp.write_text(json.dumps(data))
+    # named explicitly, the folder is the user's: refused without --force
+    with pytest.raises(OutputExistsError, match="another openh-kin version.*'0.0.1'"):
+        run_demo(cache, config=TINY, progress=False, plots=False, echo=None)
+    # as the default folder (the cache) it is regenerated instead
+    res = run_demo(None, config=TINY, progress=False, plots=False, echo=None)
+    assert res.stages["synthetic cohort"].startswith("generated")
+    assert res.stages["sync estimate"].startswith("written")
+    assert json.loads(stamp.read_text())["openh_kin_version"] != "0.0.1"
+
+
 def test_demo_default_folder_is_the_cache(tmp_path: Path):
     assert demo_dir(None) == tmp_path / "xdg" / "openh-kin" / "demo"
 
