@@ -67,15 +67,7 @@ def test_resume_skips_complete_episodes(
 
 def test_interrupted_run_keeps_finished_episodes(synth_root: Path, tmp_path: Path) -> None:
     # precomputed masks for every episode; one PNG of the second episode is truncated
-    eps, _ = cohort_episodes(synth_root, "main")
-    masks = tmp_path / "masks"
-    for e in eps:
-        folder = masks / e.key
-        folder.mkdir(parents=True)
-        with GroundTruth(e.leaf_dir / "synth" / "ground_truth.h5") as gt:
-            lab = gt.labels(e.episode_index)
-        for t in range(lab.shape[0]):
-            cv2.imwrite(str(folder / f"{t:06d}.png"), lab[t])
+    eps, masks = _mask_folder(synth_root, tmp_path)
     bad = masks / eps[1].key / "000005.png"
     good = bad.read_bytes()
     bad.write_bytes(good[:30])
