@@ -17,6 +17,7 @@ and CPU seconds and the load average, because the machine may be shared.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import resource
 import sys
@@ -140,10 +141,18 @@ def cmd_accuracy(a: argparse.Namespace) -> None:
     store = (
         Path(a.store) if a.store else store_for(root, a.cohort, a.noise_px, a.missing, a.store_seed)
     )
-    out = root / f"offsets_{store.stem}.json"
+    out = Path(a.out) if a.out else root / f"offsets_{store.stem}.json"
     w0, c0 = time.perf_counter(), cpu_s()
     estimate_cohort(
-        root, a.cohort, store, out, jobs=a.jobs, force=True, all_cohorts=True, progress=False
+        root,
+        a.cohort,
+        store,
+        out,
+        jobs=a.jobs,
+        force=True,
+        all_cohorts=True,
+        progress=False,
+        **json.loads(a.params),
     )
     wall, cpu = time.perf_counter() - w0, cpu_s() - c0
     recs = load_offsets(out)
@@ -190,6 +199,8 @@ def cmd_review(a: argparse.Namespace) -> None:
             ("min_motion_significance", a.min_motion_significance),
             ("noise_floor", a.noise_floor),
             ("min_interval_s", a.min_interval_s),
+            ("predicted_motion_s", a.predicted_motion_s),
+            ("min_predicted_motion", a.min_predicted_motion),
         )
         if v is not None
     }
@@ -251,6 +262,8 @@ def main() -> None:
         "--min-motion-significance",
         "--noise-floor",
         "--min-interval-s",
+        "--predicted-motion-s",
+        "--min-predicted-motion",
     ):
         sub.choices["review"].add_argument(opt, type=float)
     sub.choices["accuracy"].add_argument("--make", type=int, default=0, metavar="EPISODES")
@@ -259,6 +272,14 @@ def main() -> None:
         "--store", help="an existing landmark store (e.g. of the classical segmenter)"
     )
     sub.choices["accuracy"].add_argument("--episode-frames", type=int, nargs=2)
+    sub.choices["accuracy"].add_argument(
+        "--params",
+        default="{}",
+        help='SyncParams fields as JSON, e.g. \'{"pool": "none"}\' (the first pass alone)',
+    )
+    sub.choices["accuracy"].add_argument(
+        "--out", help="the offsets file to write (default: under --root, named after the store)"
+    )
     a = ap.parse_args()
     a.func(a)
 

@@ -81,6 +81,21 @@ def build_parser() -> argparse.ArgumentParser:
     tune.add_argument(
         "--cross-arm", action="store_true", help="regress each landmark on both arms' features"
     )
+    tune.add_argument(
+        "--pool",
+        choices=("auto", "leaf", "cohort", "none"),
+        default="auto",
+        help="second pass: estimate each clip again with the state-to-image map learned from "
+        "the other clips of its leaf ('auto': else of the whole cohort), where that group "
+        "holds one setup; a clip the map does not fit keeps its own estimate; 'none': the "
+        "first pass alone (docs/sync.md)",
+    )
+    tune.add_argument(
+        "--pool-min-clips",
+        type=int,
+        default=8,
+        help="fewest estimated clips a group needs for the pooled pass",
+    )
     add_force(est)
     est.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     est.set_defaults(func=_cmd_estimate)
@@ -177,6 +192,8 @@ def _cmd_estimate(args: argparse.Namespace) -> int:
         min_frames=args.min_frames,
         features=args.features,
         cross_arm=args.cross_arm,
+        pool=args.pool,
+        pool_min_clips=args.pool_min_clips,
     )
     if not args.quiet:
         recs = load_offsets(out)

@@ -1,7 +1,10 @@
 """Whole cohorts: the offsets file and the retained-interval manifest of a cohort.
 
 :func:`estimate_cohort` writes the offsets file, :func:`review_cohort` the retained-interval
-manifest, both with a process pool and a progress bar.
+manifest, both with a process pool and a progress bar. ``estimate_cohort`` runs two passes: every
+clip on its own (:func:`~openh_kin.sync.estimate.estimate_offset`), then every clip again with the
+state-to-image map learned from the other clips of its group (:mod:`openh_kin.sync.pooled`),
+which replaces the first estimate where the map holds for the group and fits the clip.
 
 One bad episode never stops a run: an episode the reader rejects, or whose estimation raises,
 gets status ``rejected`` with the error as its reason; the summary counts every status and
@@ -23,6 +26,15 @@ from typing import Any
 from openh_kin.errors import ArgumentError
 from openh_kin.files import dumps_json, hash_bytes, hash_file
 from openh_kin.sync.estimate import ClipEstimate, SyncParams, estimate_offset
+from openh_kin.sync.pooled import (
+    PooledEstimate,
+    PoolStats,
+    combine_pooled,
+    group_test,
+    pool_groups,
+    pool_stats,
+    pooled_estimate,
+)
 from openh_kin.sync.records import (
     DroppedRange,
     OffsetRecord,
@@ -128,10 +140,16 @@ def _rejected(reason: str) -> OffsetRecord:
 
 def _estimate_chunk(
     job: _Leaf, store_path: str, params: SyncParams
-) -> list[tuple[str, dict[str, Any]]]:
+) -> tuple[list[tuple[str, dict[str, Any]]], dict[str, PoolStats]]:
+    """First pass over one chunk: the records and the chunk's pooled statistics per group.
+
+    Every estimated clip adds its :class:`~openh_kin.sync.pooled.PoolStats` at its offset
+    (unless ``params.pool`` is ``"none"``).
+    """
     from openh_kin.io.lerobot import LeafReader
 
     out: list[tuple[str, dict[str, Any]]] = []
+    totals: dict[str, PoolStats] = {}
     reader = LeafReader(job.path, root=job.root, cohort=job.cohort)
     store = _store(store_path)
     for i in job.indices:
@@ -149,7 +167,140 @@ def _estimate_chunk(
         except Exception as exc:  # one bad episode never stops the run
             msg = str(exc).splitlines()[0] if str(exc) else ""
             out.append((key, _rejected(f"{type(exc).__name__}: {msg}").to_dict()))
+            continue
+        if params.pool != "none" and lm is not None and ce.record.status == "estimated":
+            try:
+                st = pool_stats(ep, lm, ce.record.offset_frames, params)
+            except Exception:  # the clip keeps its record and stays out of the pooled map
+                continue
+            for g in pool_groups(key, params.pool):
+                totals[g] = totals[g] + st if g in totals else st
+    return out, totals
+
+
+def _pooled_chunk(
+    job: _Leaf,
+    store_path: str,
+    params: SyncParams,
+    totals: Mapping[str, PoolStats],
+    entries: Mapping[str, Mapping[str, Any]],
+    level: int,
+) -> list[tuple[str, tuple[str, PooledEstimate] | str]]:
+    """Second pass over one chunk: each clip with the map of the other clips of a group.
+
+    The group is the clip's ``level``-th of :func:`~openh_kin.sync.pooled.pool_groups` (clips
+    whose group is not in ``totals`` are skipped); :func:`~openh_kin.sync.pooled.pooled_estimate`.
+
+    Returns ``(key, (group, estimate))``, or ``(key, error message)`` when it failed (the first
+    pass's record then stands).
+    """
+    from openh_kin.io.lerobot import LeafReader
+
+    out: list[tuple[str, tuple[str, PooledEstimate] | str]] = []
+    reader = LeafReader(job.path, root=job.root, cohort=job.cohort)
+    store = _store(store_path)
+    for i in job.indices:
+        key = reader.episode_key(i)
+        entry = entries.get(key)
+        groups = pool_groups(key, params.pool)
+        if entry is None or entry["status"] == "rejected" or key not in store:
+            continue
+        if level >= len(groups) or groups[level] not in totals:
+            continue
+        g = groups[level]
+        try:
+            ep = reader.read_episode(i)
+            lm = store.episode(key)
+            own = (
+                pool_stats(ep, lm, int(entry["offset_frames"]), params)
+                if entry["status"] == "estimated"
+                else None
+            )
+            out.append((key, (g, pooled_estimate(ep, lm, totals[g], own, params))))
+        except Exception as exc:  # the first pass's record stands
+            msg = str(exc).splitlines()[0] if str(exc) else ""
+            out.append((key, f"{type(exc).__name__}: {msg}"))
     return out
+
+
+def _second_pass(
+    results: dict[str, Any],
+    chunks: list[_Leaf],
+    keys_of_job: Mapping[int, list[str]],
+    totals: Mapping[str, PoolStats],
+    store_path: str,
+    p: SyncParams,
+    jobs: int,
+    progress: bool,
+    desc: str,
+) -> None:
+    """The pooled pass over the first pass's ``results`` (updated in place).
+
+    Level by level (a clip's leaf, then the cohort under ``pool="auto"``): the clips not yet
+    settled are estimated with their group of that level, the groups are tested
+    (:func:`~openh_kin.sync.pooled.group_test`), and the clips of a passing group are settled.
+    """
+    groups = {g: st for g, st in totals.items() if st.clips >= p.pool_min_clips}
+    if p.pool == "auto" and sum(g.startswith("leaf:") for g in totals) <= 1:
+        groups.pop("cohort", None)  # one leaf: the cohort map is the leaf's
+    pending = {k for k, e in results.items() if e["status"] != "rejected"}
+    settled: dict[str, tuple[str, PooledEstimate]] = {}
+    medians: dict[str, float] = {}
+    failed: dict[str, str] = {}
+    scored: set[str] = set()
+    for level in range(2):
+        todo = []
+        for j, job in enumerate(chunks):
+            ent = {
+                k: results[k]
+                for k in keys_of_job.get(j, ())
+                if k in pending
+                and level < len(pool_groups(k, p.pool))
+                and pool_groups(k, p.pool)[level] in groups
+            }
+            if ent:
+                todo.append((job, ent))
+        if not todo:
+            continue
+
+        def args(j: int, job: _Leaf, todo: list[Any] = todo, level: int = level) -> tuple[Any, ...]:
+            ent = todo[j][1]
+            need = {pool_groups(k, p.pool)[level] for k in ent}
+            return (store_path, p, {g: groups[g] for g in need}, ent, level)
+
+        found = _run(
+            _pooled_chunk,
+            [job for job, _ in todo],
+            args,
+            jobs,
+            sum(len(ent) for _, ent in todo),
+            progress,
+            f"{desc}, level {level + 1}",
+        )
+        ests = {k: v for k, v in found.items() if not isinstance(v, str)}
+        failed.update({k: v for k, v in found.items() if isinstance(v, str)})
+        passing, med = group_test(ests, p.pool_max_group_misfit)
+        medians.update(med)
+        scored |= set(ests)
+        for k, (g, e) in ests.items():
+            if g in passing:
+                settled[k] = (g, e)
+                pending.discard(k)
+        pending -= set(failed)
+    for key in scored | set(failed):
+        entry = results[key]
+        if key in failed and key not in settled:
+            results[key] = {**entry, "pooled": {"accepted": False, "reason": failed[key]}}
+            continue
+        mine = {g: medians[g] for g in pool_groups(key, p.pool) if g in medians}
+        pick = settled.get(key)
+        results[key] = combine_pooled(
+            entry,
+            pick[1] if pick else None,
+            float(entry["fps"]),
+            pick[0] if pick else None,
+            mine,
+        )
 
 
 def _summary(entries: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
@@ -167,31 +318,52 @@ def _summary(entries: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
 def _run(
     fn: Any,
     jobs_list: list[_Leaf],
-    extra_args: tuple[Any, ...],
+    extra_args: tuple[Any, ...] | Any,
     jobs: int,
     total: int,
     progress: bool,
     desc: str,
+    collect: Any = None,
+    keys_of_job: dict[int, list[str]] | None = None,
 ) -> dict[str, Any]:
+    """Run ``fn(job, *args)`` over the jobs and gather the ``(key, value)`` pairs it returns.
+
+    ``extra_args`` is the tuple of further arguments, or a function of ``(job number, job)``
+    giving them. With ``collect``, ``fn`` returns ``(pairs, extra)`` and ``collect(extra)`` is
+    called per job; ``keys_of_job`` (when given) receives each job's keys.
+    """
     from tqdm import tqdm
 
     results: dict[str, Any] = {}
+
+    def args(j: int, job: _Leaf) -> tuple[Any, ...]:
+        return tuple(extra_args(j, job)) if callable(extra_args) else tuple(extra_args)
+
+    def take(j: int, res: Any) -> None:
+        if collect is not None:
+            res, extra = res
+            collect(extra)
+        for key, val in res:
+            results[key] = val
+        if keys_of_job is not None:
+            keys_of_job[j] = [key for key, _ in res]
+
     with tqdm(total=total, disable=not progress, desc=desc, unit="episode") as bar:
         if jobs <= 1:
             _limit_threads()
             try:
-                for job in jobs_list:
-                    for key, val in fn(job, *extra_args):
-                        results[key] = val
+                for j, job in enumerate(jobs_list):
+                    take(j, fn(job, *args(j, job)))
                     bar.update(len(job.indices))
             finally:  # leave no store open in the caller's process
                 _close_stores()
         else:
             with ProcessPoolExecutor(max_workers=jobs, initializer=_limit_threads) as pool:
-                futures = [(pool.submit(fn, job, *extra_args), job) for job in jobs_list]
-                for fut, job in futures:
-                    for key, val in fut.result():
-                        results[key] = val
+                futures = [
+                    (pool.submit(fn, job, *args(j, job)), j, job) for j, job in enumerate(jobs_list)
+                ]
+                for fut, j, job in futures:
+                    take(j, fut.result())
                     bar.update(len(job.indices))
     return results
 
@@ -219,7 +391,8 @@ def estimate_cohort(
         all_cohorts: Estimate also for cohorts that keep the released pairing.
         force: Replace an existing ``out``.
         progress: Show a progress bar.
-        **params: :class:`~openh_kin.sync.estimate.SyncParams` fields.
+        **params: :class:`~openh_kin.sync.estimate.SyncParams` fields (``pool="none"``: the
+            first pass alone).
 
     Returns:
         ``out``.
@@ -249,14 +422,35 @@ def estimate_cohort(
                 results[reader.episode_key(i)] = rec.to_dict()
     else:
         size = max(1, min(16, total // max(4 * jobs, 1) or 1))
+        chunks = list(_chunks(leaves, size))
+        totals: dict[str, PoolStats] = {}
+        keys_of_job: dict[int, list[str]] = {}
+
+        def add(part: Mapping[str, PoolStats]) -> None:
+            for g, st in part.items():
+                totals[g] = totals[g] + st if g in totals else st
+
         results = _run(
             _estimate_chunk,
-            list(_chunks(leaves, size)),
+            chunks,
             (store_path, p),
             jobs,
             total,
             progress,
             f"openh-sync estimate {c.name}",
+            collect=add,
+            keys_of_job=keys_of_job,
+        )
+        _second_pass(
+            results,
+            chunks,
+            keys_of_job,
+            totals,
+            store_path,
+            p,
+            jobs,
+            progress,
+            f"openh-sync estimate {c.name} (pooled)",
         )
     summary = _summary(results)
     parameters = {"cohort": c.name, "all_cohorts": all_cohorts, "pairing": c.pairing, **p.to_dict()}

@@ -244,6 +244,14 @@ class SyncParams:
     ambiguity_exclusion: int = 3
     retest_ambiguous: bool = True
     rerefine: int = 1
+    pool: str = "auto"
+    pool_min_clips: int = 8
+    pool_penalty: float = 1e-6
+    pool_min_evidence: float = 5.0
+    pool_local_frames: int = 3
+    pool_min_frame_share: float = 0.3
+    pool_max_misfit: float = 2.5
+    pool_max_group_misfit: float = 2.0
 
     def __post_init__(self) -> None:
         checks = [
@@ -285,6 +293,18 @@ class SyncParams:
             (0 <= self.flat_share <= 1, "flat_share", "in [0, 1]"),
             (self.boundary_margin >= 0, "boundary_margin", ">= 0"),
             (self.ambiguity_exclusion >= 1, "ambiguity_exclusion", ">= 1"),
+            (
+                self.pool in ("auto", "leaf", "cohort", "none"),
+                "pool",
+                "'auto', 'leaf', 'cohort' or 'none'",
+            ),
+            (self.pool_max_group_misfit > 0, "pool_max_group_misfit", "> 0"),
+            (self.pool_min_clips >= 2, "pool_min_clips", ">= 2"),
+            (self.pool_penalty > 0, "pool_penalty", "> 0"),
+            (self.pool_max_misfit > 0, "pool_max_misfit", "> 0"),
+            (self.pool_min_evidence >= 0, "pool_min_evidence", ">= 0"),
+            (self.pool_local_frames >= 1, "pool_local_frames", ">= 1"),
+            (0 <= self.pool_min_frame_share <= 1, "pool_min_frame_share", "in [0, 1]"),
         ]
         for ok, name, rule in checks:
             if not ok:
