@@ -19,11 +19,15 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 import time
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 import torch
 from torch import nn
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # measure this checkout
 
 from openh_kin.models.losses import jaw_huber_loss, position_loss, quaternion_loss
 from openh_kin.models.reference import (
