@@ -8,8 +8,10 @@ retained. See ``docs/sync.md``.
 
 * :func:`apply_offsets` pairs video frames with states under an offset (the one function the
   dataset and the CLI both use); offsets follow docs/conventions.md.
-* :func:`estimate_offset` (one clip) and :func:`estimate_cohort` (the offsets file);
-  :func:`review_episode` and :func:`review_cohort` (the retained-interval manifest).
+* :func:`estimate_offset` (one clip) and :func:`estimate_cohort` (the offsets file: the first
+  pass per clip, then the pooled second pass of :mod:`openh_kin.sync.pooled`, each clip again
+  with the map learned from the other clips of its group); :func:`review_episode` and
+  :func:`review_cohort` (the retained-interval manifest).
 * :func:`load_offsets` / :func:`load_retained` read the two files this stage writes.
 """
 
