@@ -175,6 +175,7 @@ def _estimate_chunk(
                 continue
             for g in pool_groups(key, params.pool):
                 totals[g] = totals[g] + st if g in totals else st
+            out[-1][1]["pooled_contributed"] = True
     return out, totals
 
 
@@ -211,11 +212,7 @@ def _pooled_chunk(
         try:
             ep = reader.read_episode(i)
             lm = store.episode(key)
-            own = (
-                pool_stats(ep, lm, int(entry["offset_frames"]), params)
-                if entry["status"] == "estimated"
-                else None
-            )
+            own = int(entry["offset_frames"]) if entry.get("pooled_contributed") else None
             out.append((key, (g, pooled_estimate(ep, lm, totals[g], own, params))))
         except Exception as exc:  # the first pass's record stands
             msg = str(exc).splitlines()[0] if str(exc) else ""

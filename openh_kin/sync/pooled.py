@@ -342,20 +342,19 @@ def _residual_var(
     x_of: Any,
     frames: IntArray,
     min_frames: int,
-) -> tuple[FloatArray, FloatArray, BoolArray, BoolArray]:
+) -> tuple[FloatArray, FloatArray, BoolArray]:
     """Residual variances of the map's predictions over ``K`` candidate pairings.
 
     ``x_of(a)`` gives arm ``a``'s ``(K, N, F)`` paired features of ``frames``.
 
     Returns:
         ``(K, A D)`` variances (the clip's intercept refitted per candidate), ``(A D,)`` frame
-        counts, ``(A D,)`` used coordinates and the ``(N, A D)`` detections used.
+        counts and ``(A D,)`` used coordinates.
     """
     d = c.per_arm
     out: list[FloatArray] = []
     cnt: list[FloatArray] = []
     use: list[BoolArray] = []
-    kept: list[BoolArray] = []
     for a in range(len(c.feats)):
         x = x_of(a)
         cols = slice(a * d, (a + 1) * d)
@@ -371,13 +370,7 @@ def _residual_var(
         out.append(np.maximum(var, 1e-300))
         cnt.append(n)
         use.append(fitted[a] & (n >= min_frames))
-        kept.append(m)
-    return (
-        np.concatenate(out, axis=1),
-        np.concatenate(cnt),
-        np.concatenate(use),
-        np.concatenate(kept, axis=1),
-    )
+    return np.concatenate(out, axis=1), np.concatenate(cnt), np.concatenate(use)
 
 
 def _own_var(
@@ -385,7 +378,6 @@ def _own_var(
     episode_feats: list[FloatArray],
     rows: IntArray,
     frames: IntArray,
-    kept: BoolArray,
     penalty: float,
 ) -> FloatArray:
     """``(A D,)`` in-sample residual variance of the clip's own ``axis`` ridge fit at a pairing.
@@ -400,7 +392,7 @@ def _own_var(
             continue
         q = x.shape[1]
         cols = slice(a * d, (a + 1) * d)
-        w = kept[:, cols].astype(np.float64)  # (N, D)
+        w = c.m[frames, cols].astype(np.float64)  # (N, D)
         n = w.sum(axis=0)
         y = np.where(w > 0, c.y[frames, cols], 0.0)
         reg = np.broadcast_to(np.eye(q), (d, q, q)) * (penalty * n)[:, None, None]
@@ -429,7 +421,7 @@ def _lr(
     if frames.size < p.min_frames:
         return None
     rk = rows[:, frames]
-    var, cnt, use2, _ = _residual_var(
+    var, cnt, use2 = _residual_var(
         c, beta, fitted, lambda a: c.feats[a][rk], frames, p.min_target_frames
     )
     use2 &= use
@@ -479,7 +471,7 @@ def pooled_estimate(
     episode: Episode,
     landmarks: Mapping[str, NDArray[Any]],
     totals: PoolStats,
-    own: PoolStats | None,
+    own_offset: int | None,
     params: SyncParams | None = None,
 ) -> PooledEstimate:
     """Estimate one clip's offset with the map learned from the other clips of its group.
@@ -488,14 +480,19 @@ def pooled_estimate(
         episode: The clip's recorded states.
         landmarks: Its landmark-store arrays.
         totals: :class:`PoolStats` of the group (this clip included when it contributed).
-        own: This clip's contribution to ``totals`` (subtracted: leave-one-clip-out), or
+        own_offset: The offset (whole frames) at which this clip added its
+            :func:`pool_stats` to ``totals`` (they are subtracted: leave-one-clip-out), or
             ``None`` when it did not contribute.
         params: :class:`~openh_kin.sync.estimate.SyncParams` (the ``pool_*`` fields and the
             search range, ``boundary_margin``, ``ambiguity_exclusion``, ``min_frames``).
     """
     p = params or SyncParams()
-    others = totals - own if own is not None else totals
     c = _clip(episode, landmarks, p)
+    if own_offset is not None:
+        rows0, valid0 = _partners(c, np.array([own_offset]))
+        others = totals - _stats_of(c, rows0[0], valid0[0] & c.has_lm)
+    else:
+        others = totals
     beta, fitted = others.coefficients(p.pool_penalty, p.min_target_frames * 4)
     if not fitted.any():
         return PooledEstimate(False, "pooled_no_targets", clips=others.clips)
@@ -514,7 +511,7 @@ def pooled_estimate(
         return PooledEstimate(False, "pooled_too_few_frames", clips=others.clips)
     frames = np.flatnonzero(common).astype(np.int64)
     rk = rows[:, frames]
-    var, _, use, _ = _residual_var(
+    var, _, use = _residual_var(
         c, beta, fitted, lambda a: c.feats[a][rk], frames, p.min_target_frames
     )
     rigid = _rigid_columns(c.per_arm, len(c.feats))
@@ -546,7 +543,7 @@ def pooled_estimate(
     rows2, valid2 = _partners(c, cand2)
     frames2 = np.flatnonzero(c.has_lm & valid2.all(axis=0)).astype(np.int64)
     rk2 = rows2[:, frames2]
-    var2, _, use2, kept2 = _residual_var(
+    var2, _, use2 = _residual_var(
         c, beta, fitted, lambda a: c.feats[a][rk2], frames2, p.min_target_frames
     )
     use2 &= use
@@ -566,7 +563,7 @@ def pooled_estimate(
             wh = np.clip(grid, 0.0, 1.0)[:, None, None]
             return np.asarray(f[mid][None] * (1.0 - wl - wh) + f[lo][None] * wl + f[hi][None] * wh)
 
-        var3, _, _, _ = _residual_var(c, beta, fitted, x_fine, frames2, p.min_target_frames)
+        var3, _, _ = _residual_var(c, beta, fitted, x_fine, frames2, p.min_target_frames)
         s3 = np.log(var3[:, use2]).mean(axis=1)
         g = int(np.argmin(s3))
         v = float(grid[g])
@@ -578,7 +575,7 @@ def pooled_estimate(
                 )
         sub = k2 + v
     feats_axis = arm_features(episode.position_m, episode.quat_xyzw, episode.jaw_rad, "axis")
-    own_var = _own_var(c, feats_axis, rk2[j], frames2, kept2, min(p.penalties))
+    own_var = _own_var(c, feats_axis, rk2[j], frames2, min(p.penalties))
     mf = use2 & rigid if (use2 & rigid).any() else use2
     ratio = var2[j][mf] / own_var[mf]
     ratio = ratio[np.isfinite(ratio)]

@@ -107,10 +107,10 @@ def test_held_out_clip_is_found_with_the_others_map(offset: float) -> None:
 
 def test_own_contribution_is_left_out() -> None:
     p = SyncParams()
-    total, parts = _totals(p)
+    total, _ = _totals(p)
     s, k = _TRAIN[4]
     ep, lm = make_clip(140, k, seed=s, noise_px=2.0)
-    est = pooled_estimate(ep, lm, total, parts[4], p)
+    est = pooled_estimate(ep, lm, total, int(k), p)
     assert est.clips == 9
     assert est.accepted and est.offset_frames == int(k)
 
