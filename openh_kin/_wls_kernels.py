@@ -21,22 +21,11 @@ of the tests.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
-from typing import Any, TypeVar, cast
+from typing import Any
 
-import numba
 import numpy as np
 
-_F = TypeVar("_F", bound=Callable[..., Any])
-
-
-def _jit(func: _F) -> _F:
-    """``numba.njit`` with an on-disk cache.
-
-    fastmath ``contract`` (fused multiply-adds) and ``arcp`` (``x / y`` may become
-    ``x * (1 / y)``) only: no assumption about NaN or infinity (the solver checks the pivots).
-    """
-    return cast(_F, numba.njit(cache=True, nogil=True, fastmath={"contract", "arcp"})(func))
+from openh_kin._jit import jit as _jit
 
 
 @_jit

@@ -28,7 +28,7 @@ import json
 import os
 import re
 import tempfile
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
 from typing import Any, ClassVar, TypeVar
@@ -298,8 +298,10 @@ class ArrayStore(_Closing):
         """``T`` of an episode (its ``frames`` attribute; no dataset is read)."""
         return int(decode_attr(self._group(key).attrs.get("frames", -1)))
 
-    def episode(self, key: str) -> dict[str, np.ndarray]:
+    def episode(self, key: str, names: Sequence[str] | None = None) -> dict[str, np.ndarray]:
         """The arrays of one episode (:attr:`arrays`; shapes in the store's module docstring).
+
+        ``names``: only these of :attr:`arrays` (each dataset costs a read).
 
         Raises:
             DatasetNotFoundError: no such episode.
@@ -311,7 +313,13 @@ class ArrayStore(_Closing):
         frames = int(decode_attr(g.attrs.get("frames", -1)))
         trailing = self.trailing_shapes()
         out: dict[str, np.ndarray] = {}
-        for name in self.arrays:
+        if names is not None:
+            unknown = sorted(set(names) - set(self.arrays))
+            if unknown:
+                raise ArgumentError(
+                    f"{self.path}: no arrays {unknown}; this store has {list(self.arrays)}"
+                )
+        for name in self.arrays if names is None else [a for a in self.arrays if a in names]:
             if name not in g:
                 raise FormatError(
                     f"{self.path}: episode {key}: dataset {name!r} is missing; re-run "

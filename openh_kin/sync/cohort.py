@@ -101,9 +101,28 @@ _STORES: dict[tuple[str, int, int], Any] = {}
 modification time and size, so a rewritten store is opened afresh."""
 
 
+_SYNC_ARRAYS = ("landmarks", "available")
+"""The landmark-store arrays the estimator and the review read."""
+
+_READERS: dict[tuple[str, str, str], Any] = {}
+"""Leaf readers of this process (opening one reads the leaf's whole episode table, while a chunk
+of work holds a few of its episodes), for the length of one run: cleared with the stores."""
+
+
 def _close_stores() -> None:
     while _STORES:
         _STORES.popitem()[1].close()
+    _READERS.clear()
+
+
+def _reader(job: _Leaf) -> Any:
+    """The process's :class:`~openh_kin.io.lerobot.LeafReader` of ``job``'s leaf."""
+    from openh_kin.io.lerobot import LeafReader
+
+    key = (job.path, job.root, job.cohort)
+    if key not in _READERS:
+        _READERS[key] = LeafReader(job.path, root=job.root, cohort=job.cohort)
+    return _READERS[key]
 
 
 atexit.register(_close_stores)
@@ -146,11 +165,9 @@ def _estimate_chunk(
     Every estimated clip adds its :class:`~openh_kin.sync.pooled.PoolStats` at its offset
     (unless ``params.pool`` is ``"none"``).
     """
-    from openh_kin.io.lerobot import LeafReader
-
     out: list[tuple[str, dict[str, Any]]] = []
     totals: dict[str, PoolStats] = {}
-    reader = LeafReader(job.path, root=job.root, cohort=job.cohort)
+    reader = _reader(job)
     store = _store(store_path)
     for i in job.indices:
         key = reader.episode_key(i)
@@ -161,7 +178,7 @@ def _estimate_chunk(
             continue
         try:
             ep = reader.read_episode(i)
-            lm = store.episode(key) if key in store else None
+            lm = store.episode(key, _SYNC_ARRAYS) if key in store else None
             ce: ClipEstimate = estimate_offset(ep, lm, params)
             out.append((key, {**ce.record.to_dict(), **ce.extra(), "fps": ep.fps}))
         except Exception as exc:  # one bad episode never stops the run
@@ -195,10 +212,8 @@ def _pooled_chunk(
     Returns ``(key, (group, estimate))``, or ``(key, error message)`` when it failed (the first
     pass's record then stands).
     """
-    from openh_kin.io.lerobot import LeafReader
-
     out: list[tuple[str, tuple[str, PooledEstimate] | str]] = []
-    reader = LeafReader(job.path, root=job.root, cohort=job.cohort)
+    reader = _reader(job)
     store = _store(store_path)
     for i in job.indices:
         key = reader.episode_key(i)
@@ -211,7 +226,7 @@ def _pooled_chunk(
         g = groups[level]
         try:
             ep = reader.read_episode(i)
-            lm = store.episode(key)
+            lm = store.episode(key, _SYNC_ARRAYS)
             own = int(entry["offset_frames"]) if entry.get("pooled_contributed") else None
             out.append((key, (g, pooled_estimate(ep, lm, totals[g], own, params))))
         except Exception as exc:  # the first pass's record stands
@@ -478,10 +493,8 @@ def _review_chunk(
     params: ReviewParams,
     sync_params: SyncParams,
 ) -> list[tuple[str, Any]]:
-    from openh_kin.io.lerobot import LeafReader
-
     out: list[tuple[str, Any]] = []
-    reader = LeafReader(job.path, root=job.root, cohort=job.cohort)
+    reader = _reader(job)
     store = _store(store_path)
     for i in job.indices:
         key = reader.episode_key(i)
@@ -496,7 +509,7 @@ def _review_chunk(
             out.append((key, ((), (DroppedRange(0, ep.n_frames, reason),), ep.n_frames, offset)))
             continue
         try:
-            lm = store.episode(key) if key in store else None
+            lm = store.episode(key, _SYNC_ARRAYS) if key in store else None
             res = review_episode(ep, lm, offset, params, sync_params)
             out.append((key, (res.retained, res.dropped, ep.n_frames, offset)))
         except Exception as exc:  # one bad episode never stops the run

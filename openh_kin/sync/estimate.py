@@ -340,17 +340,22 @@ def arm_features(
 
     Columns as named by ``ARM_FEATURE_SETS[features]``.
     """
+    p = np.asarray(position_m, dtype=np.float64)
+    jaw = np.asarray(jaw_rad, dtype=np.float64)[..., None]
+    qn = np.asarray(quat.normalize(np.asarray(quat_xyzw, dtype=np.float64)))
+    if features == "axis":  # the third column of quat.to_matrix, by its own formulas
+        x, y, z, w = qn[..., 0], qn[..., 1], qn[..., 2], qn[..., 3]
+        axis = np.stack([2 * (x * z + y * w), 2 * (y * z - x * w), 1 - 2 * (x * x + y * y)], -1)
+        full = np.concatenate([p, axis, jaw], axis=-1)
+        return [full[a] for a in range(len(ARMS))]
     out = []
     for a in range(len(ARMS)):
-        p = np.asarray(position_m[a], dtype=np.float64)
-        r = np.asarray(quat.to_matrix(np.asarray(quat_xyzw[a], dtype=np.float64)))
-        jaw = np.asarray(jaw_rad[a], dtype=np.float64)[:, None]
-        if features == "axis":
-            cols = [p, r[:, :, 2], jaw]
-        else:
-            cols = [p, r.reshape(-1, 9), jaw]
-            if features == "pose_quadratic":
-                cols.append(np.stack([p[:, i] * p[:, j] for i in range(3) for j in range(i, 3)], 1))
+        r = np.asarray(quat.to_matrix(qn[a]))
+        cols = [p[a], r.reshape(-1, 9), jaw[a]]
+        if features == "pose_quadratic":
+            cols.append(
+                np.stack([p[a, :, i] * p[a, :, j] for i in range(3) for j in range(i, 3)], 1)
+            )
         out.append(np.concatenate(cols, axis=1))
     return out
 
@@ -745,12 +750,15 @@ class _Problem:
     fps: float
 
 
+def _partner_ok(pr: _Problem, cand: IntArray) -> BoolArray:
+    """``(K, T)`` whether frame ``t`` has a usable partner state at candidate ``cand[k]``."""
+    rows = clock_lookup(pr.clock, pr.clock[None, :] + np.asarray(cand, dtype=np.int64)[:, None])
+    return np.asarray((rows >= 0) & pr.ok[np.maximum(rows, 0)], dtype=bool)
+
+
 def _pairable(pr: _Problem, cand: IntArray) -> BoolArray:
-    run: BoolArray = pr.has_lm.copy()
-    for k in cand:
-        rows = clock_lookup(pr.clock, pr.clock + int(k))
-        run &= (rows >= 0) & pr.ok[np.maximum(rows, 0)]
-    return run
+    """``(T,)`` frames with landmarks and a usable partner at every candidate of ``cand``."""
+    return np.asarray(pr.has_lm & np.all(_partner_ok(pr, cand), axis=0), dtype=bool)
 
 
 def detection_outliers(
@@ -766,27 +774,18 @@ def detection_outliers(
     explained at the right one, a detector error (a swapped or merged mask, a landmark on the
     wrong part) at none, so the test does not favour any candidate.
     """
-    _, n, p = xk.shape
-    out = np.ones(y.shape, dtype=bool)
-    yz = np.where(mask, y, 0.0)
-    reg = penalty * n * np.eye(p)
-    reg[0, 0] = 1e-9 * n
+    from openh_kin.sync import _kernels
+
+    _, _, p = xk.shape
+    out = np.zeros(y.shape, dtype=bool)
+    x = np.ascontiguousarray(xk, dtype=np.float64)
+    yz = np.ascontiguousarray(np.where(mask, y, 0.0), dtype=np.float64)
     for cols in mask_groups(mask):
-        rows = mask[:, cols[0]]
-        if rows.sum() <= p:
-            out[:, cols] = False
+        rows = np.flatnonzero(mask[:, cols[0]]).astype(np.int64)
+        if rows.size <= p:
             continue
-        xs = xk[:, rows]  # (K, n', p)
-        ys = yz[np.ix_(rows, cols)]
-        g = np.einsum("knp,knq->kpq", xs, xs) + reg
-        c = np.einsum("knp,nd->kpd", xs, ys)
-        beta = np.linalg.solve(g, c)
-        r = np.abs(ys[None] - np.einsum("knp,kpd->knd", xs, beta))  # (K, n', d)
-        scale = 1.4826 * np.median(r, axis=1, keepdims=True)
-        u = r / np.maximum(scale, 1e-12)
-        flag = np.zeros((n, cols.size), dtype=bool)
-        flag[rows] = np.all(u > z, axis=0)
-        out[:, cols] = flag
+        flag = _kernels.outlier_flags(x, yz, rows, cols, penalty, 1e-9, z)
+        out[np.ix_(rows, cols)] = flag
     return out & mask
 
 
@@ -919,11 +918,10 @@ def estimate_offset(
     k_min = max(1, min(k_max, math.ceil(p.min_range_s * fps - 1e-9)))
     # widest range whose common frame set is large enough (min_frames, and a share of the
     # frames with landmarks); failing that, the widest with min_frames
-    run = pr.has_lm.copy()
-    counts: dict[int, int] = {}
-    for r in range(k_max + 1):  # frames pairable for every |k| <= r, by increasing r
-        run &= _pairable(pr, np.array([r, -r]))
-        counts[r] = int(run.sum())
+    good = _partner_ok(pr, np.arange(-k_max, k_max + 1, dtype=np.int64))
+    pair_r = good[k_max:] & good[k_max::-1]  # (k_max + 1, T): partners at +r and -r
+    run = np.logical_and.accumulate(pair_r, axis=0) & pr.has_lm[None]  # at every |k| <= r
+    counts = {r: int(c) for r, c in enumerate(run.sum(axis=1))}
     want = max(p.min_frames, p.min_frame_share * int(pr.has_lm.sum()))
     r_use = next((r for r in range(k_max, k_min - 1, -1) if counts[r] >= want), None)
     if r_use is None:
@@ -1002,8 +1000,10 @@ def estimate_offset(
         if local is not None and local.offsets[local.argmin] == k0:
             v = curve_vertex(local.offsets, local.error, local.argmin, p.vertex_frames)
     v0 = v
+    pairing = _StatePairing(episode, p.features) if p.subframe_steps else None
     for _ in range(p.subframe_steps):  # never more than a frame from the curve's vertex
-        v = float(np.clip(v + subframe_step(episode, landmarks, v, p), v0 - 1.0, v0 + 1.0))
+        step = subframe_step(episode, landmarks, v, p, pairing=pairing)
+        v = float(np.clip(v + step, v0 - 1.0, v0 + 1.0))
     k_best = int(np.clip(round(v), final.offsets[0], final.offsets[-1]))
     delta = v - k_best
     zero = np.flatnonzero(coarse.offsets == 0)
@@ -1022,6 +1022,102 @@ def estimate_offset(
     return ClipEstimate(rec, coarse, refined, k_best, r_use)
 
 
+class _StatePairing:
+    """One clip's states prepared for pairing at many fractional offsets (sub-frame steps).
+
+    :func:`~openh_kin.sync.apply_offsets` builds a whole paired episode (intervals, provenance)
+    and interpolates the rotations from scratch at every call; the Gauss-Newton steps need only
+    the paired features, at nine offsets per clip. This keeps what every call shares: the
+    recording clock, each row's successor on it, the normalised rotations and the relative
+    rotation vector from each row to its successor, so a pairing costs a lookup, a linear blend
+    and one exponential map. The arithmetic is :func:`~openh_kin.sync.apply_offsets`'s (tested
+    against it): the same rows kept, slerp ``q0 ⊗ exp(w log(q0⁻¹ ⊗ q1))`` in ``q0``'s hemisphere
+    on valid partners, the lower partner's rotation where one is invalid.
+    """
+
+    def __init__(self, episode: Episode, features: str) -> None:
+        self.features = features
+        self.clock = recording_clock(episode)
+        self.ids = np.asarray(episode.intervals.interval_id)
+        self.next = clock_lookup(self.clock, self.clock + 1)
+        self.pos = np.asarray(episode.position_m, dtype=np.float64)  # (A, T, 3)
+        self.quat = np.asarray(episode.quat_xyzw, dtype=np.float64)  # (A, T, 4)
+        self.jaw = np.asarray(episode.jaw_rad, dtype=np.float64)  # (A, T)
+        self.valid = np.asarray(episode.valid, dtype=bool)  # (A, T)
+        nxt = np.maximum(self.next, 0)
+        q, q1 = self.quat, self.quat[:, nxt]
+        use = (self.next >= 0)[None] & self.valid & self.valid[:, nxt]
+        for qq in (q, q1):
+            use &= np.all(np.isfinite(qq), axis=2)
+            use &= np.linalg.norm(qq, axis=2) > quat.ZERO_NORM_TOL
+        self.rel = np.zeros((*q.shape[:2], 3))  # rotation vector to the successor row
+        if np.any(use):
+            a, b = np.asarray(quat.normalize(q[use])), np.asarray(quat.normalize(q1[use]))
+            rel = np.asarray(quat.multiply(quat.inverse(a), b))
+            self.rel[use] = np.asarray(quat.to_rotvec(rel))
+
+    def at(self, offset: float) -> tuple[IntArray, list[FloatArray], BoolArray]:
+        """The pairing at ``offset`` (frames).
+
+        Returns:
+            Kept video rows ``(N,)``, per arm the ``(N, F)`` features of their partner states,
+            and ``(N,)`` whether each paired row is usable (``_row_ok`` of the paired episode).
+        """
+        from openh_kin.sync.align import INTEGER_TOL
+
+        nearest = float(np.rint(offset))
+        if abs(offset - nearest) <= INTEGER_TOL:
+            base, frac = int(nearest), 0.0
+        else:
+            base = int(np.floor(offset))
+            frac = float(offset - base)
+        lo = clock_lookup(self.clock, self.clock + base)
+        keep = lo >= 0
+        if frac > 0.0:
+            hi = self.next[np.maximum(lo, 0)]
+            keep &= (hi >= 0) & (self.ids[np.maximum(lo, 0)] == self.ids[np.maximum(hi, 0)])
+        rows = np.flatnonzero(keep).astype(np.int64)
+        lo = lo[rows]
+        hi = self.next[lo] if frac > 0.0 else lo
+        if self.features == "axis":  # compiled: the default features
+            from openh_kin.sync import _kernels
+
+            x, ok = _kernels.paired_axis_features(
+                lo,
+                hi,
+                frac,
+                self.pos,
+                self.quat,
+                self.jaw,
+                self.valid,
+                self.rel,
+                quat.ZERO_NORM_TOL,
+            )
+            return rows, [x[a] for a in range(x.shape[0])], ok
+        if frac == 0.0:
+            pos, q, jaw = self.pos[:, lo], self.quat[:, lo], self.jaw[:, lo]
+            valid = self.valid[:, lo]
+        else:
+            pos = (1.0 - frac) * self.pos[:, lo] + frac * self.pos[:, hi]
+            jaw = (1.0 - frac) * self.jaw[:, lo] + frac * self.jaw[:, hi]
+            valid = self.valid[:, lo] & self.valid[:, hi]
+            q = self.quat[:, lo]  # a copy (fancy indexing)
+        if frac > 0.0 and np.any(valid):
+            q0 = np.asarray(quat.normalize(q[valid]))
+            step = np.asarray(quat.from_rotvec(self.rel[:, lo][valid] * frac))
+            moved = np.asarray(quat.multiply(q0, step))
+            q[valid] = np.asarray(quat.align_hemisphere(moved, q0))
+        ok = np.all(
+            valid
+            & np.all(np.isfinite(pos), axis=2)
+            & np.all(np.isfinite(q), axis=2)
+            & np.isfinite(jaw)
+            & (np.linalg.norm(q, axis=2) > quat.ZERO_NORM_TOL),
+            axis=0,
+        )
+        return rows, arm_features(pos, q, jaw, self.features), ok
+
+
 def subframe_step(
     episode: Episode,
     landmarks: Mapping[str, NDArray[Any]],
@@ -1029,30 +1125,30 @@ def subframe_step(
     params: SyncParams | None = None,
     *,
     h: float = 0.5,
+    pairing: _StatePairing | None = None,
 ) -> float:
     """One Gauss-Newton step of the sub-frame offset from ``offset_frames`` (frames).
 
-    At the pairing ``offset_frames`` (interpolated states, :func:`~openh_kin.sync.apply_offsets`)
-    each arm's landmark targets are fitted by ridge regression on the arm's features in sample,
-    ``y ~ X(v) b``; the derivative of the fit with respect to the offset is taken from the
-    pairings ``v +- h``, ``d = (X(v + h) - X(v - h)) b / (2 h)``, and the step is the least-squares
-    shift of the residual along it, ``sum(r d / s2) / sum(d d / s2)`` over the available values
-    (``s2``: each coordinate's residual variance). Uses every frame paired at all three offsets.
-    Returns the step, clipped to ``[-1, 1]``; 0 when nothing is fitted.
+    At the pairing ``offset_frames`` (interpolated states, as :func:`~openh_kin.sync.apply_offsets`
+    pairs them) each arm's landmark targets are fitted by ridge regression on the arm's features
+    in sample, ``y ~ X(v) b``; the derivative of the fit with respect to the offset is taken from
+    the pairings ``v +- h``, ``d = (X(v + h) - X(v - h)) b / (2 h)``, and the step is the
+    least-squares shift of the residual along it, ``sum(r d / s2) / sum(d d / s2)`` over the
+    available values (``s2``: each coordinate's residual variance). Uses every frame paired at
+    all three offsets. Returns the step, clipped to ``[-1, 1]``; 0 when nothing is fitted.
+    ``pairing``: the clip's prepared states, when the caller takes several steps.
     """
-    from openh_kin.sync.align import apply_offsets
+    from openh_kin.sync import _kernels
 
     p = params or SyncParams()
+    pair = pairing or _StatePairing(episode, p.features)
     y_all, m_all = landmark_targets(landmarks, p.grippers)
-    als = [apply_offsets(episode, offset_frames + d) for d in (0.0, -h, h)]
-    common = np.intersect1d(np.intersect1d(als[0].rows, als[1].rows), als[2].rows)
+    als = [pair.at(offset_frames + d) for d in (0.0, -h, h)]
+    common = np.intersect1d(np.intersect1d(als[0][0], als[1][0]), als[2][0])
     feats = []
-    for al in als:
-        sel = np.searchsorted(al.rows, common)
-        ep = al.episode
-        f = arm_features(ep.position_m, ep.quat_xyzw, ep.jaw_rad, p.features)
-        ok = _row_ok(ep)[sel]
-        feats.append(([x[sel] for x in f], ok))
+    for rows_i, f, ok_i in als:
+        sel = np.searchsorted(rows_i, common)
+        feats.append(([x[sel] for x in f], ok_i[sel]))
     ok = feats[0][1] & feats[1][1] & feats[2][1]
     rows = common[ok]
     if rows.size < p.min_frames:
@@ -1069,24 +1165,14 @@ def subframe_step(
         def z(f: FloatArray, mean: FloatArray = mean, sd: FloatArray = sd) -> FloatArray:
             out = (f - mean) / np.where(sd > 1e-9, sd, 1.0)
             out[:, sd <= 1e-9] = 0.0
-            return np.concatenate([np.ones((f.shape[0], 1)), out], axis=1)
+            return np.ascontiguousarray(np.concatenate([np.ones((f.shape[0], 1)), out], axis=1))
 
-        x0, xm, xp = z(f0), z(fm), z(fp)
         cols = np.arange(a * per_arm, (a + 1) * per_arm)
-        y, m = y_all[np.ix_(rows, cols)], m_all[np.ix_(rows, cols)]
-        n, q = x0.shape
-        reg = min(p.penalties) * n * np.eye(q)
-        reg[0, 0] = 1e-9 * n
-        for d in range(cols.size):
-            md = m[:, d]
-            if md.sum() <= q + 2:
-                continue
-            b = np.linalg.solve(x0[md].T @ x0[md] + reg, x0[md].T @ y[md, d])
-            r = y[md, d] - x0[md] @ b
-            dv = (xp[md] - xm[md]) @ b / (2.0 * h)
-            s2 = max(float(np.mean(r * r)), 1e-18)
-            num += float(np.sum(r * dv)) / s2
-            den += float(np.sum(dv * dv)) / s2
+        y = np.ascontiguousarray(y_all[np.ix_(rows, cols)])
+        m = np.ascontiguousarray(m_all[np.ix_(rows, cols)])
+        n_a, d_a = _kernels.gauss_newton_terms(z(f0), z(fm), z(fp), y, m, min(p.penalties), 1e-9, h)
+        num += n_a
+        den += d_a
     if den <= 0:
         return 0.0
     return float(np.clip(num / den, -1.0, 1.0))

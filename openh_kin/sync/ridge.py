@@ -11,8 +11,11 @@ Everything needed is a sum over frames, so it is accumulated once per block: the
 ``G_b = X_b^T X_b``, the cross products ``C_b = X_b^T Y_b`` and ``s_b = sum(Y_b^2)``. The Gram
 of any training set is a sum of block Grams, and the residual sum of squares of any coefficients
 on a block is ``s_b - 2 <beta, C_b> + <beta, G_b beta>``; so every fit (all outer and inner folds,
-penalties and candidates) is one small solve, done in a few batched calls, and no residual is
-computed from rows. :func:`cv_curve_naive` computes the same numbers the slow way (a fresh fit
+penalties and candidates) is one small solve, and no residual is computed from rows.
+:func:`cv_curve` runs the sums, the inner selection and the outer fits as compiled loops
+(:mod:`openh_kin.sync._kernels`; the designs have about 8 columns, too few for batched numpy
+calls to pay their overhead); :func:`block_stats` and :func:`select_penalties` are the same
+arithmetic in numpy, the oracle of those loops. :func:`cv_curve_naive` computes the same numbers the slow way (a fresh fit
 per candidate, fold, inner fold, penalty and target, residuals from the rows); it is the oracle of
 the tests and the baseline of ``tools/bench_sync.py``.
 
@@ -27,6 +30,7 @@ group uses the frames where all its members are available).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -224,7 +228,13 @@ def _outer_sse(st: BlockStats, ks: IntArray, lam: FloatArray) -> FloatArray:
     return np.asarray(st.ss[None] - 2.0 * lin + quad)
 
 
+@functools.lru_cache(maxsize=64)
 def _inner_design(folds: int, inner: int) -> tuple[FloatArray, FloatArray, IntArray]:
+    """The inner fits of every outer fold (cached, read-only).
+
+    Returns ``(J, B)`` 1 where fit ``j`` leaves a block out, ``(J, B)`` 1 where it scores one,
+    and ``(J,)`` the outer fold of each fit.
+    """
     outs, tests, owner = [], [], []
     for f in range(folds):
         for g in inner_folds_of(folds, f, inner):
@@ -236,7 +246,10 @@ def _inner_design(folds: int, inner: int) -> tuple[FloatArray, FloatArray, IntAr
             outs.append(o)
             tests.append(t)
             owner.append(f)
-    return np.asarray(outs), np.asarray(tests), np.asarray(owner, dtype=np.int64)
+    arrays = np.asarray(outs), np.asarray(tests), np.asarray(owner, dtype=np.int64)
+    for a in arrays:
+        a.flags.writeable = False
+    return arrays
 
 
 def select_penalties(
@@ -297,7 +310,6 @@ def cv_curve(
     inner: int = 4,
     select_at: int | None = None,
     score_ends: bool = True,
-    chunk: int = 16,
 ) -> CVResult:
     """Blocked nested-CV ridge error of each of ``K`` candidate designs.
 
@@ -319,30 +331,38 @@ def cv_curve(
     Returns:
         :class:`CVResult`.
     """
-    k_all = xk.shape[0]
-    yz = np.where(mask, y, 0.0)
-    st = block_stats(xk, yz, mask, folds)
+    from openh_kin.sync import _kernels
+
+    k_all, n, _ = xk.shape
+    yz = np.ascontiguousarray(np.where(mask, y, 0.0), dtype=np.float64)
+    groups = mask_groups(mask)
+    gcols = np.full((len(groups), max((g.size for g in groups), default=1)), -1, dtype=np.int64)
+    gmask = np.zeros((len(groups), n), dtype=np.uint8)
+    for gi, cols in enumerate(groups):
+        gcols[gi, : cols.size] = cols
+        gmask[gi] = mask[:, cols[0]]
+    blk = block_ids(n, folds)
+    gram, cross, ss, cnt = _kernels.block_sums(
+        np.ascontiguousarray(xk, dtype=np.float64), yz, gmask, gcols, blk, folds
+    )
     lam = np.asarray(penalties, dtype=np.float64)
     scored = np.ones(folds)
     if not score_ends:
         scored[[0, folds - 1]] = 0.0
-    b_sse = np.zeros((k_all, y.shape[1], folds))
-    chosen = np.empty((k_all, folds), dtype=np.int64)
-    fixed = None if select_at is None else select_penalties(st, select_at, penalties, inner)[0]
-    for k0 in range(0, k_all, chunk):
-        ks = np.arange(k0, min(k0 + chunk, k_all))
-        best = (
-            select_penalties(st, ks, penalties, inner)
-            if fixed is None
-            else np.broadcast_to(fixed, (ks.size, folds))
+    outs, tests, owner = _inner_design(folds, inner)
+    sel = (gram, cross, ss, gcols)
+    fit = (lam, float(n), _JITTER, _ABS_JITTER)
+    if select_at is None:
+        chosen = np.stack(
+            [_kernels.select(*sel, k, *fit, outs, tests, owner) for k in range(k_all)]
         )
-        out = _outer_sse(st, ks, lam[best]) * scored[None, None, :, None]
-        for gi, cols in enumerate(st.groups):  # out: (k, Gn, B, Dm)
-            b_sse[ks[:, None], cols[None, :], :] = out[:, gi, :, : cols.size].transpose(0, 2, 1)
-        chosen[ks] = best
+    else:
+        fixed = _kernels.select(*sel, int(select_at), *fit, outs, tests, owner)
+        chosen = np.ascontiguousarray(np.broadcast_to(fixed, (k_all, folds)))
+    b_sse = _kernels.outer_sse(*sel, y.shape[1], lam, chosen, *fit[1:], scored)
     b_cnt = np.zeros((y.shape[1], folds), dtype=np.int64)
-    for gi, cols in enumerate(st.groups):
-        b_cnt[cols] = (st.count[gi] * scored).astype(np.int64)[None, :]
+    for gi, cols in enumerate(groups):
+        b_cnt[cols] = (cnt[gi] * scored).astype(np.int64)[None, :]
     return _result(b_sse, b_cnt, chosen)
 
 

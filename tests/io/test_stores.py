@@ -104,6 +104,18 @@ def test_round_trip(tmp_path: Path) -> None:
     s.close()
 
 
+def test_episode_reads_only_the_named_arrays(tmp_path: Path) -> None:
+    p = tmp_path / "lm.h5"
+    data = write_store(p)
+    with LandmarkStore(p) as s:
+        got = s.episode(KEYS[1], ("available", "landmarks"))
+        assert sorted(got) == ["available", "landmarks"]
+        for name in got:
+            np.testing.assert_array_equal(got[name], data[KEYS[1]][name], err_msg=name)
+        with pytest.raises(ArgumentError, match=r"no arrays \['wrong'\]"):
+            s.episode(KEYS[1], ("landmarks", "wrong"))
+
+
 def test_zero_frame_episode(tmp_path: Path) -> None:
     p = tmp_path / "lm.h5"
     with LandmarkStoreWriter(p, parameters={}, inputs={}, segmenter="gt") as w:
