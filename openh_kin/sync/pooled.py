@@ -259,7 +259,13 @@ def _stats_of(c: _Clip, rows: IntArray, valid: BoolArray) -> PoolStats:
         y = np.where(w > 0, c.y[:, cols], 0.0)
         sx = w.T @ x  # (D, F)
         sy = (w * y).sum(axis=0)
-        sxx = np.matmul((w.T[:, :, None] * x[None]).transpose(0, 2, 1), x)  # (D, F, F)
+        # (D, F, F), computed once per availability pattern (a landmark's two coordinates share one)
+        first: dict[bytes, int] = {}
+        which = [first.setdefault(w[:, k].tobytes(), k) for k in range(w.shape[1])]
+        uniq = sorted(set(which))
+        pattern = w[:, uniq].T  # (U, T)
+        sxx = np.matmul((pattern[:, :, None] * x[None]).transpose(0, 2, 1), x)
+        sxx = sxx[np.searchsorted(uniq, which)]
         sxy = (w * y).T @ x
         nz = np.maximum(n, 1.0)
         gram[a] = sxx - sx[:, :, None] * sx[:, None, :] / nz[:, None, None]
@@ -337,15 +343,16 @@ class PooledEstimate:
 
 def _residual_var(
     c: _Clip,
-    beta: FloatArray,
     fitted: BoolArray,
-    x_of: Any,
+    pred_of: Any,
     frames: IntArray,
     min_frames: int,
 ) -> tuple[FloatArray, FloatArray, BoolArray]:
     """Residual variances of the map's predictions over ``K`` candidate pairings.
 
-    ``x_of(a)`` gives arm ``a``'s ``(K, N, F)`` paired features of ``frames``.
+    ``pred_of(a)`` gives the map's ``(K, N, D)`` predictions of arm ``a``'s targets at
+    ``frames`` under each pairing (the map is linear, so predicting each recorded row once and
+    pairing the predictions equals predicting from paired features).
 
     Returns:
         ``(K, A D)`` variances (the clip's intercept refitted per candidate), ``(A D,)`` frame
@@ -356,10 +363,9 @@ def _residual_var(
     cnt: list[FloatArray] = []
     use: list[BoolArray] = []
     for a in range(len(c.feats)):
-        x = x_of(a)
         cols = slice(a * d, (a + 1) * d)
         m = c.m[frames, cols]
-        r = c.y[frames, cols][None] - np.matmul(x, beta[a].T)
+        r = c.y[frames, cols][None] - pred_of(a)
         w = m.astype(np.float64)  # (N, D)
         n = w.sum(axis=0)
         wr = w[None] * r
@@ -409,7 +415,12 @@ def _own_var(
 
 
 def _lr(
-    c: _Clip, beta: FloatArray, fitted: BoolArray, use: BoolArray, cand: IntArray, p: SyncParams
+    c: _Clip,
+    pred: list[FloatArray],
+    fitted: BoolArray,
+    use: BoolArray,
+    cand: IntArray,
+    p: SyncParams,
 ) -> FloatArray | None:
     """``(K,)`` mean log-likelihood per coordinate (up to a constant) of each of ``cand``.
 
@@ -421,9 +432,7 @@ def _lr(
     if frames.size < p.min_frames:
         return None
     rk = rows[:, frames]
-    var, cnt, use2 = _residual_var(
-        c, beta, fitted, lambda a: c.feats[a][rk], frames, p.min_target_frames
-    )
+    var, cnt, use2 = _residual_var(c, fitted, lambda a: pred[a][rk], frames, p.min_target_frames)
     use2 &= use
     if not use2.any():
         return None
@@ -432,7 +441,7 @@ def _lr(
 
 def _evidence(
     c: _Clip,
-    beta: FloatArray,
+    pred: list[FloatArray],
     fitted: BoolArray,
     use: BoolArray,
     cand: IntArray,
@@ -459,7 +468,7 @@ def _evidence(
             continue
         r = int(cand[j])
         pair = np.array([best - 1, best, best + 1, r - 1, r, r + 1], dtype=np.int64)
-        ll = _lr(c, beta, fitted, use, pair, p)
+        ll = _lr(c, pred, fitted, use, pair, p)
         if ll is None:  # too few frames for the pair: the whole curve decides, on its frames
             ev = min(ev, 0.5 * n_curve * float(score[j] - score[i]))
             continue
@@ -496,6 +505,7 @@ def pooled_estimate(
     beta, fitted = others.coefficients(p.pool_penalty, p.min_target_frames * 4)
     if not fitted.any():
         return PooledEstimate(False, "pooled_no_targets", clips=others.clips)
+    pred = [c.feats[a] @ beta[a].T for a in range(len(c.feats))]  # (T, D) per arm
     fps = c.fps
     k_max = max(1, math.floor(p.max_offset_s * fps + 1e-9))
     k_min = max(1, min(k_max, math.ceil(p.min_range_s * fps - 1e-9)))
@@ -511,9 +521,7 @@ def pooled_estimate(
         return PooledEstimate(False, "pooled_too_few_frames", clips=others.clips)
     frames = np.flatnonzero(common).astype(np.int64)
     rk = rows[:, frames]
-    var, _, use = _residual_var(
-        c, beta, fitted, lambda a: c.feats[a][rk], frames, p.min_target_frames
-    )
+    var, _, use = _residual_var(c, fitted, lambda a: pred[a][rk], frames, p.min_target_frames)
     rigid = _rigid_columns(c.per_arm, len(c.feats))
     if not use.any():
         return PooledEstimate(False, "pooled_no_targets", clips=others.clips)
@@ -523,7 +531,7 @@ def pooled_estimate(
     best = int(cand[i])
     err = tuple(float(np.exp(s)) for s in score)
     offs = tuple(int(x) for x in cand)
-    evidence = _evidence(c, beta, fitted, use, cand, score, i, int(frames.size), p)
+    evidence = _evidence(c, pred, fitted, use, cand, score, i, int(frames.size), p)
     base = PooledEstimate(
         False,
         "pooled_boundary",
@@ -543,9 +551,7 @@ def pooled_estimate(
     rows2, valid2 = _partners(c, cand2)
     frames2 = np.flatnonzero(c.has_lm & valid2.all(axis=0)).astype(np.int64)
     rk2 = rows2[:, frames2]
-    var2, _, use2 = _residual_var(
-        c, beta, fitted, lambda a: c.feats[a][rk2], frames2, p.min_target_frames
-    )
+    var2, _, use2 = _residual_var(c, fitted, lambda a: pred[a][rk2], frames2, p.min_target_frames)
     use2 &= use
     score2 = np.log(var2[:, use2]).mean(axis=1)
     j = int(np.argmin(score2))
@@ -557,13 +563,13 @@ def pooled_estimate(
         lo, hi = rk2[j - 1], rk2[j + 1]
         mid = rk2[j]
 
-        def x_fine(a: int) -> FloatArray:
-            f = c.feats[a]
+        def x_fine(a: int) -> FloatArray:  # the predictions of linearly interpolated features
+            f = pred[a]
             wl = np.clip(-grid, 0.0, 1.0)[:, None, None]
             wh = np.clip(grid, 0.0, 1.0)[:, None, None]
             return np.asarray(f[mid][None] * (1.0 - wl - wh) + f[lo][None] * wl + f[hi][None] * wh)
 
-        var3, _, _ = _residual_var(c, beta, fitted, x_fine, frames2, p.min_target_frames)
+        var3, _, _ = _residual_var(c, fitted, x_fine, frames2, p.min_target_frames)
         s3 = np.log(var3[:, use2]).mean(axis=1)
         g = int(np.argmin(s3))
         v = float(grid[g])

@@ -15,9 +15,9 @@ penalties and candidates) is one small solve, and no residual is computed from r
 :func:`cv_curve` runs the sums, the inner selection and the outer fits as compiled loops
 (:mod:`openh_kin.sync._kernels`; the designs have about 8 columns, too few for batched numpy
 calls to pay their overhead); :func:`block_stats` and :func:`select_penalties` are the same
-arithmetic in numpy, the oracle of those loops. :func:`cv_curve_naive` computes the same numbers the slow way (a fresh fit
-per candidate, fold, inner fold, penalty and target, residuals from the rows); it is the oracle of
-the tests and the baseline of ``tools/bench_sync.py``.
+arithmetic in numpy, the oracle of those loops. :func:`cv_curve_naive` computes the same
+numbers the slow way (a fresh fit per candidate, fold, inner fold, penalty and target, residuals
+from the rows); it is the oracle of the tests and the baseline of ``tools/bench_sync.py``.
 
 The penalty added to a training Gram is ``lambda * N * P``, with ``N`` the number of frames of
 the whole problem (so removing a block does not change the penalty) and ``P`` the identity
