@@ -165,6 +165,19 @@ def build_parser() -> argparse.ArgumentParser:
         "--noise-floor", type=float, default=d.noise_floor, help="least detection noise assumed"
     )
     th.add_argument(
+        "--min-tip-motion-m",
+        type=float,
+        default=d.min_tip_motion_m,
+        help="an arm whose tool tip, rotation and jaw move less than these over the "
+        "predicted-motion span holds its state (idle); 0 turns the test off (m)",
+    )
+    th.add_argument(
+        "--min-rotation-rad", type=float, default=d.min_rotation_rad, help="see above (rad)"
+    )
+    th.add_argument(
+        "--min-jaw-motion-rad", type=float, default=d.min_jaw_motion_rad, help="see above (rad)"
+    )
+    th.add_argument(
         "--max-residual", type=float, default=d.max_residual, help="largest held-out error"
     )
     th.add_argument(
@@ -262,6 +275,9 @@ def _cmd_review(args: argparse.Namespace) -> int:
         predicted_motion_s=args.predicted_motion_s,
         min_predicted_motion=args.min_predicted_motion,
         noise_floor=args.noise_floor,
+        min_tip_motion_m=args.min_tip_motion_m,
+        min_rotation_rad=args.min_rotation_rad,
+        min_jaw_motion_rad=args.min_jaw_motion_rad,
         max_residual=args.max_residual,
         min_interval_s=args.min_interval_s,
     )

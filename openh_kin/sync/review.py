@@ -18,10 +18,14 @@ order; the first failing check is the frame's reason:
    over a centred window of ``motion_window_s`` is projected on it and divided by the detection
    noise (:func:`noise_scale`, from second differences of the tracks), a matched-filter
    statistic that is standard normal when the instrument does not visibly move
-   (:func:`motion_statistic`); the arm is idle when it is below ``min_motion_significance``, or
+   (:func:`motion_statistic`); the arm is idle when it is below ``min_motion_significance``,
    when the predicted displacement over ``predicted_motion_s`` around the frame is below
    ``min_predicted_motion`` noise deviations (:func:`predicted_motion`; it keeps the window
-   from spreading motion into neighbouring still frames);
+   from spreading motion into neighbouring still frames), or when the recorded state is held
+   over that span: tool tip within ``min_tip_motion_m``, rotation within ``min_rotation_rad``
+   and jaw within ``min_jaw_motion_rad`` (:func:`state_motion`). A held arm still trembles, and
+   its tremor is visible and agrees with the states, so the landmark tests alone count it as
+   moving;
 5. ``disagreement``: the held-out ridge prediction of the landmarks from the states
    (:func:`~openh_kin.sync.estimate.predictions_at`) is off by more than ``max_residual``
    (root mean square over the available coordinates of both arms, normalised units).
@@ -40,7 +44,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from openh_kin.episode import Episode, find_runs
+from openh_kin.episode import ARMS, Episode, find_runs
 from openh_kin.errors import ArgumentError
 from openh_kin.sync.align import apply_offsets
 from openh_kin.sync.estimate import (
@@ -58,6 +62,7 @@ __all__ = [
     "motion_statistic",
     "noise_scale",
     "review_episode",
+    "state_motion",
 ]
 
 REVIEW_REASONS: tuple[str, ...] = (
@@ -91,19 +96,28 @@ class ReviewParams:
             detection noise.
         noise_floor: Least detection-noise deviation assumed (normalised image units), so
             noise-free landmarks do not make tremor significant.
+        min_tip_motion_m: An arm whose recorded tool tip moves less than this (m) over
+            ``predicted_motion_s`` around the frame, while its rotation and jaw also stay
+            within theirs, holds its state: idle whatever the landmarks show
+            (:func:`state_motion`; 0 turns the held-state test off).
+        min_rotation_rad: Least rotation of the recorded tool over the span (rad).
+        min_jaw_motion_rad: Least change of the recorded jaw angle over the span (rad).
         max_residual: Largest held-out prediction error of a frame (normalised units, RMS).
         min_interval_s: Shortest retained interval (s).
     """
 
-    window_s: float = 1.0
-    min_coverage: float = 0.3
+    window_s: float = 0.3
+    min_coverage: float = 0.2
     motion_window_s: float = 1.0
-    min_motion_significance: float = 3.0
+    min_motion_significance: float = 2.0
     predicted_motion_s: float = 0.3
-    min_predicted_motion: float = 0.4
+    min_predicted_motion: float = 0.2
     noise_floor: float = 0.001
-    max_residual: float = 0.04
-    min_interval_s: float = 0.2
+    min_tip_motion_m: float = 0.0002
+    min_rotation_rad: float = 0.005
+    min_jaw_motion_rad: float = 0.01
+    max_residual: float = 0.1
+    min_interval_s: float = 0.1
 
     def __post_init__(self) -> None:
         for name in (
@@ -113,6 +127,9 @@ class ReviewParams:
             "predicted_motion_s",
             "min_predicted_motion",
             "noise_floor",
+            "min_tip_motion_m",
+            "min_rotation_rad",
+            "min_jaw_motion_rad",
             "max_residual",
             "min_interval_s",
         ):
@@ -196,6 +213,32 @@ def predicted_motion(fitted: FloatArray, ids: IntArray, half: int) -> FloatArray
         lo, hi = np.maximum(i - half, s0), np.minimum(i + half, s1 - 1)
         out[s0:s1] = np.linalg.norm(fitted[hi] - fitted[lo], axis=1)
     return out
+
+
+def state_motion(
+    episode: Episode, arm: str, half: int
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """How far one arm's recorded state moves from ``half`` rows before each row to after.
+
+    Over the rows of ``episode`` (a paired episode: :attr:`Aligned.episode
+    <openh_kin.sync.align.Aligned>`), the span clamped to the row's recording interval.
+
+    Returns:
+        ``(T,)`` tool-tip displacement (m), rotation angle (rad) and jaw change (rad).
+    """
+    st = episode.arms[arm]
+    ids = episode.intervals.interval_id
+    t = episode.n_frames
+    tip, rot, jaw = np.zeros(t), np.zeros(t), np.zeros(t)
+    q = st.quat_xyzw / np.maximum(np.linalg.norm(st.quat_xyzw, axis=1, keepdims=True), 1e-12)
+    for s0, s1 in find_runs(ids):
+        i = np.arange(s0, s1)
+        lo, hi = np.maximum(i - half, s0), np.minimum(i + half, s1 - 1)
+        tip[s0:s1] = np.linalg.norm(st.position_m[hi] - st.position_m[lo], axis=1)
+        dot = np.clip(np.abs(np.sum(q[hi] * q[lo], axis=1)), 0.0, 1.0)
+        rot[s0:s1] = 2.0 * np.arccos(dot)
+        jaw[s0:s1] = np.abs(st.jaw_rad[hi] - st.jaw_rad[lo])
+    return tip, rot, jaw
 
 
 def motion_statistic(
@@ -324,6 +367,15 @@ def review_episode(
             pm = np.zeros(t)
             pm[f_rows] = predicted_motion(fit[:, cols], brk, s_half) / sig
             still = (stat < p.min_motion_significance) | (pm < p.min_predicted_motion)
+            if p.min_tip_motion_m > 0:  # the recorded state is held (tremor only)
+                tip, rot, jaw = state_motion(al.episode, ARMS[a], s_half)
+                held = np.zeros(t, dtype=bool)
+                held[al.rows] = (
+                    (tip < p.min_tip_motion_m)
+                    & (rot < p.min_rotation_rad)
+                    & (jaw < p.min_jaw_motion_rad)
+                )
+                still |= held
             reason[(reason == "") & still] = "idle"
     rows, pred, obs, mask = predictions_at(episode, landmarks, offset_frames, sp)
     res = np.full(t, np.inf)

@@ -112,3 +112,40 @@ def test_idle_needs_both_tests() -> None:
     t = np.arange(200)
     assert np.mean(res.reason[(t >= 75) & (t < 125)] == "idle") > 0.9
     assert res.kept[(t < 40) | (t > 160)].mean() > 0.6
+
+
+def test_state_motion_oracle() -> None:
+    from dataclasses import replace
+
+    from openh_kin.episode import ARMS, ArmStates, Intervals
+    from openh_kin.sync.review import state_motion
+
+    ep, _ = make_clip(n=8, offset=0, seed=0)
+    n = 8
+    pos = np.zeros((n, 3))
+    pos[:, 0] = 0.001 * np.arange(n)  # 1 mm per row
+    ang = 0.02 * np.arange(n)  # about z, 0.02 rad per row
+    quat = np.stack([np.zeros(n), np.zeros(n), np.sin(ang / 2), np.cos(ang / 2)], axis=1)
+    quat[1::2] *= -1.0  # the sign of a quaternion is no rotation
+    jaw = 0.1 * np.arange(n) ** 2
+    arms = {a: ArmStates(pos, quat, jaw, np.ones(n, dtype=bool)) for a in ARMS}
+    gap = Intervals.from_pair_mask(np.arange(n - 1) != 3)  # rows 0-3 and 4-7
+    ep = replace(ep, arms=arms, intervals=gap)
+    tip, rot, dj = state_motion(ep, ARMS[0], 1)
+    lo = np.array([0, 0, 1, 2, 4, 4, 5, 6])
+    hi = np.array([1, 2, 3, 3, 5, 6, 7, 7])
+    np.testing.assert_allclose(tip, 0.001 * (hi - lo), atol=1e-15)
+    np.testing.assert_allclose(rot, 0.02 * (hi - lo), atol=1e-7)
+    np.testing.assert_allclose(dj, 0.1 * (hi**2 - lo**2), atol=1e-12)
+
+
+def test_held_states_are_idle_though_landmark_tests_pass() -> None:
+    ep, lm = make_clip(n=200, offset=0, seed=3, idle={1: (60, 140)})
+    t = np.arange(200)
+    core = (t >= 70) & (t < 130)
+    landmark_tests_off = dict(min_motion_significance=0.0, min_predicted_motion=0.0)
+    off = review_episode(ep, lm, 0, ReviewParams(min_tip_motion_m=0.0, **landmark_tests_off))
+    on = review_episode(ep, lm, 0, ReviewParams(**landmark_tests_off))
+    assert off.kept[core].mean() > 0.9  # nothing else calls the held arm idle
+    assert set(on.reason[core]) == {"idle"}
+    assert on.kept[(t < 50) | (t > 150)].mean() > 0.6
