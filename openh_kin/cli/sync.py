@@ -79,6 +79,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="kinematic features per arm",
     )
     tune.add_argument(
+        "--grippers",
+        choices=("auto", "sides", "midpoint"),
+        default="auto",
+        help="gripper targets: both as detected ('sides'), or their midpoint and distance, "
+        "which a left/right swap leaves unchanged ('midpoint'); 'auto': sides for "
+        "ground-truth landmark stores, midpoint for a segmenter's",
+    )
+    tune.add_argument(
         "--cross-arm", action="store_true", help="regress each landmark on both arms' features"
     )
     tune.add_argument(
@@ -207,6 +215,7 @@ def _cmd_estimate(args: argparse.Namespace) -> int:
         cross_arm=args.cross_arm,
         pool=args.pool,
         pool_min_clips=args.pool_min_clips,
+        **({} if args.grippers == "auto" else {"grippers": args.grippers}),
     )
     if not args.quiet:
         recs = load_offsets(out)

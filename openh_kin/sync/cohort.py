@@ -404,7 +404,8 @@ def estimate_cohort(
         force: Replace an existing ``out``.
         progress: Show a progress bar.
         **params: :class:`~openh_kin.sync.estimate.SyncParams` fields (``pool="none"``: the
-            first pass alone).
+            first pass alone). Without ``grippers``, the store's segmenter picks it
+            (:func:`~openh_kin.sync.estimate.grippers_for`); the file records the value used.
 
     Returns:
         ``out``.
@@ -418,8 +419,18 @@ def estimate_cohort(
     if jobs < 1:
         raise ArgumentError(f"jobs={jobs} must be >= 1")
     check_output(out, force)
-    p = SyncParams.from_kwargs(**params)
     store_path = str(getattr(landmarks, "path", landmarks))
+    if "grippers" not in params:  # by what made the landmarks (ground truth knows each jaw)
+        from openh_kin.io.stores import LandmarkStore
+        from openh_kin.sync.estimate import grippers_for
+
+        if hasattr(landmarks, "segmenter"):
+            segmenter = str(landmarks.segmenter)
+        else:
+            with LandmarkStore(store_path) as st:
+                segmenter = st.segmenter
+        params = {**params, "grippers": grippers_for(segmenter)}
+    p = SyncParams.from_kwargs(**params)
     c, leaves, total = cohort_episodes(root, cohort)
     if c.pairing == "released" and not all_cohorts:
         results: dict[str, Any] = {}

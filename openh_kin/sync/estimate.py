@@ -101,6 +101,7 @@ __all__ = [
     "SyncParams",
     "arm_features",
     "estimate_offset",
+    "grippers_for",
     "landmark_targets",
     "predictions_at",
     "subframe_vertex",
@@ -162,7 +163,9 @@ class SyncParams:
             extrapolate the most).
         features: Feature set per arm (:data:`ARM_FEATURE_SETS`).
         grippers: Gripper targets (:func:`landmark_targets`): ``"midpoint"`` (their midpoint and
-            distance, unchanged by a left/right swap) or ``"sides"`` (both as detected).
+            distance, unchanged by a left/right swap) or ``"sides"`` (both as detected). The
+            cohort runner picks it by the landmark store's segmenter when not given
+            (:func:`grippers_for`).
         cross_arm: Regress each landmark on both arms' features.
         criterion: ``"log"``: the curve is the geometric mean over landmark coordinates of
             their held-out mean squared errors (each coordinate weighs by how well it can be
@@ -232,7 +235,7 @@ class SyncParams:
     reselect_coarse: bool = False
     reference: bool = False
     merge_availability: float = 0.9
-    outlier_z: float = 4.0
+    outlier_z: float = 3.0
     outlier_penalty: float = 1e-3
     min_frames: int = 40
     min_frame_share: float = 0.6
@@ -385,6 +388,20 @@ def _standardise(f: FloatArray, ok: BoolArray) -> FloatArray | None:
     z = (f - mean) / np.where(varies, sd, 1.0)
     z[:, ~varies] = 0.0
     return np.concatenate([np.ones((f.shape[0], 1)), z], axis=1)
+
+
+GROUND_TRUTH_SEGMENTERS: tuple[str, ...] = ("gt", "gt_noisy")
+"""Landmark-store segmenters whose gripper landmarks know which jaw is which."""
+
+
+def grippers_for(segmenter: str) -> str:
+    """The gripper targets (``SyncParams.grippers``) for a landmark store's segmenter.
+
+    ``"sides"`` for ground truth (:data:`GROUND_TRUTH_SEGMENTERS`); ``"midpoint"`` for every
+    image segmenter, which tells the mirror-image jaws apart by appearance alone and swaps them
+    (the classical segmenter in about half the frames of the synthetic cohorts).
+    """
+    return "sides" if segmenter in GROUND_TRUTH_SEGMENTERS else "midpoint"
 
 
 def targets_per_arm(grippers: str = "sides") -> int:

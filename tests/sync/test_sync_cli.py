@@ -182,3 +182,28 @@ def test_released_cohort_and_bad_episode(cohort: tuple[Path, Path], tmp_path: Pa
         )
     )
     assert sum(1 for v in ret.values() if not v) >= 1
+
+
+def test_the_store_segmenter_picks_the_gripper_targets(
+    cohort: tuple[Path, Path], tmp_path: Path
+) -> None:
+    import shutil
+
+    import h5py
+
+    from openh_kin.sync.estimate import grippers_for
+
+    root, store = cohort
+    seg = tmp_path / "segmented.h5"
+    shutil.copy(store, seg)
+    with h5py.File(seg, "r+") as f:
+        f.attrs["segmenter"] = "classical"
+    for path, want in ((store, "sides"), (seg, "midpoint")):
+        out = estimate_cohort(root, "main", path, tmp_path / f"{want}.json", progress=False)
+        assert json.loads(out.read_text())["parameters"]["grippers"] == want
+    given = estimate_cohort(
+        root, "main", seg, tmp_path / "given.json", progress=False, grippers="sides"
+    )
+    assert json.loads(given.read_text())["parameters"]["grippers"] == "sides"
+    assert grippers_for("gt_noisy") == "sides"
+    assert grippers_for("sam3") == grippers_for("masks") == "midpoint"
