@@ -37,6 +37,7 @@ __all__ = [
     "clock_lookup",
     "recording_clock",
     "slerp",
+    "split_offset",
 ]
 
 INTEGER_TOL = 1e-9
@@ -151,17 +152,24 @@ class Aligned:
         return int(self.rows.shape[0])
 
 
+def split_offset(offset: float) -> tuple[int, float]:
+    """``(base, frac)`` with ``offset = base + frac``, ``frac`` in ``[0, 1)`` (frames).
+
+    An offset within ``INTEGER_TOL`` of an integer is that integer (``frac = 0``).
+    """
+    nearest = float(np.rint(offset))
+    if abs(offset - nearest) <= INTEGER_TOL:
+        return int(nearest), 0.0
+    base = int(np.floor(offset))
+    return base, float(offset - base)
+
+
 def _partners(
     episode: Episode, offset: float, keep: NDArray[np.bool_]
 ) -> tuple[IntArray, IntArray, IntArray, float]:
     """Kept rows, their lower and upper partner rows and the interpolation weight."""
     clock = recording_clock(episode)
-    nearest = float(np.rint(offset))
-    if abs(offset - nearest) <= INTEGER_TOL:
-        base, frac = int(nearest), 0.0
-    else:
-        base = int(np.floor(offset))
-        frac = float(offset - base)
+    base, frac = split_offset(offset)
     lo = clock_lookup(clock, clock + base)
     ok = keep & (lo >= 0)
     if frac > 0.0:

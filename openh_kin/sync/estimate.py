@@ -83,7 +83,7 @@ from numpy.typing import NDArray
 from openh_kin import quaternion as quat
 from openh_kin.episode import ARMS, Episode
 from openh_kin.errors import ArgumentError, SyncError
-from openh_kin.sync.align import clock_lookup, recording_clock
+from openh_kin.sync.align import clock_lookup, recording_clock, split_offset
 from openh_kin.sync.records import OffsetRecord
 from openh_kin.sync.ridge import (
     cv_curve,
@@ -1080,14 +1080,7 @@ class _StatePairing:
             Kept video rows ``(N,)``, per arm the ``(N, F)`` features of their partner states,
             and ``(N,)`` whether each paired row is usable (``_row_ok`` of the paired episode).
         """
-        from openh_kin.sync.align import INTEGER_TOL
-
-        nearest = float(np.rint(offset))
-        if abs(offset - nearest) <= INTEGER_TOL:
-            base, frac = int(nearest), 0.0
-        else:
-            base = int(np.floor(offset))
-            frac = float(offset - base)
+        base, frac = split_offset(offset)
         lo = clock_lookup(self.clock, self.clock + base)
         keep = lo >= 0
         if frac > 0.0:
