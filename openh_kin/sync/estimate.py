@@ -345,22 +345,17 @@ def arm_features(
     """
     p = np.asarray(position_m, dtype=np.float64)
     jaw = np.asarray(jaw_rad, dtype=np.float64)[..., None]
-    qn = np.asarray(quat.normalize(np.asarray(quat_xyzw, dtype=np.float64)))
-    if features == "axis":  # the third column of quat.to_matrix, by its own formulas
-        x, y, z, w = qn[..., 0], qn[..., 1], qn[..., 2], qn[..., 3]
-        axis = np.stack([2 * (x * z + y * w), 2 * (y * z - x * w), 1 - 2 * (x * x + y * y)], -1)
-        full = np.concatenate([p, axis, jaw], axis=-1)
-        return [full[a] for a in range(len(ARMS))]
-    out = []
-    for a in range(len(ARMS)):
-        r = np.asarray(quat.to_matrix(qn[a]))
-        cols = [p[a], r.reshape(-1, 9), jaw[a]]
+    r = np.asarray(quat.to_matrix(np.asarray(quat_xyzw, dtype=np.float64)))  # (A, T, 3, 3)
+    if features == "axis":
+        full = np.concatenate([p, r[..., 2], jaw], axis=-1)
+    else:
+        cols = [p, r.reshape(*r.shape[:2], 9), jaw]
         if features == "pose_quadratic":
             cols.append(
-                np.stack([p[a, :, i] * p[a, :, j] for i in range(3) for j in range(i, 3)], 1)
+                np.stack([p[..., i] * p[..., j] for i in range(3) for j in range(i, 3)], -1)
             )
-        out.append(np.concatenate(cols, axis=1))
-    return out
+        full = np.concatenate(cols, axis=-1)
+    return [full[a] for a in range(full.shape[0])]
 
 
 def _row_ok(episode: Episode) -> BoolArray:
@@ -830,10 +825,11 @@ def _curve(
     b_cnt = np.zeros((d_all, folds), dtype=np.int64)
     t_ss = np.zeros(d_all)
     for x_rows, cols in zip(pr.designs, pr.target_cols, strict=True):
+        xk = x_rows[rows_k]  # (K, N, p): the design at every candidate pairing
         mc = m[:, cols]
         if params.outlier_z > 0 and mc.any():
             mc = mc & ~detection_outliers(
-                x_rows[rows_k], y[:, cols], mc, params.outlier_z, params.outlier_penalty
+                xk, y[:, cols], mc, params.outlier_z, params.outlier_penalty
             )
         ma = merge_masks(mc, params.merge_availability)
         if not ma.any():
@@ -842,7 +838,7 @@ def _curve(
         ybar = np.where(ma, ya, 0.0).sum(axis=0) / np.maximum(ma.sum(axis=0), 1)
         yc = np.where(ma, ya - ybar, 0.0)
         res = (cv_curve_naive if params.reference else cv_curve)(
-            x_rows[rows_k],
+            xk,
             yc,
             ma,
             folds=folds,

@@ -57,6 +57,7 @@ from openh_kin.sync.estimate import (
     targets_per_arm,
 )
 from openh_kin.sync.records import OffsetRecord
+from openh_kin.sync.ridge import mask_groups
 
 __all__ = [
     "POOL_FEATURES",
@@ -259,13 +260,9 @@ def _stats_of(c: _Clip, rows: IntArray, valid: BoolArray) -> PoolStats:
         y = np.where(w > 0, c.y[:, cols], 0.0)
         sx = w.T @ x  # (D, F)
         sy = (w * y).sum(axis=0)
-        # (D, F, F), computed once per availability pattern (a landmark's two coordinates share one)
-        first: dict[bytes, int] = {}
-        which = [first.setdefault(w[:, k].tobytes(), k) for k in range(w.shape[1])]
-        uniq = sorted(set(which))
-        pattern = w[:, uniq].T  # (U, T)
-        sxx = np.matmul((pattern[:, :, None] * x[None]).transpose(0, 2, 1), x)
-        sxx = sxx[np.searchsorted(uniq, which)]
+        sxx = np.empty((d, f, f))  # once per availability pattern (a landmark's two coordinates)
+        for same in mask_groups(w > 0):
+            sxx[same] = (x * w[:, same[0], None]).T @ x
         sxy = (w * y).T @ x
         nz = np.maximum(n, 1.0)
         gram[a] = sxx - sx[:, :, None] * sx[:, None, :] / nz[:, None, None]
