@@ -137,7 +137,7 @@ class ClassicalSegmenter:
             if not contacts and _elongation(cc, rr) < p.min_elongation:
                 continue
             if len(contacts) >= 2:
-                pieces = self._split(rr, cc, contacts, lrows, lcols)
+                pieces = self._split(rr, cc, contacts, lrows, lcols, (h, w))
             else:
                 pieces = [(rr, cc, contacts[0] if contacts else None)]
             for pr, pc, contact in pieces:
@@ -164,18 +164,23 @@ class ClassicalSegmenter:
         contacts: list[NDArray[np.intp]],
         lrows: NDArray[np.intp],
         lcols: NDArray[np.intp],
+        shape: tuple[int, int],
     ) -> list[tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.intp] | None]]:
         """Split a merged component into one piece per border contact.
 
         1. Geodesic distance (8-neighbour, inside the component) of every pixel to each
            contact; the pixels geodesically nearest a contact and within
-           ``max(seed_px, seed_widths * contact length)`` of it (along the mask) give its
-           instrument's line (principal axis through their mean) and a band half-width
-           (90th percentile of their distances to the line, + 1 px).
+           ``max(seed_px, seed_widths * contact length)`` of it (along the mask) seed its
+           instrument's shaft band (:func:`_shaft_band`: the wedge between the two straight
+           silhouette edges fitted to them, cut where the shaft ends).
         2. A pixel inside exactly one band (ahead of that contact) goes to that instrument:
            this separates crossings, where the far instrument continues beyond the near one.
-           Pixels in several bands (where instruments meet or run side by side) or in none
-           (open jaws, a bent wrist) go to the geodesically nearest contact.
+           Where that takes pixels the geodesic split gave another contact, they must form a
+           body at least 3 px thick (a 3 x 3 opening), so a band extrapolated along a
+           neighbour's edge does not take a sliver of it.
+        3. Pixels in several bands (where instruments meet or overlap) or in none (open jaws,
+           a bent wrist) go to the instrument whose claimed pixels are geodesically nearest
+           (the nearest contact would favour the instrument with the shorter shaft).
         """
         from scipy.sparse import coo_matrix
         from scipy.sparse.csgraph import dijkstra
@@ -216,19 +221,39 @@ class ClassicalSegmenter:
             seed = (geo_owner == k) & (geo[k] <= reach)
             if seed.sum() < 3:
                 continue
-            sx, sy = x[seed], y[seed]
-            mx, my = float(sx.mean()), float(sy.mean())
-            dx0, dy0 = sx - mx, sy - my
-            th = 0.5 * math.atan2(2.0 * _dot(dx0, dy0), _dot(dx0, dx0) - _dot(dy0, dy0))
-            ux, uy = math.cos(th), math.sin(th)
-            if (mx - ex) * ux + (my - ey) * uy < 0:
-                ux, uy = -ux, -uy
-            half = float(np.percentile(np.abs(dx0 * uy - dy0 * ux), 90)) + 1.0
-            perp = np.abs((x - mx) * uy - (y - my) * ux)
-            ahead = (x - ex) * ux + (y - ey) * uy >= 0.0
-            in_band[k] = ahead & (perp <= half)
+            in_band[k] = _shaft_band(x, y, seed, ex, ey, rr, cc, shape)
         single = in_band.sum(axis=0) == 1
-        owner = np.where(single, np.argmax(in_band, axis=0), geo_owner)
+        band_owner = np.argmax(in_band, axis=0)
+        owner = np.where(single, band_owner, geo_owner)
+        # a band claims pixels the geodesic split gave another contact only where they form a
+        # body at least 3 px thick: slivers along the other instrument's edge stay with it
+        stolen = single & (band_owner != geo_owner)
+        if stolen.any():
+            import cv2
+
+            kernel = np.ones((3, 3), np.uint8)
+            for k in range(k_n):
+                mine = stolen & (band_owner == k)
+                if not mine.any():
+                    continue
+                img = np.zeros((hh + 2, ww + 2), np.uint8)
+                img[rr[mine] - r0 + 1, cc[mine] - c0 + 1] = 1
+                kept = cv2.morphologyEx(img, cv2.MORPH_OPEN, kernel)
+                lost = mine & (kept[rr - r0 + 1, cc - c0 + 1] == 0)
+                owner[lost] = geo_owner[lost]
+        # the rest (pixels in several bands or none: where instruments meet, open jaws, a bent
+        # wrist) goes to the instrument whose claimed pixels are geodesically nearest, not the
+        # nearest contact (which favours the instrument with the shorter shaft)
+        claimed = single & (owner == band_owner)
+        rest = ~claimed
+        if rest.any() and claimed.any():
+            near = np.full((k_n, n), np.inf)
+            for k in range(k_n):
+                src_k = np.flatnonzero(claimed & (owner == k))
+                if src_k.size:
+                    near[k] = dijkstra(graph, directed=False, indices=src_k, min_only=True)
+            reach_rest = np.isfinite(near).any(axis=0) & rest
+            owner[reach_rest] = np.argmin(near[:, reach_rest], axis=0)
         return [(rr[owner == k], cc[owner == k], contacts[k]) for k in range(k_n)]
 
     def _parts(
@@ -329,3 +354,147 @@ def _contact_runs(on: NDArray[np.bool_], gap: int) -> list[NDArray[np.intp]]:
         else:
             runs.append(np.concatenate([idx[start:], idx[: stop + 1]]))
     return [r for r in runs if r.size >= 2]
+
+
+def _shaft_band(
+    x: NDArray[np.floating[Any]],
+    y: NDArray[np.floating[Any]],
+    seed: NDArray[np.bool_],
+    ex: float,
+    ey: float,
+    rr: NDArray[np.intp],
+    cc: NDArray[np.intp],
+    shape: tuple[int, int],
+) -> NDArray[np.bool_]:
+    """Pixels of one component (centres ``x``, ``y``) inside the shaft grown from ``seed``.
+
+    A shaft is a cone, so its silhouette is bounded by two straight lines. The seed pixels'
+    principal axis (oriented away from the entry ``ex, ey``) gives 1-px slices; the extreme
+    perpendicular coordinates of each slice (slices holding a pixel of the image's outermost
+    rows or columns left out: the border cuts them) are fitted by one line per side (least
+    squares, points more than 1.5 px off dropped, at most three fits). The band is the wedge
+    between the lines (+ 1 px), ahead of the entry, short of where the lines meet and short of
+    where the shaft ends (:func:`_shaft_end`). With fewer than 5 slices it falls back to a band
+    of constant half-width (the 90th percentile of the seeds' distances to the axis + 1 px).
+    ``rr``, ``cc`` are the component's rows and columns, ``shape`` the image's ``(H, W)``.
+    """
+    h, w = shape
+    sx, sy = x[seed], y[seed]
+    mx, my = float(sx.mean()), float(sy.mean())
+    dx0, dy0 = sx - mx, sy - my
+    th = 0.5 * math.atan2(2.0 * _dot(dx0, dy0), _dot(dx0, dx0) - _dot(dy0, dy0))
+    ux, uy = math.cos(th), math.sin(th)
+    if (mx - ex) * ux + (my - ey) * uy < 0:
+        ux, uy = -ux, -uy
+    s_all = (x - ex) * ux + (y - ey) * uy  # along the axis, from the entry
+    t_all = (x - mx) * uy - (y - my) * ux  # across it, from the seeds' mean
+    ahead = s_all >= 0.0
+    ss, ts = s_all[seed], t_all[seed]
+    edge = (rr[seed] == 0) | (rr[seed] == h - 1) | (cc[seed] == 0) | (cc[seed] == w - 1)
+    first = float(np.floor(ss.min()))
+    bins = (np.floor(ss) - first).astype(np.intp)
+    nb = int(bins.max()) + 1
+    cut = np.bincount(bins, weights=edge.astype(np.float64), minlength=nb) > 0
+    cnt = np.bincount(bins, minlength=nb)
+    lo = np.full(nb, np.inf)
+    hi = np.full(nb, -np.inf)
+    np.minimum.at(lo, bins, ts)
+    np.maximum.at(hi, bins, ts)
+    good = (cnt >= 2) & ~cut
+    if int(good.sum()) < 5:
+        half = float(np.percentile(np.abs(ts), 90)) + 1.0
+        return np.asarray(ahead & (np.abs(t_all) <= half))
+    centre = np.flatnonzero(good) + first + 0.5
+    lines: list[tuple[float, float]] = []
+    for vals in (lo[good], hi[good]):
+        keep = np.ones(vals.size, bool)
+        slope, icpt = 0.0, 0.0
+        for _ in range(3):
+            slope, icpt = (float(c) for c in np.polyfit(centre[keep], vals[keep], 1))
+            nxt = np.abs(icpt + slope * centre - vals) <= 1.5
+            if nxt.sum() < 3 or np.array_equal(nxt, keep):
+                break
+            keep = nxt
+        lines.append((slope, icpt))
+    (b1, a1), (b2, a2) = lines
+    t_lo = a1 + b1 * s_all
+    t_hi = a2 + b2 * s_all
+    band = ahead & (t_hi > t_lo) & (t_all >= t_lo - 1.0) & (t_all <= t_hi + 1.0)
+    frame = _Axis(ex, ey, ux, uy, mx, my)
+    end = _shaft_end(lines, s_all[band], float(ss.max()), frame, shape)
+    return np.asarray(band & (s_all < end))
+
+
+@dataclass(frozen=True)
+class _Axis:
+    """A shaft's image frame: entry ``(ex, ey)``, unit axis ``(ux, uy)``, seeds' mean ``(mx, my)``.
+
+    ``s`` runs along the axis from the entry, ``t`` across it from the mean (normal
+    ``(uy, -ux)``), both in pixels.
+    """
+
+    ex: float
+    ey: float
+    ux: float
+    uy: float
+    mx: float
+    my: float
+
+    def point(self, s: float, t: float) -> tuple[float, float]:
+        """Image ``(x, y)`` (pixel-edge coordinates) of ``(s, t)``."""
+        s_m = (self.mx - self.ex) * self.ux + (self.my - self.ey) * self.uy
+        return (
+            self.mx + (s - s_m) * self.ux + t * self.uy,
+            self.my + (s - s_m) * self.uy - t * self.ux,
+        )
+
+
+def _shaft_end(
+    lines: list[tuple[float, float]],
+    s_mask: NDArray[np.float64],
+    s_seed: float,
+    axis: _Axis,
+    shape: tuple[int, int],
+    step: int = 3,
+    min_fill: float = 0.75,
+) -> float:
+    """Where a shaft ends along its axis (px from the entry; ``inf``: it does not end).
+
+    The first ``step``-px slice beyond the seeds (``s_seed``) whose in-image wedge area (the
+    wedge between the silhouette ``lines``, ``t = icpt + slope * s``, rasterised) the mask
+    fills less than ``min_fill`` (``s_mask``: the along-axis coordinates of the mask pixels
+    inside the wedge). A shaft runs on through a crossing (the other instrument fills its
+    wedge) and ends where its tip, or a side-by-side neighbour that fills part of the wedge,
+    leaves it partly empty; an instrument leaving the image does not end there.
+    """
+    import cv2
+
+    h, w = shape
+    (b1, a1), (b2, a2) = lines
+    far = 2.0 * math.hypot(w, h)
+    if b2 < b1:  # the lines meet ahead
+        far = min(far, (a1 - a2) / (b2 - b1))
+    if far <= 0.0:
+        return math.inf
+    poly = [
+        axis.point(0.0, a1),
+        axis.point(far, a1 + b1 * far),
+        axis.point(far, a2 + b2 * far),
+        axis.point(0.0, a2),
+    ]
+    canvas = np.zeros((h, w), np.uint8)
+    # pixel centres are at +0.5: shift, then draw with 4 fractional bits
+    pts = np.round((np.array(poly) - 0.5) * 16.0).astype(np.int32)
+    cv2.fillPoly(canvas, [pts], 1, cv2.LINE_8, 4)
+    yy, xx = np.nonzero(canvas)
+    s_exp = (xx + 0.5 - axis.ex) * axis.ux + (yy + 0.5 - axis.ey) * axis.uy
+    start = max(s_seed, 0.0)
+    s_exp = s_exp[s_exp >= start]
+    s_got = s_mask[s_mask >= start]
+    if s_exp.size == 0:
+        return math.inf
+    n_bins = int((float(s_exp.max()) - start) // step) + 1
+    exp_c = np.bincount(((s_exp - start) // step).astype(np.intp), minlength=n_bins)
+    got_c = np.bincount(((s_got - start) // step).astype(np.intp), minlength=n_bins)[:n_bins]
+    short = np.flatnonzero((exp_c >= 3) & (got_c < min_fill * exp_c))
+    return start + float(short[0]) * step if short.size else math.inf

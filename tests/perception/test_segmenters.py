@@ -217,3 +217,82 @@ def test_classical_segmenter_names_the_blue_jaw_left(synth_root: Path) -> None:
                     total += int(jaws.sum())
     assert total > 500
     assert agree / total > 0.7, agree / total  # mirror-symmetric guessing gives about 0.5
+
+
+def _drawn(
+    shafts: list[tuple[list[tuple[int, int]], list[tuple[int, int]]]],
+) -> tuple[np.ndarray, list[np.ndarray]]:
+    """A 320 x 180 frame of red tissue with dark shafts and grey metal drawn far to near.
+
+    Each shaft is ``(shaft polygon, metal polygon)`` in pixel ``(x, y)``; the truth of each is
+    its visible pixels (later shafts occlude earlier ones).
+    """
+    frame = np.zeros((180, 320, 3), np.uint8)
+    frame[:] = (190, 90, 70)
+    owner = np.full((180, 320), -1, np.int64)
+    for i, (shaft, metal) in enumerate(shafts):
+        layer = np.zeros((180, 320), np.uint8)
+        cv2.fillPoly(layer, [np.array(shaft, np.int32)], 1)
+        frame[layer > 0] = (35, 35, 40)
+        owner[layer > 0] = i
+        layer[:] = 0
+        cv2.fillPoly(layer, [np.array(metal, np.int32)], 1)
+        frame[layer > 0] = (185, 185, 195)
+        owner[layer > 0] = i
+    return frame, [owner == i for i in range(len(shafts))]
+
+
+@pytest.mark.parametrize(
+    "case",
+    [
+        # side by side: tapered shafts from the left and right borders meet along an edge
+        [
+            (
+                [(0, 65), (0, 122), (187, 130), (187, 95)],
+                [(187, 97), (187, 128), (207, 118), (207, 106)],
+            ),
+            (
+                [(319, 73), (319, 130), (160, 105), (160, 72)],
+                [(160, 74), (160, 103), (140, 95), (140, 82)],
+            ),
+        ],
+        # a crossing: the far instrument continues beyond the near one
+        [
+            (
+                [(0, 20), (0, 50), (230, 130), (230, 112)],
+                [(230, 113), (230, 129), (250, 125), (250, 118)],
+            ),
+            (
+                [(319, 10), (319, 45), (90, 140), (90, 122)],
+                [(90, 123), (90, 139), (70, 136), (70, 128)],
+            ),
+        ],
+        # the tip of one instrument touches the side of the other's wrist
+        [
+            (
+                [(0, 40), (0, 80), (200, 95), (200, 78)],
+                [(200, 79), (200, 94), (225, 90), (225, 82)],
+            ),
+            (
+                [(319, 120), (319, 160), (215, 120), (215, 103)],
+                [(215, 104), (215, 119), (200, 100), (207, 94)],
+            ),
+        ],
+    ],
+    ids=["side_by_side", "crossing", "tip_to_wrist"],
+)
+def test_classical_split_of_touching_instruments(
+    case: list[tuple[list[tuple[int, int]], list[tuple[int, int]]]],
+) -> None:
+    """Each instrument of a merged component is recovered (IoU > 0.94, under 6% of its area
+    taken from the other; the constant-width bands of the previous split gave 0.84-0.91):
+    edge-fitted shaft bands cut where the shaft ends, the 3-px body rule, the nearest-claimed
+    rest. The overlap of a crossing has no silhouette cue to the nearer instrument."""
+    frame, truth = _drawn(case)
+    insts = ClassicalSegmenter().segment(frame)
+    assert len(insts) == 2
+    for m in truth:
+        ious = [float((m & i.mask).sum() / (m | i.mask).sum()) for i in insts]
+        best = insts[int(np.argmax(ious))]
+        assert max(ious) > 0.94, ious
+        assert (best.mask & ~m).sum() < 0.06 * m.sum()
