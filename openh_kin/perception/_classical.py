@@ -169,8 +169,8 @@ class ClassicalSegmenter:
         """Split a merged component into one piece per border contact.
 
         1. Geodesic distance (8-neighbour, inside the component) of every pixel to each
-           contact; the pixels geodesically nearest a contact and within
-           ``max(seed_px, seed_widths * contact length)`` of it (along the mask) seed its
+           contact; the pixels within ``max(seed_px, seed_widths * contact length)`` of a
+           contact along the mask and at most half as far from it as from any other seed its
            instrument's shaft band (:func:`_shaft_band`: the wedge between the two straight
            silhouette edges fitted to them, cut where the shaft ends).
         2. A pixel inside exactly one band (ahead of that contact) goes to that instrument:
@@ -215,13 +215,17 @@ class ClassicalSegmenter:
             geo[k] = dijkstra(graph, directed=False, indices=starts, min_only=True)
         geo_owner = np.argmin(geo, axis=0)
         in_band = np.zeros((k_n, n), bool)
+        member = np.zeros(shape, bool)
+        member[rr, cc] = True
         for k, contact in enumerate(contacts):
             ex, ey = float(lcols[contact].mean() + 0.5), float(lrows[contact].mean() + 0.5)
             reach = max(p.seed_px, p.seed_widths * float(contact.size))
-            seed = (geo_owner == k) & (geo[k] <= reach)
+            # clearly this contact's: at most half as far along the mask as from any other
+            others = np.delete(geo, k, axis=0).min(axis=0)
+            seed = (geo[k] <= reach) & (geo[k] <= 0.5 * others)
             if seed.sum() < 3:
                 continue
-            in_band[k] = _shaft_band(x, y, seed, ex, ey, rr, cc, shape)
+            in_band[k] = _shaft_band(x, y, seed, ex, ey, rr, cc, member)
         single = in_band.sum(axis=0) == 1
         band_owner = np.argmax(in_band, axis=0)
         owner = np.where(single, band_owner, geo_owner)
@@ -364,21 +368,25 @@ def _shaft_band(
     ey: float,
     rr: NDArray[np.intp],
     cc: NDArray[np.intp],
-    shape: tuple[int, int],
+    member: NDArray[np.bool_],
 ) -> NDArray[np.bool_]:
     """Pixels of one component (centres ``x``, ``y``) inside the shaft grown from ``seed``.
 
     A shaft is a cone, so its silhouette is bounded by two straight lines. The seed pixels'
-    principal axis (oriented away from the entry ``ex, ey``) gives 1-px slices; the extreme
-    perpendicular coordinates of each slice (slices holding a pixel of the image's outermost
-    rows or columns left out: the border cuts them) are fitted by one line per side (least
-    squares, points more than 1.5 px off dropped, at most three fits). The band is the wedge
-    between the lines (+ 1 px), ahead of the entry, short of where the lines meet and short of
-    where the shaft ends (:func:`_shaft_end`). With fewer than 5 slices it falls back to a band
-    of constant half-width (the 90th percentile of the seeds' distances to the axis + 1 px).
-    ``rr``, ``cc`` are the component's rows and columns, ``shape`` the image's ``(H, W)``.
+    principal axis (oriented away from the entry ``ex, ey``) gives 1-px slices; on each side
+    the extreme seed pixel of a slice is a silhouette point when the pixel 1.5 px beyond it
+    across the axis is in the image and not of the component (slices cut by the image border,
+    by the seeds' reach or by a touching neighbour are left out); each side's points are fitted
+    by a line (Theil-Sen, then least squares on the points within 1.5 px of it). The band is
+    the wedge between the lines (+ 1 px), ahead of the entry, short of where the lines meet
+    and short of where the shaft ends (:func:`_shaft_end`). With fewer than 5 points on a side
+    it falls back to a band of constant half-width (the 90th percentile of the seeds'
+    distances to the axis + 1 px).
+    ``rr``, ``cc`` are the component's rows and columns, ``member`` its ``(H, W)`` mask.
     """
-    h, w = shape
+    from scipy.stats import theilslopes
+
+    h, w = shape = member.shape
     sx, sy = x[seed], y[seed]
     mx, my = float(sx.mean()), float(sy.mean())
     dx0, dy0 = sx - mx, sy - my
@@ -390,31 +398,35 @@ def _shaft_band(
     t_all = (x - mx) * uy - (y - my) * ux  # across it, from the seeds' mean
     ahead = s_all >= 0.0
     ss, ts = s_all[seed], t_all[seed]
-    edge = (rr[seed] == 0) | (rr[seed] == h - 1) | (cc[seed] == 0) | (cc[seed] == w - 1)
+    sr, sc = rr[seed], cc[seed]
     first = float(np.floor(ss.min()))
     bins = (np.floor(ss) - first).astype(np.intp)
-    nb = int(bins.max()) + 1
-    cut = np.bincount(bins, weights=edge.astype(np.float64), minlength=nb) > 0
-    cnt = np.bincount(bins, minlength=nb)
-    lo = np.full(nb, np.inf)
-    hi = np.full(nb, -np.inf)
-    np.minimum.at(lo, bins, ts)
-    np.maximum.at(hi, bins, ts)
-    good = (cnt >= 2) & ~cut
-    if int(good.sum()) < 5:
-        half = float(np.percentile(np.abs(ts), 90)) + 1.0
-        return np.asarray(ahead & (np.abs(t_all) <= half))
-    centre = np.flatnonzero(good) + first + 0.5
+    order = np.lexsort((ts, bins))
+    b_sorted = bins[order]
+    starts = np.flatnonzero(np.r_[True, b_sorted[1:] != b_sorted[:-1]])
+    ends = np.r_[starts[1:], b_sorted.size] - 1
     lines: list[tuple[float, float]] = []
-    for vals in (lo[good], hi[good]):
-        keep = np.ones(vals.size, bool)
-        slope, icpt = 0.0, 0.0
-        for _ in range(3):
+    for side, pick in ((-1.0, order[starts]), (1.0, order[ends])):
+        # a slice's extreme seed pixel is on the silhouette when the pixel 1.5 px beyond it,
+        # across the axis, is inside the image and not of the component: slices cut by the
+        # image border, by the seeds' reach or by a neighbouring instrument are left out
+        ox = sc[pick] + 0.5 + side * 1.5 * uy
+        oy = sr[pick] + 0.5 - side * 1.5 * ux
+        col = np.floor(ox).astype(np.intp)
+        row = np.floor(oy).astype(np.intp)
+        inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
+        on_edge = inside.copy()
+        on_edge[inside] = ~member[row[inside], col[inside]]
+        if int(on_edge.sum()) < 5:
+            half = float(np.percentile(np.abs(ts), 90)) + 1.0
+            return np.asarray(ahead & (np.abs(t_all) <= half))
+        centre = b_sorted[starts][on_edge] + first + 0.5
+        vals = ts[pick][on_edge]
+        # Theil-Sen, then least squares on the slices within 1.5 px of it
+        slope, icpt = (float(c) for c in theilslopes(vals, centre)[:2])
+        keep = np.abs(icpt + slope * centre - vals) <= 1.5
+        if keep.sum() >= 3:
             slope, icpt = (float(c) for c in np.polyfit(centre[keep], vals[keep], 1))
-            nxt = np.abs(icpt + slope * centre - vals) <= 1.5
-            if nxt.sum() < 3 or np.array_equal(nxt, keep):
-                break
-            keep = nxt
         lines.append((slope, icpt))
     (b1, a1), (b2, a2) = lines
     t_lo = a1 + b1 * s_all
