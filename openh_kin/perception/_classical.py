@@ -225,7 +225,7 @@ class ClassicalSegmenter:
             seed = (geo[k] <= reach) & (geo[k] <= 0.5 * others)
             if seed.sum() < 3:
                 continue
-            in_band[k] = _shaft_band(x, y, seed, ex, ey, rr, cc, member)
+            in_band[k] = _shaft_band(x, y, seed, geo_owner == k, ex, ey, rr, cc, member)
         single = in_band.sum(axis=0) == 1
         band_owner = np.argmax(in_band, axis=0)
         owner = np.where(single, band_owner, geo_owner)
@@ -364,6 +364,7 @@ def _shaft_band(
     x: NDArray[np.floating[Any]],
     y: NDArray[np.floating[Any]],
     seed: NDArray[np.bool_],
+    region: NDArray[np.bool_],
     ex: float,
     ey: float,
     rr: NDArray[np.intp],
@@ -372,8 +373,9 @@ def _shaft_band(
 ) -> NDArray[np.bool_]:
     """Pixels of one component (centres ``x``, ``y``) inside the shaft grown from ``seed``.
 
-    A shaft is a cone, so its silhouette is bounded by two straight lines. The seed pixels'
-    principal axis (oriented away from the entry ``ex, ey``) gives 1-px slices; on each side
+    A shaft is a cone, so its silhouette is bounded by two straight lines. The principal axis
+    of the contact's geodesic ``region`` (oriented away from the entry ``ex, ey``) gives 1-px
+    slices of the seeds; on each side
     the extreme seed pixel of a slice is a silhouette point when the pixel 1.5 px beyond it
     across the axis is in the image and not of the component (slices cut by the image border,
     by the seeds' reach or by a touching neighbour are left out); each side's points are fitted
@@ -387,13 +389,16 @@ def _shaft_band(
     from scipy.stats import theilslopes
 
     h, w = shape = member.shape
-    sx, sy = x[seed], y[seed]
-    mx, my = float(sx.mean()), float(sy.mean())
-    dx0, dy0 = sx - mx, sy - my
+    # the axis from the contact's whole geodesic region: a wide near shaft's seeds can be
+    # longer across the shaft than along it
+    gx, gy = x[region], y[region]
+    cx, cy = float(gx.mean()), float(gy.mean())
+    dx0, dy0 = gx - cx, gy - cy
     th = 0.5 * math.atan2(2.0 * _dot(dx0, dy0), _dot(dx0, dx0) - _dot(dy0, dy0))
     ux, uy = math.cos(th), math.sin(th)
-    if (mx - ex) * ux + (my - ey) * uy < 0:
+    if (cx - ex) * ux + (cy - ey) * uy < 0:
         ux, uy = -ux, -uy
+    mx, my = float(x[seed].mean()), float(y[seed].mean())
     s_all = (x - ex) * ux + (y - ey) * uy  # along the axis, from the entry
     t_all = (x - mx) * uy - (y - my) * ux  # across it, from the seeds' mean
     ahead = s_all >= 0.0
