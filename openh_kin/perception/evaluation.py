@@ -41,6 +41,7 @@ def evaluate_store(
     *,
     max_error: float = 0.1,
     min_pixels_frac: float = 1e-4,
+    touch_px: int = 2,
 ) -> dict[str, Any]:
     """Assignment accuracy and landmark errors of ``store`` against synthetic ground truth.
 
@@ -51,12 +52,18 @@ def evaluate_store(
             visible instrument to count as rightly assigned.
         min_pixels_frac: Fewest labelled pixels (fraction of the image) for a ``(frame, arm)``
             pair to count in the assignment accuracy.
+        touch_px: The two instruments *touch* in a frame when their ground-truth masks come
+            within this many pixels (a square dilation); the landmark errors are also given
+            separately for touching and apart frames.
 
     Returns:
         ``{"assignment": {"pairs", "right", "accuracy", "below_min_pixels",
         "judged_by_pixels"}, "landmarks": {name: {"n", "missing", "median_pct", "p90_pct"}},
-        "swap_free": {...}, "episodes": n}``.
+        "swap_free": {...}, "touching": {"frames", "share", "landmarks": {...}},
+        "apart": {"landmarks": {...}}, "episodes": n}``.
     """
+    import cv2
+
     from openh_kin.io.stores import LandmarkStore
     from openh_kin.synth import GroundTruth
 
@@ -66,6 +73,14 @@ def evaluate_store(
     errs: dict[str, list[float]] = {n: [] for n in LANDMARK_NAMES}
     swap_errs: dict[str, list[float]] = {n: [] for n in LANDMARK_NAMES}
     missing = dict.fromkeys(LANDMARK_NAMES, 0)
+    # the same split by whether the two instruments touch in the frame (ground-truth masks
+    # within touch_px): where a segmenter must split one merged component
+    by_touch: dict[bool, dict[str, list[float]]] = {
+        b: {n: [] for n in LANDMARK_NAMES} for b in (True, False)
+    }
+    missing_touch = {b: dict.fromkeys(LANDMARK_NAMES, 0) for b in (True, False)}
+    touching_frames = frames = 0
+    kernel = np.ones((2 * touch_px + 1, 2 * touch_px + 1), np.uint8)
     by_leaf: dict[str, list[str]] = {}
     for key in st:
         leaf, _, ep = key.rpartition("/")
@@ -88,6 +103,11 @@ def evaluate_store(
                 )
                 min_px = max(1, math.ceil(min_pixels_frac * h * w))
                 for t in range(t_n):
+                    arm0 = ((lab[t] > 0) & (lab[t] <= 4)).astype(np.uint8)
+                    arm1 = (lab[t] > 4) & (lab[t] <= 8)
+                    touch = bool((cv2.dilate(arm0, kernel) > 0)[arm1].any())
+                    frames += 1
+                    touching_frames += int(touch)
                     for a in (0, 1):
                         if counts[t, a] == 0:
                             continue
@@ -119,9 +139,11 @@ def evaluate_store(
                                 continue
                             if not arr["available"][t, a, k]:
                                 missing[name] += 1
+                                missing_touch[touch][name] += 1
                                 continue
                             e = float(np.hypot(*(got[t, a, k] - gt_px[t, a, k]))) / diag * 100
                             errs[name].append(e)
+                            by_touch[touch][name].append(e)
                             if k in (4, 5):
                                 o = 9 - k  # the other gripper
                                 alt = math.inf
@@ -135,13 +157,15 @@ def evaluate_store(
                             else:
                                 swap_errs[name].append(e)
 
-    def table(src: dict[str, list[float]]) -> dict[str, dict[str, float]]:
+    def table(
+        src: dict[str, list[float]], miss: dict[str, int] = missing
+    ) -> dict[str, dict[str, float]]:
         out = {}
         for n in LANDMARK_NAMES:
             v = np.asarray(src[n])
             out[n] = {
                 "n": int(v.size),
-                "missing": int(missing[n]),
+                "missing": int(miss[n]),
                 "median_pct": float(np.median(v)) if v.size else math.nan,
                 "p90_pct": float(np.percentile(v, 90)) if v.size else math.nan,
             }
@@ -158,6 +182,12 @@ def evaluate_store(
         },
         "landmarks": table(errs),
         "swap_free": table(swap_errs),
+        "touching": {
+            "frames": touching_frames,
+            "share": touching_frames / frames if frames else math.nan,
+            "landmarks": table(by_touch[True], missing_touch[True]),
+        },
+        "apart": {"landmarks": table(by_touch[False], missing_touch[False])},
     }
 
 

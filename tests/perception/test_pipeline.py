@@ -46,6 +46,30 @@ def test_gt_store_contents_and_accuracy(synth_root: Path, gt_store: Path) -> Non
         assert lm[k]["median_pct"] < 1.0 and lm[k]["missing"] == 0
     for k in ("centroid", "distal", "entry"):
         assert lm[k]["median_pct"] < 2.0
+    # touching and apart frames partition the landmark values; the touching frames agree with
+    # an independent count (chessboard distances of the ground-truth masks). The fixture's
+    # instruments never come within 2 px, so the split is checked at 30 px
+    from scipy.ndimage import distance_transform_cdt
+
+    assert r["touching"]["frames"] == 0
+    r30 = evaluate_store(gt_store, synth_root, touch_px=30)
+    for k in lm:
+        split = r30["touching"]["landmarks"][k], r30["apart"]["landmarks"][k]
+        assert split[0]["n"] + split[1]["n"] == lm[k]["n"]
+        assert split[0]["missing"] + split[1]["missing"] == lm[k]["missing"]
+    touching = frames = 0
+    for key in LandmarkStore(gt_store):
+        leaf, _, ep = key.rpartition("/")
+        with GroundTruth(synth_root / leaf / "synth" / "ground_truth.h5") as gt:
+            lab = gt.labels(int(ep.split("_")[1]))
+        for f in lab:
+            arm1 = (f >= 5) & (f <= 8)
+            if ((f >= 1) & (f <= 4)).any() and arm1.any():
+                d = distance_transform_cdt(~((f >= 1) & (f <= 4)), metric="chessboard")
+                touching += int((d[arm1] <= 30).any())
+            frames += 1
+    assert 0 < r30["touching"]["frames"] == touching < frames
+    assert r30["touching"]["share"] == pytest.approx(touching / frames)
 
 
 def test_resume_skips_complete_episodes(
