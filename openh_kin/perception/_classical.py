@@ -206,13 +206,16 @@ class ClassicalSegmenter:
             dst_l.append(nb[ok])
             wt_l.append(np.full(int(ok.sum()), wgt))
         src, dst, wt = np.concatenate(src_l), np.concatenate(dst_l), np.concatenate(wt_l)
-        graph = coo_matrix((wt, (src, dst)), shape=(n, n)).tocsr()
+        # both directions once: dijkstra(directed=False) would symmetrise the graph each call
+        graph = coo_matrix(
+            (np.r_[wt, wt], (np.r_[src, dst], np.r_[dst, src])), shape=(n, n)
+        ).tocsr()
         k_n = len(contacts)
         geo = np.empty((k_n, n))
         for k, contact in enumerate(contacts):
             starts = index[lrows[contact] - r0 + 1, lcols[contact] - c0 + 1]
             starts = starts[starts >= 0]
-            geo[k] = dijkstra(graph, directed=False, indices=starts, min_only=True)
+            geo[k] = dijkstra(graph, directed=True, indices=starts, min_only=True)
         geo_owner = np.argmin(geo, axis=0)
         in_band = np.zeros((k_n, n), bool)
         member = np.zeros(shape, bool)
@@ -251,13 +254,13 @@ class ClassicalSegmenter:
         claimed = single & (owner == band_owner)
         rest = ~claimed
         if rest.any() and claimed.any():
-            near = np.full((k_n, n), np.inf)
-            for k in range(k_n):
-                src_k = np.flatnonzero(claimed & (owner == k))
-                if src_k.size:
-                    near[k] = dijkstra(graph, directed=False, indices=src_k, min_only=True)
-            reach_rest = np.isfinite(near).any(axis=0) & rest
-            owner[reach_rest] = np.argmin(near[:, reach_rest], axis=0)
+            # one search from every claimed pixel; each pixel's nearest source names its owner
+            src = np.flatnonzero(claimed)
+            dist, _, nearest = dijkstra(
+                graph, directed=True, indices=src, min_only=True, return_predecessors=True
+            )
+            reach_rest = rest & np.isfinite(dist) & (nearest >= 0)
+            owner[reach_rest] = owner[nearest[reach_rest]]
         return [(rr[owner == k], cc[owner == k], contacts[k]) for k in range(k_n)]
 
     def _parts(
@@ -386,8 +389,6 @@ def _shaft_band(
     distances to the axis + 1 px).
     ``rr``, ``cc`` are the component's rows and columns, ``member`` its ``(H, W)`` mask.
     """
-    from scipy.stats import theilslopes
-
     h, w = shape = member.shape
     # the axis from the contact's whole geodesic region: a wide near shaft's seeds can be
     # longer across the shaft than along it
@@ -428,7 +429,7 @@ def _shaft_band(
         centre = b_sorted[starts][on_edge] + first + 0.5
         vals = ts[pick][on_edge]
         # Theil-Sen, then least squares on the slices within 1.5 px of it
-        slope, icpt = (float(c) for c in theilslopes(vals, centre)[:2])
+        slope, icpt = _theil_sen(centre, vals)
         keep = np.abs(icpt + slope * centre - vals) <= 1.5
         if keep.sum() >= 3:
             slope, icpt = (float(c) for c in np.polyfit(centre[keep], vals[keep], 1))
@@ -515,3 +516,20 @@ def _shaft_end(
     got_c = np.bincount(((s_got - start) // step).astype(np.intp), minlength=n_bins)[:n_bins]
     short = np.flatnonzero((exp_c >= 3) & (got_c < min_fill * exp_c))
     return start + float(short[0]) * step if short.size else math.inf
+
+
+def _theil_sen(x: NDArray[np.float64], y: NDArray[np.float64]) -> tuple[float, float]:
+    """Theil-Sen line ``(slope, icpt)`` of ``y = icpt + slope * x``.
+
+    The median of the pairwise slopes (pairs with distinct ``x``), and the intercept
+    ``median(y) - slope * median(x)``: ``scipy.stats.theilslopes(y, x)`` gives the same line,
+    but importing ``scipy.stats`` costs about 2 s a process, more than a whole episode's
+    segmentation. ``O(n^2)`` in the points (slices of one shaft: a few hundred).
+    """
+    i, j = np.triu_indices(x.size, 1)
+    dx = x[j] - x[i]
+    ok = dx != 0
+    if not ok.any():
+        return 0.0, float(np.median(y))
+    slope = float(np.median((y[j] - y[i])[ok] / dx[ok]))
+    return slope, float(np.median(y)) - slope * float(np.median(x))

@@ -296,3 +296,18 @@ def test_classical_split_of_touching_instruments(
         best = insts[int(np.argmax(ious))]
         assert max(ious) > 0.93, ious
         assert (best.mask & ~m).sum() < 0.06 * m.sum()
+
+
+def test_theil_sen_matches_scipy() -> None:
+    from scipy.stats import theilslopes
+
+    from openh_kin.perception._classical import _theil_sen
+
+    rng = np.random.default_rng(3)
+    for n in (2, 7, 60, 201):
+        x = np.sort(rng.uniform(0, 100, n))
+        x[n // 3] = x[n // 3 - 1] if n > 3 else x[0]  # a repeated x
+        y = 4.0 - 0.3 * x + rng.normal(0, 0.5, n)
+        y[: n // 4] += 25.0  # outliers
+        ref = theilslopes(y, x)
+        assert _theil_sen(x, y) == pytest.approx((ref.slope, ref.intercept), abs=1e-9)
