@@ -278,10 +278,8 @@ class ClassicalSegmenter:
         p = self.params
         x = cc + 0.5
         y = rr + 0.5
-        cx, cy = float(x.mean()), float(y.mean())
+        cx, cy, ax, ay = _principal_axis(x, y)
         dx, dy = x - cx, y - cy
-        th = 0.5 * math.atan2(2.0 * _dot(dx, dy), _dot(dx, dx) - _dot(dy, dy))
-        ax, ay = math.cos(th), math.sin(th)
         dark = luma <= p.dark_y_max
         s = dx * ax + dy * ay
         if entry is not None:
@@ -320,6 +318,16 @@ class ClassicalSegmenter:
                 labels[one] = 3
                 labels[other] = 4
         return labels
+
+
+def _principal_axis(
+    x: NDArray[np.floating[Any]], y: NDArray[np.floating[Any]]
+) -> tuple[float, float, float, float]:
+    """Mean ``(cx, cy)`` and unit major axis ``(ux, uy)`` (sign arbitrary) of points."""
+    cx, cy = float(x.mean()), float(y.mean())
+    dx, dy = x - cx, y - cy
+    th = 0.5 * math.atan2(2.0 * _dot(dx, dy), _dot(dx, dx) - _dot(dy, dy))
+    return cx, cy, math.cos(th), math.sin(th)
 
 
 def _dot(a: NDArray[np.floating], b: NDArray[np.floating]) -> float:
@@ -378,25 +386,20 @@ def _shaft_band(
 
     A shaft is a cone, so its silhouette is bounded by two straight lines. The principal axis
     of the contact's geodesic ``region`` (oriented away from the entry ``ex, ey``) gives 1-px
-    slices of the seeds; on each side
-    the extreme seed pixel of a slice is a silhouette point when the pixel 1.5 px beyond it
-    across the axis is in the image and not of the component (slices cut by the image border,
-    by the seeds' reach or by a touching neighbour are left out); each side's points are fitted
-    by a line (Theil-Sen, then least squares on the points within 1.5 px of it). The band is
-    the wedge between the lines (+ 1 px), ahead of the entry, short of where the lines meet
-    and short of where the shaft ends (:func:`_shaft_end`). With fewer than 5 points on a side
-    it falls back to a band of constant half-width (the 90th percentile of the seeds'
-    distances to the axis + 1 px).
-    ``rr``, ``cc`` are the component's rows and columns, ``member`` its ``(H, W)`` mask.
+    slices of the seeds; on each side the extreme seed pixel of a slice is a silhouette point
+    when the pixel 1.5 px beyond it across the axis is in the image and not of the component
+    (slices cut by the image border, by the seeds' reach or by a touching neighbour are left
+    out); each side's points are fitted by a line (Theil-Sen, then least squares on the points
+    within 1.5 px of it). The band is the wedge between the lines (+ 1 px), ahead of the
+    entry, short of where the lines meet and short of where the shaft ends (:func:`_shaft_end`).
+    With fewer than 5 points on a side it falls back to a band of constant half-width (the
+    90th percentile of the seeds' distances to the axis + 1 px). ``rr``, ``cc`` are the
+    component's rows and columns, ``member`` its ``(H, W)`` mask.
     """
     h, w = shape = member.shape
     # the axis from the contact's whole geodesic region: a wide near shaft's seeds can be
     # longer across the shaft than along it
-    gx, gy = x[region], y[region]
-    cx, cy = float(gx.mean()), float(gy.mean())
-    dx0, dy0 = gx - cx, gy - cy
-    th = 0.5 * math.atan2(2.0 * _dot(dx0, dy0), _dot(dx0, dx0) - _dot(dy0, dy0))
-    ux, uy = math.cos(th), math.sin(th)
+    cx, cy, ux, uy = _principal_axis(x[region], y[region])
     if (cx - ex) * ux + (cy - ey) * uy < 0:
         ux, uy = -ux, -uy
     mx, my = float(x[seed].mean()), float(y[seed].mean())
